@@ -1,0 +1,331 @@
+"""The built-in factored POMDP: a batched, pure-torch TorchRL env with a known graph.
+
+Dynamics (one step, all factors at once; ``p`` are the factor's parents other
+than itself, ``w`` fixed random weights drawn from the spec seed)::
+
+    static factor:            s' = s
+    factor that is its own parent:  s' = clip(s + step * tanh(w . p) + noise_std * eps, -1, 1)
+    any other factor:         s' = clip(tanh(w . p) + noise_std * eps, -1, 1)
+
+so each factor's next value depends on its listed parents only. The reward is
+computed from the next state (it rides with ``("next", "reward")``, as in
+TorchRL): ``distance`` gives ``-sqrt(sum_pairs (a - b)^2)``, ``target`` gives
+``-||s_R - c||`` for fixed targets ``c``; both depend on every reward parent.
+Observations mix all factors: a fixed random two-layer tanh network
+(``obs.kind: vector``) or one coloured Gaussian blob per factor, moving along a
+fixed random track of a ``size x size`` RGB image (``obs.kind: pixels``).
+
+Ground truth is written under ``"state_factors"`` (the agent never reads it);
+:attr:`FactoredPOMDPEnv.mist_factors` is the true MIST set (Definition 1).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from mist_torchrl import keys
+from mist_torchrl.envs.spec import FactoredSpec, SpecError, load_spec
+
+__all__ = ["FactoredPOMDPEnv"]
+
+_HIDDEN = 64  # width of the random observation-mixing network
+_BLOB_SIGMA = 0.06  # blob radius, as a fraction of the image side
+
+
+class FactoredPOMDPEnv(EnvBase):
+    """Batched factored POMDP whose causal graph is given by a spec.
+
+    Args:
+        spec (str, Path, dict or FactoredSpec): the spec (see
+            :mod:`mist_torchrl.envs.spec`); a string is a YAML path or a
+            built-in name (``"default"``, ``"pixels"``, ``"pair_reach"``,
+            ``"pair_lamp"``).
+
+    Keyword Args:
+        num_envs (int): batch size ``N``. Default: 1.
+        device (str or torch.device): device of all tensors. Default: ``"cpu"``.
+        seed (int, optional): seed of the per-episode randomness (initial
+            factors, noise). The fixed maps (transition weights, reward targets,
+            observation map) come from the spec's own ``seed``.
+
+    Interventions: reset with chosen factor values through :meth:`reset_with`,
+    or pass ``("intervention", "values")`` / ``("intervention", "mask")``
+    (``[N, F]`` float / bool) in the reset tensordict.
+
+    Examples:
+        >>> env = FactoredPOMDPEnv("default", num_envs=4)
+        >>> td = env.rollout(3)
+        >>> td["next", "observation"].shape
+        torch.Size([4, 3, 32])
+        >>> env.mist_factors
+        ('agent_x', 'agent_y', 'goal_x', 'goal_y')
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        spec: str | Path | Mapping | FactoredSpec = "default",
+        *,
+        num_envs: int = 1,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+    ):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.spec_ = load_spec(spec)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self._build_maps()
+        self._make_specs()
+        self.generator = torch.Generator(device=self.device)
+        self._set_seed(self.spec_.seed if seed is None else seed)
+        self._factors = torch.zeros(num_envs, self.spec_.num_factors, device=self.device)
+        self._steps = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+
+    # ------------------------------------------------------------------ graph
+    @property
+    def factor_names(self) -> tuple[str, ...]:
+        return self.spec_.factor_names
+
+    @property
+    def mist_factors(self) -> tuple[str, ...]:
+        """True MIST set of Definition 1 (reward parents and their one-step parents)."""
+        return self.spec_.mist_factors
+
+    @property
+    def mist_mask(self) -> torch.Tensor:
+        """Boolean ``[F]`` mask of the MIST factors, in factor order."""
+        keep = set(self.mist_factors)
+        return torch.tensor([n in keep for n in self.factor_names], device=self.device)
+
+    @property
+    def obs_key(self) -> str:
+        return keys.PIXELS if self.spec_.obs_kind == "pixels" else keys.OBSERVATION
+
+    # ------------------------------------------------------------------- maps
+    def _build_maps(self) -> None:
+        spec = self.spec_
+        g = torch.Generator().manual_seed(spec.seed)
+        F, A = spec.num_factors, spec.action_dim
+
+        def signed(*shape):
+            magnitude = torch.rand(*shape, generator=g) + 0.5
+            sign = torch.where(torch.rand(*shape, generator=g) < 0.5, -1.0, 1.0)
+            return magnitude * sign
+
+        weights = torch.zeros(F + A, F)  # rows: parent (factors then actions), columns: child
+        self_parent = torch.zeros(F, dtype=torch.bool)
+        step = torch.zeros(F)
+        for j, f in enumerate(spec.factors):
+            for p in f.factor_parents:
+                i = spec.index(p)
+                if i == j:
+                    self_parent[j] = True
+                else:
+                    weights[i, j] = signed(1).item()
+            for a in f.action_parents:
+                weights[F + a, j] = signed(1).item()
+            step[j] = f.step
+        static = torch.tensor([f.static for f in spec.factors])
+        noise_std = torch.tensor([0.0 if f.static else f.noise_std for f in spec.factors])
+        init_low = torch.tensor([f.init[0] for f in spec.factors])
+        init_high = torch.tensor([f.init[1] for f in spec.factors])
+        reward_index = torch.tensor([spec.index(n) for n in spec.reward_parents])
+        if spec.reward_kind == "distance":
+            pair_a = torch.tensor([spec.index(a) for a, _ in spec.reward_pairs])
+            pair_b = torch.tensor([spec.index(b) for _, b in spec.reward_pairs])
+            targets = torch.zeros(0)
+        else:
+            pair_a = pair_b = torch.zeros(0, dtype=torch.long)
+            targets = torch.rand(len(spec.reward_parents), generator=g) - 0.5
+            for k, name in enumerate(spec.reward_parents):
+                if name in spec.reward_targets:
+                    targets[k] = spec.reward_targets[name]
+        maps = dict(
+            weights=weights,
+            self_parent=self_parent,
+            static=static,
+            step=step,
+            noise_std=noise_std,
+            init_low=init_low,
+            init_high=init_high,
+            reward_index=reward_index,
+            pair_a=pair_a,
+            pair_b=pair_b,
+            targets=targets,
+        )
+        if spec.obs_kind == "vector":
+            maps["obs_w1"] = torch.randn(F, _HIDDEN, generator=g) * (2.0 / math.sqrt(F))
+            maps["obs_b1"] = torch.randn(_HIDDEN, generator=g) * 0.5
+            maps["obs_w2"] = torch.randn(_HIDDEN, spec.obs_dim, generator=g) / math.sqrt(_HIDDEN)
+        else:
+            maps["track_start"] = torch.rand(F, 2, generator=g) * 0.8 + 0.1
+            maps["track_end"] = torch.rand(F, 2, generator=g) * 0.8 + 0.1
+            maps["colour"] = torch.rand(F, 3, generator=g) * 0.7 + 0.3
+            maps["grid"] = (torch.arange(spec.pixel_size) + 0.5) / spec.pixel_size
+        self._maps = {k: v.to(self.device) for k, v in maps.items()}
+
+    def _make_specs(self) -> None:
+        spec, N, F = self.spec_, self.batch_size[0], self.spec_.num_factors
+        if spec.obs_kind == "vector":
+            obs = Unbounded(shape=(N, spec.obs_dim), device=self.device)
+        else:
+            S = spec.pixel_size
+            obs = Bounded(0, 255, shape=(N, 3, S, S), dtype=torch.uint8, device=self.device)
+        self.observation_spec = Composite(
+            {
+                self.obs_key: obs,
+                keys.STATE_FACTORS: Bounded(-1.0, 1.0, shape=(N, F), device=self.device),
+            },
+            shape=(N,),
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(N, spec.action_dim), device=self.device)
+        self.reward_spec = Unbounded(shape=(N, 1), device=self.device)
+        self.done_spec = Composite(
+            {
+                "done": Categorical(2, shape=(N, 1), dtype=torch.bool, device=self.device),
+                "terminated": Categorical(2, shape=(N, 1), dtype=torch.bool, device=self.device),
+                "truncated": Categorical(2, shape=(N, 1), dtype=torch.bool, device=self.device),
+            },
+            shape=(N,),
+        )
+
+    # ------------------------------------------------------------- functions
+    def transition_mean(self, factors: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Noise-free next factors, ``[..., F]`` from ``[..., F]`` and ``[..., A]``."""
+        m = self._maps
+        drive = torch.tanh(torch.cat([factors, action.clamp(-1, 1)], -1) @ m["weights"])
+        moved = torch.where(m["self_parent"], factors + m["step"] * drive, drive)
+        return torch.where(m["static"], factors, moved.clamp(-1.0, 1.0))
+
+    def reward_fn(self, factors: torch.Tensor) -> torch.Tensor:
+        """Reward ``[..., 1]`` of a (next) factor configuration ``[..., F]``."""
+        m = self._maps
+        if self.spec_.reward_kind == "distance":
+            diff = factors[..., m["pair_a"]] - factors[..., m["pair_b"]]
+        else:
+            diff = factors[..., m["reward_index"]] - m["targets"]
+        return -diff.square().sum(-1, keepdim=True).add(1e-12).sqrt()
+
+    def observe(self, factors: torch.Tensor) -> torch.Tensor:
+        """Observation of factors ``[..., F]`` (no observation noise)."""
+        m = self._maps
+        if self.spec_.obs_kind == "vector":
+            return torch.tanh(factors @ m["obs_w1"] + m["obs_b1"]) @ m["obs_w2"]
+        position = (factors + 1.0) / 2.0
+        centre = m["track_start"] + position.unsqueeze(-1) * (m["track_end"] - m["track_start"])  # [..., F, 2]
+        grid = m["grid"]
+        bump_y = torch.exp(-(grid - centre[..., 1:2]).square() / (2 * _BLOB_SIGMA**2))  # [..., F, S]
+        bump_x = torch.exp(-(grid - centre[..., 0:1]).square() / (2 * _BLOB_SIGMA**2))
+        image = torch.einsum("...fy,...fx,fc->...cyx", bump_y, bump_x, m["colour"]).clamp(0.0, 1.0)
+        return image
+
+    def _observation(self, factors: torch.Tensor) -> torch.Tensor:
+        obs = self.observe(factors)
+        if self.spec_.obs_noise_std > 0:
+            obs = obs + self.spec_.obs_noise_std * torch.randn(obs.shape, generator=self.generator, device=self.device)
+        if self.spec_.obs_kind == "pixels":
+            obs = (obs.clamp(0.0, 1.0) * 255).round().to(torch.uint8)
+        return obs
+
+    # -------------------------------------------------------------- env api
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        N, F = self._factors.shape
+        reset = None
+        if tensordict is not None:
+            reset = tensordict.get("_reset", None)
+        reset = torch.ones(N, dtype=torch.bool, device=self.device) if reset is None else reset.reshape(N)
+        m = self._maps
+        fresh = m["init_low"] + (m["init_high"] - m["init_low"]) * torch.rand(
+            N, F, generator=self.generator, device=self.device
+        )
+        if tensordict is not None and (keys.INTERVENTION, "values") in tensordict.keys(True):
+            values = tensordict.get((keys.INTERVENTION, "values")).to(self.device).reshape(N, F)
+            mask = tensordict.get((keys.INTERVENTION, "mask"), None)
+            mask = torch.ones_like(values, dtype=torch.bool) if mask is None else mask.to(self.device).reshape(N, F)
+            if ((values.abs() > 1) & mask).any():
+                raise ValueError("intervention values must lie in [-1, 1]")
+            fresh = torch.where(mask, values.to(fresh.dtype), fresh)
+        self._factors = torch.where(reset.unsqueeze(-1), fresh, self._factors)
+        self._steps = torch.where(reset, 0, self._steps)
+        false = torch.zeros(N, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {
+                self.obs_key: self._observation(self._factors),
+                keys.STATE_FACTORS: self._factors.clone(),
+                "done": false,
+                "terminated": false.clone(),
+                "truncated": false.clone(),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(keys.ACTION)
+        m = self._maps
+        noise = torch.randn(self._factors.shape, generator=self.generator, device=self.device)
+        mean = self.transition_mean(self._factors, action)
+        self._factors = torch.where(m["static"], mean, (mean + m["noise_std"] * noise).clamp(-1.0, 1.0))
+        self._steps = self._steps + 1
+        truncated = (self._steps >= self.spec_.episode_length).unsqueeze(-1)
+        return TensorDict(
+            {
+                self.obs_key: self._observation(self._factors),
+                keys.STATE_FACTORS: self._factors.clone(),
+                keys.REWARD: self.reward_fn(self._factors),
+                "done": truncated,
+                "terminated": torch.zeros_like(truncated),
+                "truncated": truncated.clone(),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.generator.manual_seed(0 if seed is None else int(seed))
+
+    def reset_with(self, factors: Mapping[str, float | torch.Tensor]) -> TensorDictBase:
+        """Reset every env, setting the named factors to chosen values (an intervention).
+
+        Unnamed factors are drawn as usual. Values are floats or ``[N]`` tensors in ``[-1, 1]``.
+
+        Examples:
+            >>> env = FactoredPOMDPEnv("default", num_envs=2)
+            >>> td = env.reset_with({"lamp": 0.5})
+            >>> td["state_factors"][:, env.factor_names.index("lamp")]
+            tensor([0.5000, 0.5000])
+        """
+        N, F = self._factors.shape
+        values = torch.zeros(N, F, device=self.device)
+        mask = torch.zeros(N, F, dtype=torch.bool, device=self.device)
+        for name, value in factors.items():
+            if name not in self.factor_names:
+                raise SpecError(f"unknown factor {name!r}; valid factors: {', '.join(self.factor_names)}")
+            j = self.factor_names.index(name)
+            values[:, j] = torch.as_tensor(value, dtype=values.dtype, device=self.device)
+            mask[:, j] = True
+        td = TensorDict({(keys.INTERVENTION, "values"): values, (keys.INTERVENTION, "mask"): mask}, self.batch_size)
+        return self.reset(td)
+
+    def oracle_action(self, factors: torch.Tensor, num_candidates: int = 9) -> torch.Tensor:
+        """Scripted reference policy: the action maximising the next reward under the true model.
+
+        Greedy one-step lookahead over a ``num_candidates ** action_dim`` grid of
+        actions (capped at 4096 candidates) using the noise-free transition.
+        Reads ground-truth factors, so it is a reference, not an agent.
+        """
+        A = self.spec_.action_dim
+        per_dim = max(2, min(num_candidates, int(round(4096 ** (1.0 / A)))))
+        axis = torch.linspace(-1.0, 1.0, per_dim, device=factors.device)
+        grid = torch.stack(torch.meshgrid(*([axis] * A), indexing="ij"), -1).reshape(-1, A)  # [K, A]
+        expanded = factors.unsqueeze(-2).expand(*factors.shape[:-1], grid.shape[0], factors.shape[-1])
+        reward = self.reward_fn(self.transition_mean(expanded, grid.expand(*factors.shape[:-1], *grid.shape)))
+        return grid[reward.squeeze(-1).argmax(-1)]

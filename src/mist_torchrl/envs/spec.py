@@ -1,0 +1,336 @@
+"""Specs of the built-in factored POMDP: parsing, validation and the MIST set.
+
+A spec names the hidden state factors, each factor's one-step parents (other
+factors and/or action dimensions ``"action:<i>"``), which factors the reward
+reads, and how observations are formed. It can be given as a dict, a path to a
+YAML file, or the name of a spec shipped with the package (see
+:func:`builtin_specs`). Every field is checked at construction and a bad one
+raises :class:`SpecError` with one message naming the field::
+
+    action_dim: 2
+    obs: {kind: vector, dim: 32}          # kind: vector | pixels (pixels: size, e.g. 64)
+    episode_length: 200
+    factors:                              # name -> parents + optional fields
+      agent_x: {parents: [agent_x, "action:0"]}
+      goal_x:  {parents: [goal_x], static: true}
+      noise:   {parents: [noise], noise_std: 0.1}
+    reward_parents: [agent_x, goal_x]
+    reward: {kind: distance, pairs: [[agent_x, goal_x]]}   # or {kind: target}
+    seed: 0
+
+Optional per-factor fields: ``static`` (constant within an episode, redrawn at
+reset), ``noise_std`` (transition noise, default 0.01), ``step`` (largest move
+per step for factors that are their own parent, default 0.1), ``init``
+(``[low, high]`` range drawn at reset, inside ``[-1, 1]``, default ``[-1, 1]``).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+__all__ = [
+    "SpecError",
+    "FactorSpec",
+    "FactoredSpec",
+    "load_spec",
+    "builtin_specs",
+    "mist_set",
+]
+
+_OBS_KINDS = ("vector", "pixels")
+_REWARD_KINDS = ("distance", "target")
+_TOP_FIELDS = ("action_dim", "obs", "episode_length", "factors", "reward_parents", "reward", "seed", "name")
+_FACTOR_FIELDS = ("parents", "static", "noise_std", "step", "init")
+
+
+class SpecError(ValueError):
+    """A malformed factored-POMDP spec; the message names the bad field."""
+
+
+@dataclass(frozen=True)
+class FactorSpec:
+    """One hidden state factor: its one-step parents and dynamics options."""
+
+    name: str
+    factor_parents: tuple[str, ...]
+    action_parents: tuple[int, ...]
+    static: bool = False
+    noise_std: float = 0.01
+    step: float = 0.1
+    init: tuple[float, float] = (-1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class FactoredSpec:
+    """A validated factored-POMDP spec. Build it with :func:`load_spec`."""
+
+    name: str
+    action_dim: int
+    obs_kind: str
+    obs_dim: int
+    pixel_size: int
+    obs_noise_std: float
+    episode_length: int
+    factors: tuple[FactorSpec, ...]
+    reward_parents: tuple[str, ...]
+    reward_kind: str
+    reward_pairs: tuple[tuple[str, str], ...]
+    reward_targets: dict[str, float] = field(default_factory=dict)
+    seed: int = 0
+
+    @property
+    def factor_names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.factors)
+
+    @property
+    def num_factors(self) -> int:
+        return len(self.factors)
+
+    def index(self, name: str) -> int:
+        return self.factor_names.index(name)
+
+    def parents_of(self, name: str) -> tuple[str, ...]:
+        """Factor parents of ``name`` (actions left out)."""
+        return self.factors[self.index(name)].factor_parents
+
+    @property
+    def mist_factors(self) -> tuple[str, ...]:
+        """True MIST set (Definition 1), in factor order."""
+        return mist_set(self)
+
+
+def mist_set(spec: FactoredSpec) -> tuple[str, ...]:
+    """MIST indices of the paper's Definition 1, as factor names.
+
+    ``U = I1 | I2`` with ``I1`` the reward parents and ``I2`` the factors that
+    are one-step parents of some factor in ``I1``.
+    """
+    keep = set(spec.reward_parents)
+    for name in spec.reward_parents:
+        keep.update(spec.parents_of(name))
+    return tuple(n for n in spec.factor_names if n in keep)
+
+
+def builtin_specs() -> dict[str, Path]:
+    """Names and paths of the specs shipped with the package."""
+    folder = resources.files("mist_torchrl.envs") / "specs"
+    return {Path(str(p)).stem: Path(str(p)) for p in folder.iterdir() if str(p).endswith(".yaml")}
+
+
+def _fail(field_name: str, message: str) -> None:
+    raise SpecError(f"invalid factored spec field '{field_name}': {message}")
+
+
+def _as_int(value: Any, field_name: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        _fail(field_name, f"expected an integer >= {minimum}, got {value!r}")
+    if value < minimum:
+        _fail(field_name, f"expected an integer >= {minimum}, got {value}")
+    return int(value)
+
+
+def _as_float(value: Any, field_name: str, minimum: float, *, strict: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(field_name, f"expected a number, got {value!r}")
+    value = float(value)
+    if value != value or value in (float("inf"), float("-inf")):
+        _fail(field_name, f"expected a finite number, got {value}")
+    if value < minimum or (strict and value == minimum):
+        _fail(field_name, f"expected a number {'>' if strict else '>='} {minimum}, got {value}")
+    return value
+
+
+def _read(spec: str | Path | Mapping) -> tuple[dict, str]:
+    if isinstance(spec, Mapping):
+        return copy.deepcopy(dict(spec)), str(spec.get("name", "custom"))
+    if not isinstance(spec, (str, Path)):
+        raise SpecError(f"a factored spec must be a dict, a YAML path or a built-in name, got {type(spec).__name__}")
+    builtins = builtin_specs()
+    path = Path(spec)
+    if str(spec) in builtins:
+        path = builtins[str(spec)]
+    elif not path.is_file():
+        raise SpecError(
+            f"factored spec '{spec}' is neither a YAML file nor a built-in spec; "
+            f"built-in specs: {', '.join(sorted(builtins))}"
+        )
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise SpecError(f"factored spec '{spec}' is not valid YAML: {err}".replace("\n", " ")) from None
+    if not isinstance(data, dict):
+        raise SpecError(f"factored spec '{spec}' must hold a mapping at the top level, got {type(data).__name__}")
+    return data, str(data.get("name", path.stem))
+
+
+def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
+    """Parse and validate a spec given as a dict, a YAML path or a built-in name.
+
+    Raises:
+        SpecError: one message naming the first bad field.
+
+    Examples:
+        >>> spec = load_spec("default")
+        >>> spec.mist_factors
+        ('agent_x', 'agent_y', 'goal_x', 'goal_y')
+    """
+    if isinstance(spec, FactoredSpec):
+        return spec
+    data, name = _read(spec)
+    unknown = sorted(set(data) - set(_TOP_FIELDS))
+    if unknown:
+        _fail(unknown[0], f"unknown field; valid fields: {', '.join(_TOP_FIELDS)}")
+    for required in ("action_dim", "obs", "episode_length", "factors", "reward_parents"):
+        if required not in data:
+            _fail(required, "missing required field")
+
+    action_dim = _as_int(data["action_dim"], "action_dim", 1)
+    episode_length = _as_int(data["episode_length"], "episode_length", 1)
+    seed = _as_int(data.get("seed", 0), "seed", 0)
+
+    obs = data["obs"]
+    if not isinstance(obs, Mapping):
+        _fail("obs", f"expected a mapping like {{kind: vector, dim: 32}}, got {obs!r}")
+    kind = obs.get("kind")
+    if kind not in _OBS_KINDS:
+        _fail("obs.kind", f"got {kind!r}; valid kinds: {', '.join(_OBS_KINDS)}")
+    allowed_obs = {"vector": ("kind", "dim", "noise_std"), "pixels": ("kind", "size", "noise_std")}[kind]
+    bad = sorted(set(obs) - set(allowed_obs))
+    if bad:
+        _fail(f"obs.{bad[0]}", f"unknown field for kind {kind}; valid fields: {', '.join(allowed_obs)}")
+    obs_dim = _as_int(obs.get("dim", 32), "obs.dim", 1) if kind == "vector" else 0
+    pixel_size = _as_int(obs.get("size", 64), "obs.size", 8) if kind == "pixels" else 0
+    obs_noise_std = _as_float(obs.get("noise_std", 0.0), "obs.noise_std", 0.0)
+
+    raw_factors = data["factors"]
+    if not isinstance(raw_factors, Mapping) or not raw_factors:
+        _fail("factors", f"expected a non-empty mapping of factor name -> {{parents: [...]}}, got {raw_factors!r}")
+    names = list(raw_factors)
+    for n in names:
+        if not isinstance(n, str) or not n or n.startswith("action:"):
+            _fail("factors", f"factor names must be non-empty strings not starting with 'action:', got {n!r}")
+    valid_parents = names + [f"action:{i}" for i in range(action_dim)]
+    factors = []
+    for n in names:
+        entry = raw_factors[n]
+        where = f"factors.{n}"
+        if entry is None:
+            entry = {}
+        if not isinstance(entry, Mapping):
+            _fail(where, f"expected a mapping with 'parents', got {entry!r}")
+        bad = sorted(set(entry) - set(_FACTOR_FIELDS))
+        if bad:
+            _fail(f"{where}.{bad[0]}", f"unknown field; valid fields: {', '.join(_FACTOR_FIELDS)}")
+        parents = entry.get("parents", [])
+        if not isinstance(parents, (list, tuple)):
+            _fail(f"{where}.parents", f"expected a list, got {parents!r}")
+        factor_parents, action_parents = [], []
+        for i, p in enumerate(parents):
+            if p not in valid_parents:
+                _fail(f"{where}.parents[{i}]", f"unknown parent {p!r}; valid parents: {', '.join(valid_parents)}")
+            if p in factor_parents or (isinstance(p, str) and p.startswith("action:") and int(p[7:]) in action_parents):
+                _fail(f"{where}.parents[{i}]", f"duplicate parent {p!r}")
+            if p.startswith("action:"):
+                action_parents.append(int(p[7:]))
+            else:
+                factor_parents.append(p)
+        static = entry.get("static", False)
+        if not isinstance(static, bool):
+            _fail(f"{where}.static", f"expected true or false, got {static!r}")
+        if static and (action_parents or set(factor_parents) - {n}):
+            _fail(f"{where}.parents", f"a static factor can only have itself as parent, got {list(parents)}")
+        init = entry.get("init", [-1.0, 1.0])
+        if not isinstance(init, (list, tuple)) or len(init) != 2:
+            _fail(f"{where}.init", f"expected [low, high], got {init!r}")
+        lo = _as_float(init[0], f"{where}.init[0]", -1.0)
+        hi = _as_float(init[1], f"{where}.init[1]", -1.0)
+        if not lo <= hi <= 1.0:
+            _fail(f"{where}.init", f"expected -1 <= low <= high <= 1, got {list(init)}")
+        factors.append(
+            FactorSpec(
+                name=n,
+                factor_parents=tuple(factor_parents),
+                action_parents=tuple(action_parents),
+                static=static,
+                noise_std=_as_float(entry.get("noise_std", 0.01), f"{where}.noise_std", 0.0),
+                step=_as_float(entry.get("step", 0.1), f"{where}.step", 0.0, strict=True),
+                init=(lo, hi),
+            )
+        )
+
+    reward_parents = data["reward_parents"]
+    if not isinstance(reward_parents, (list, tuple)) or not reward_parents:
+        _fail("reward_parents", f"expected a non-empty list of factor names, got {reward_parents!r}")
+    for i, p in enumerate(reward_parents):
+        if p not in names:
+            _fail(f"reward_parents[{i}]", f"unknown factor {p!r}; valid factors: {', '.join(names)}")
+    if len(set(reward_parents)) != len(reward_parents):
+        _fail("reward_parents", f"duplicate names in {list(reward_parents)}")
+
+    reward = data.get("reward", {"kind": "target"})
+    if not isinstance(reward, Mapping):
+        _fail("reward", f"expected a mapping like {{kind: target}}, got {reward!r}")
+    reward_kind = reward.get("kind")
+    if reward_kind not in _REWARD_KINDS:
+        _fail("reward.kind", f"got {reward_kind!r}; valid kinds: {', '.join(_REWARD_KINDS)}")
+    pairs: list[tuple[str, str]] = []
+    targets: dict[str, float] = {}
+    if reward_kind == "distance":
+        bad = sorted(set(reward) - {"kind", "pairs"})
+        if bad:
+            _fail(f"reward.{bad[0]}", "unknown field for kind distance; valid fields: kind, pairs")
+        raw_pairs = reward.get("pairs")
+        if not isinstance(raw_pairs, (list, tuple)) or not raw_pairs:
+            _fail("reward.pairs", f"expected a non-empty list of [factor, factor] pairs, got {raw_pairs!r}")
+        for i, pair in enumerate(raw_pairs):
+            if not isinstance(pair, (list, tuple)) or len(pair) != 2 or pair[0] == pair[1]:
+                _fail(f"reward.pairs[{i}]", f"expected two different factor names, got {pair!r}")
+            for p in pair:
+                if p not in reward_parents:
+                    _fail(f"reward.pairs[{i}]", f"{p!r} is not in reward_parents {list(reward_parents)}")
+            pairs.append((pair[0], pair[1]))
+        covered = {p for pair in pairs for p in pair}
+        missing = [p for p in reward_parents if p not in covered]
+        if missing:
+            _fail("reward.pairs", f"reward parent(s) {missing} appear in no pair, so the reward would not depend on them")
+    else:
+        bad = sorted(set(reward) - {"kind", "targets"})
+        if bad:
+            _fail(f"reward.{bad[0]}", "unknown field for kind target; valid fields: kind, targets")
+        raw_targets = reward.get("targets", {}) or {}
+        if not isinstance(raw_targets, Mapping):
+            _fail("reward.targets", f"expected a mapping factor -> value, got {raw_targets!r}")
+        for k, v in raw_targets.items():
+            if k not in reward_parents:
+                _fail(f"reward.targets.{k}", f"not a reward parent; reward_parents: {', '.join(reward_parents)}")
+            targets[k] = _as_float(v, f"reward.targets.{k}", -1.0)
+            if targets[k] > 1.0:
+                _fail(f"reward.targets.{k}", f"expected a value in [-1, 1], got {targets[k]}")
+    for p in reward_parents:
+        if reward_kind == "target" and factors[names.index(p)].static:
+            _fail(
+                "reward_parents",
+                f"static factor {p!r} cannot be a reward parent of a 'target' reward (nothing could change it); "
+                "pair it with a controllable factor in a 'distance' reward instead",
+            )
+    return FactoredSpec(
+        name=name,
+        action_dim=action_dim,
+        obs_kind=kind,
+        obs_dim=obs_dim,
+        pixel_size=pixel_size,
+        obs_noise_std=obs_noise_std,
+        episode_length=episode_length,
+        factors=tuple(factors),
+        reward_parents=tuple(reward_parents),
+        reward_kind=reward_kind,
+        reward_pairs=tuple(pairs),
+        reward_targets=targets,
+        seed=seed,
+    )
