@@ -1,0 +1,76 @@
+# mist_dreamer recipe configuration. Override any key on the command line:
+#   python recipes/mist_dreamer.py collector.total_frames=20000 seed=1
+# Groups: env=<suite> (env/*.yaml), preset=<name> (preset/*.yaml).
+defaults:
+  - env: factored
+  - _self_
+  - preset: default
+
+seed: 0
+device: auto            # auto | cpu | cuda (auto: cuda when available, else cpu)
+resume: null            # path of a checkpoint (or of a checkpoint folder: its latest) to continue from
+
+mist:
+  enabled: false        # the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
+
+collector:
+  total_frames: 40000   # env steps, summed over the parallel envs
+  num_envs: 8           # parallel envs in the (batched) training env
+  frames_per_batch: 400 # env steps per collector batch
+  init_random_frames: 2000
+
+replay_buffer:
+  size: 200000          # transitions kept
+  batch_size: 16        # sequences per update
+  seq_len: 32           # steps per sequence
+
+optim:
+  lr: 3.0e-4
+  agc: 0.3              # adaptive gradient clip (DreamerV3Optimizer)
+  warmup_steps: 100     # learning-rate warm-up, in updates
+  train_ratio: 32       # replayed steps per env step (updates = frames * train_ratio / (batch_size * seq_len))
+
+networks:
+  hidden_dim: 64
+  rnn_hidden_dim: 64
+  num_categoricals: 8
+  num_classes: 8
+  obs_embed_dim: 64
+  mlp_layers: 2
+  num_blocks: 8
+  cnn_depth: 16         # pixels only
+  policy_min_std: 0.1
+  policy_max_std: 1.0
+
+loss:
+  imagination_horizon: 15
+  gamma: 0.985
+  lmbda: 0.95
+  free_bits: 1.0
+  entropy_bonus: 3.0e-4
+  replay_value_loss_weight: 0.3
+  slow_critic_tau: 0.02
+
+eval:
+  every: 5000           # env steps between evaluations (0: only at the end)
+  episodes: 16          # parallel evaluation episodes
+  out: null             # path of a JSON result file to write at the end
+
+checkpoint:
+  every: 0              # env steps between checkpoints (0: none)
+  dir: null             # default: <run dir>/checkpoints
+
+logger:
+  backend: csv          # wandb | tensorboard | csv | none
+  project: mist-torchrl
+  exp_name: null        # default: <env>-<task>-seed<seed>
+  wandb_mode: offline   # offline | online (online uploads; nothing leaves the machine by default)
+  progress: true        # tqdm progress bar
+
+hydra:
+  run:
+    dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  sweep:
+    dir: runs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,28 @@
+# @package _global_
+# Tiny sizes: finishes in well under a minute on CPU; what the smoke tests run.
+collector:
+  total_frames: 1200
+  num_envs: 4
+  frames_per_batch: 200
+  init_random_frames: 400
+replay_buffer:
+  size: 5000
+  batch_size: 4
+  seq_len: 16
+optim:
+  warmup_steps: 10
+  train_ratio: 16
+networks:
+  hidden_dim: 16
+  rnn_hidden_dim: 16
+  num_categoricals: 4
+  num_classes: 4
+  obs_embed_dim: 16
+  mlp_layers: 1
+  num_blocks: 4
+  cnn_depth: 4
+loss:
+  imagination_horizon: 5
+eval:
+  every: 600
+  episodes: 4

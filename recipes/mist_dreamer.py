@@ -1,0 +1,274 @@
+"""Train DreamerV3 (and, as switches, MIST-WM) with TorchRL on any supported suite.
+
+    python recipes/mist_dreamer.py                       # built-in factored POMDP, CPU, minutes
+    python recipes/mist_dreamer.py preset=debug          # tiny sizes, < 1 minute
+    python recipes/mist_dreamer.py env.task=pixels collector.total_frames=100000 device=cuda
+    python recipes/mist_dreamer.py checkpoint.every=10000
+    python recipes/mist_dreamer.py resume=runs/<date>/<time>/checkpoints
+
+The loop, top to bottom: a TorchRL ``Collector`` runs the recurrent policy in a
+batched env; transitions go to a ``ReplayBuffer`` whose ``SliceSampler`` returns
+``[batch, seq_len]`` sequences; each update is one ``DreamerV3OptimizationStepper``
+step over ``DreamerV3Loss`` (world model + actor + value, one backward); updates
+per env step follow ``optim.train_ratio`` through ``DreamerV3UpdateRatio``.
+Evaluation runs the deterministic policy on fixed evaluation episodes next to a
+random and (factored env) an oracle policy.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from mist_dreamer_utils import (  # noqa: E402
+    ConfigError,
+    build_agent,
+    build_collector,
+    build_env,
+    build_logger,
+    build_replay_buffer,
+    load_checkpoint,
+    replay_keys,
+    resolve_checkpoint,
+    resolve_device,
+    rng_state,
+    run_cli,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+    validate_config,
+    write_json,
+)
+from torchrl.trainers.algorithms.dreamer_v3 import (  # noqa: E402
+    DreamerV3OptimizationStepper,
+    DreamerV3Optimizer,
+    DreamerV3UpdateRatio,
+)
+
+from mist_torchrl.evaluation import OraclePolicy, average_return  # noqa: E402
+
+EVAL_SEED_OFFSET = 10_000
+
+
+class NonFiniteLossError(RuntimeError):
+    """A loss term became NaN or infinite."""
+
+
+def check_finite(metrics, *, update: int, last_checkpoint: Path | None) -> None:
+    """Raise :class:`NonFiniteLossError` naming the first non-finite ``loss_*`` term."""
+    for key, value in metrics.items():
+        if isinstance(key, str) and key.startswith("loss_") and not torch.isfinite(value).all():
+            kept = f"last good checkpoint: {last_checkpoint}" if last_checkpoint else "no checkpoint was written"
+            raise NonFiniteLossError(f"non-finite loss term '{key}' ({value.item()}) at update {update}; {kept}")
+
+
+def plot_curve(path: Path, history: dict, references: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(history["frames"], history["eval_return"], marker="o", label="DreamerV3 policy")
+    for name, value in references.items():
+        if value is not None:
+            ax.axhline(value, linestyle="--", color="grey" if name == "random" else "green", label=name)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval return")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="config")
+def main(cfg: DictConfig) -> None:
+    try:
+        validate_config(cfg)
+        train(cfg)
+    except (ConfigError, NonFiniteLossError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2 if isinstance(err, ConfigError) else 1)
+
+
+def train(cfg: DictConfig) -> dict:
+    start = time.perf_counter()
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    device = resolve_device(cfg)
+    seed_everything(cfg.seed)
+
+    parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=cfg.seed), device)
+    train_env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=cfg.seed, parts=parts)
+    eval_env = build_env(cfg, num_envs=cfg.eval.episodes, seed=cfg.seed + EVAL_SEED_OFFSET, parts=parts)
+    base = train_env.base_env
+    episode_length = base.spec_.episode_length
+    eval_seed = cfg.seed + EVAL_SEED_OFFSET
+    obs_key = parts.obs_key
+    B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
+
+    optimizer = DreamerV3Optimizer(
+        parts.loss.parameters(), lr=cfg.optim.lr, agc=cfg.optim.agc, warmup_steps=cfg.optim.warmup_steps
+    )
+    stepper = DreamerV3OptimizationStepper(
+        parts.loss, optimizer, parts.target_updater, compile_train_step=False, cudagraph=False
+    )
+    schedule = DreamerV3UpdateRatio(cfg.optim.train_ratio / (B * T))
+    replay_buffer = build_replay_buffer(cfg)
+    counters = {"frames": 0, "updates": 0, "wall_time_s": 0.0}
+    history: dict = {"frames": [], "eval_return": []}
+    logger_state = None
+    last_checkpoint = None
+
+    if cfg.resume is not None:
+        last_checkpoint = resolve_checkpoint(cfg.resume)
+        state = load_checkpoint(last_checkpoint, replay_buffer)
+        parts.loss.load_state_dict(state["loss"])
+        stepper.load_state_dict(state["stepper"])
+        schedule.load_state_dict(state["schedule"])
+        counters, history, logger_state = state["counters"], state["history"], state.get("logger")
+        set_rng_state(state["rng"], train_env)
+        print(f"resumed from {last_checkpoint} at {counters['frames']} frames, {counters['updates']} updates")
+    logger = build_logger(cfg, run_dir, state_dict=logger_state)
+
+    if "random_return" not in history:
+        history["random_return"] = average_return(eval_env, None, max_steps=episode_length, seed=eval_seed)
+        history["oracle_return"] = average_return(
+            eval_env, OraclePolicy(eval_env.base_env), max_steps=episode_length, seed=eval_seed
+        )
+    warmup_frames = max(cfg.collector.init_random_frames, B * T)
+    eval_every = cfg.eval.every or cfg.collector.total_frames
+    ckpt_every = cfg.checkpoint.every
+    ckpt_dir = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"
+    next_eval = (counters["frames"] // eval_every + 1) * eval_every
+    next_ckpt = (counters["frames"] // ckpt_every + 1) * ckpt_every if ckpt_every else None
+
+    def evaluate() -> float:
+        value = average_return(eval_env, parts.policy, max_steps=episode_length, seed=eval_seed)
+        history["frames"].append(counters["frames"])
+        history["eval_return"].append(value)
+        if logger is not None:
+            logger.log_scalar("eval/return", value, step=counters["frames"])
+        return value
+
+    def checkpoint() -> Path:
+        counters["wall_time_s"] += time.perf_counter() - start_segment[0]
+        start_segment[0] = time.perf_counter()
+        return save_checkpoint(
+            ckpt_dir,
+            state={
+                "loss": parts.loss.state_dict(),
+                "stepper": stepper.state_dict(),
+                "schedule": schedule.state_dict(),
+                "counters": dict(counters),
+                "history": history,
+                "rng": rng_state(train_env),
+                "logger": logger.state_dict() if logger is not None and hasattr(logger, "state_dict") else None,
+                "config": OmegaConf.to_container(cfg, resolve=True),
+            },
+            replay_buffer=replay_buffer,
+        )
+
+    start_segment = [start]
+    total = cfg.collector.total_frames
+    metrics = None
+    pbar = tqdm(total=total, initial=min(counters["frames"], total), unit="frame", disable=not cfg.logger.progress,
+                dynamic_ncols=True)
+    collector = build_collector(cfg, train_env, parts.policy, device, frames_done=counters["frames"])
+    try:
+        for data in collector if counters["frames"] < total else []:
+            replay_buffer.extend(data.select(*replay_keys(obs_key)).reshape(-1))
+            counters["frames"] += data.numel()
+            if counters["frames"] >= warmup_frames:
+                for _ in range(schedule(counters["frames"])):
+                    sample = replay_buffer.sample().reshape(B, T).to(device)
+                    sample.update(parts.sample_template(B, T, device))
+                    metrics = stepper.step(None, sample)
+                    counters["updates"] += 1
+                    check_finite(metrics, update=counters["updates"], last_checkpoint=last_checkpoint)
+            if counters["frames"] >= next_eval or counters["frames"] >= total:
+                evaluate()
+                next_eval += eval_every
+            if next_ckpt is not None and counters["frames"] >= next_ckpt:
+                last_checkpoint = checkpoint()
+                next_ckpt += ckpt_every
+            if logger is not None and metrics is not None:
+                for key, value in metrics.items():
+                    if isinstance(key, str) and value.numel() == 1:
+                        logger.log_scalar(f"train/{key}", value.item(), step=counters["frames"])
+            elapsed = counters["wall_time_s"] + time.perf_counter() - start_segment[0]
+            postfix = {"fps": f"{counters['frames'] / max(elapsed, 1e-6):.0f}", "upd": counters["updates"]}
+            if metrics is not None:
+                postfix.update(reco=f"{metrics['loss_model_reco'].item():.2f}",
+                               rew=f"{metrics['loss_model_reward'].item():.3f}",
+                               actor=f"{metrics['loss_actor'].item():.3f}")
+            if history["eval_return"]:
+                postfix["eval"] = f"{history['eval_return'][-1]:.1f}"
+            pbar.set_postfix(postfix, refresh=False)
+            pbar.update(data.numel())
+            if counters["frames"] >= total:
+                break
+    finally:
+        collector.shutdown()
+        pbar.close()
+    if not history["eval_return"] or history["frames"][-1] != counters["frames"]:
+        evaluate()
+    if ckpt_every and (last_checkpoint is None or not last_checkpoint.name.endswith(f"{counters['frames']:09d}")):
+        last_checkpoint = checkpoint()
+    counters["wall_time_s"] += time.perf_counter() - start_segment[0]
+
+    eval_return, random_return, oracle_return = (
+        history["eval_return"][-1], history["random_return"], history["oracle_return"]
+    )
+    span = oracle_return - random_return
+    result = {
+        "env": cfg.env.name,
+        "task": cfg.env.task if cfg.env.spec is None else str(cfg.env.spec),
+        "seed": cfg.seed,
+        "frames": counters["frames"],
+        "updates": counters["updates"],
+        "eval_return": eval_return,
+        "random_return": random_return,
+        "oracle_return": oracle_return,
+        "normalized_return": (eval_return - random_return) / span if span else None,
+        "wall_time_s": round(counters["wall_time_s"], 2),
+        "mist_factors": list(base.mist_factors),
+        "kept_factors": None,
+        "mask_f1": None,
+        "factor_r2_masked": None,
+        "factor_r2_full": None,
+        "mask_active_dims": None,
+        "latent_dims": parts.state_dim + parts.belief_dim,
+        "eval_curve": {"frames": history["frames"], "eval_return": history["eval_return"]},
+        "checkpoint": str(last_checkpoint) if last_checkpoint else None,
+    }
+    plot_curve(run_dir / "eval_return.png", history, {"random": random_return, "oracle": oracle_return})
+    if cfg.eval.out:
+        write_json(cfg.eval.out, result)
+    print(
+        f"\n{cfg.env.name}/{result['task']}  seed {cfg.seed}  {counters['frames']} frames  "
+        f"{counters['updates']} updates  {result['wall_time_s']:.0f} s\n"
+        f"  eval return    {eval_return:9.2f}\n"
+        f"  random policy  {random_return:9.2f}\n"
+        f"  oracle policy  {oracle_return:9.2f}\n"
+        f"  normalized     {result['normalized_return']:9.2f}   (0 = random, 1 = oracle)\n"
+        f"  true MIST set  {', '.join(base.mist_factors)}\n"
+        f"  run folder     {run_dir}  (eval_return.png{', ' + str(Path(cfg.eval.out)) if cfg.eval.out else ''})"
+    )
+    if logger is not None and hasattr(logger, "experiment") and cfg.logger.backend == "wandb":
+        logger.experiment.finish()
+    return result
+
+
+if __name__ == "__main__":
+    run_cli(sys.argv[1:])
+    main()

@@ -1,0 +1,313 @@
+"""Builders and checks for ``mist_dreamer.py`` (the only place hydra configs are read)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import SliceSampler
+from torchrl.envs.utils import ExplorationType
+
+from mist_torchrl import keys
+from mist_torchrl.envs import SUITES, SpecError, add_recurrent_primer, builtin_specs, load_spec, make_env
+from mist_torchrl.world_model import make_dreamer_v3
+
+CONFIG_DIR = Path(__file__).resolve().parent / "config"
+GROUPS = ("env", "preset")
+
+
+class ConfigError(ValueError):
+    """A bad command-line override or config value (one line, names the key)."""
+
+
+# --------------------------------------------------------------------------- checks
+def _group_options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+
+
+def check_overrides(argv: list[str]) -> None:
+    """Reject unknown groups, options and keys before hydra composes anything.
+
+    Raises:
+        ConfigError: one line naming the bad key or value and the valid choices.
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    args = [a for a in argv if not a.startswith("-")]
+    try:
+        overrides = OverridesParser.create().parse_overrides(args)
+    except Exception as err:  # hydra's parser error is multi-line
+        raise ConfigError(f"cannot parse overrides {args}: {str(err).splitlines()[0]}") from None
+    group_overrides = []
+    for o in overrides:
+        key = o.key_or_group
+        if key in GROUPS:
+            value = o.value()
+            options = _group_options(key)
+            if value not in options:
+                raise ConfigError(f"unknown {key} {value!r}; valid choices for {key}: {', '.join(options)}")
+            group_overrides.append(o.input_line)
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        base = compose("config", overrides=group_overrides)
+        for o in overrides:
+            key = o.key_or_group
+            if key in GROUPS or key.startswith("hydra.") or o.is_add() or o.is_force_add():
+                continue
+            parent, _, leaf = key.rpartition(".")
+            node = OmegaConf.select(base, parent) if parent else base
+            if not isinstance(node, DictConfig) or leaf not in node:
+                where = f"'{parent}'" if parent else "the top level"
+                valid = ", ".join(sorted(node.keys())) if isinstance(node, DictConfig) else "(not a section)"
+                raise ConfigError(f"unknown config key {key!r}; valid keys at {where}: {valid}")
+        cfg = compose("config", overrides=[o.input_line for o in overrides if not o.key_or_group.startswith("hydra.")])
+    GlobalHydra.instance().clear()
+    validate_config(cfg)
+
+
+def _need(cond: bool, key: str, value, rule: str) -> None:
+    if not cond:
+        raise ConfigError(f"{key}={value!r} is out of range: {rule}")
+
+
+def _positive_int(cfg: DictConfig, key: str, minimum: int = 1) -> None:
+    value = OmegaConf.select(cfg, key)
+    ok = isinstance(value, int) and not isinstance(value, bool) and value >= minimum
+    _need(ok, key, value, f"must be an integer >= {minimum}")
+
+
+def _number(cfg: DictConfig, key: str, low: float, high: float = math.inf, *, open_low: bool = False) -> None:
+    value = OmegaConf.select(cfg, key)
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > low if open_low else value >= low) and value <= high
+    _need(ok, key, value, f"must be a number in {'(' if open_low else '['}{low}, {high}]")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Check every value the recipe reads; raise :class:`ConfigError` on the first bad one."""
+    _need(cfg.env.name in SUITES, "env", cfg.env.name, f"valid suites: {', '.join(SUITES)}")
+    if cfg.env.name == "factored":
+        if cfg.env.spec is None:
+            names = sorted(builtin_specs())
+            _need(cfg.env.task in names, "env.task", cfg.env.task, f"valid factored tasks: {', '.join(names)}")
+        else:
+            try:
+                load_spec(str(cfg.env.spec))
+            except SpecError as err:
+                raise ConfigError(f"env.spec={cfg.env.spec!r}: {err}") from None
+    _need(cfg.device in ("auto", "cpu", "cuda"), "device", cfg.device, "valid choices: auto, cpu, cuda")
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device='cuda' but no CUDA device is available; valid choices here: auto, cpu")
+    _need(isinstance(cfg.seed, int) and not isinstance(cfg.seed, bool) and cfg.seed >= 0, "seed", cfg.seed,
+          "must be an integer >= 0")
+    _need(isinstance(cfg.mist.enabled, bool), "mist.enabled", cfg.mist.enabled, "valid choices: true, false")
+    if cfg.mist.enabled:
+        raise ConfigError(
+            "mist.enabled=true: the structured world model (mask, sufficiency, minimality) is not part of this "
+            "release yet; valid choice now: false (plain DreamerV3)"
+        )
+    for key in ("collector.total_frames", "collector.num_envs", "collector.frames_per_batch",
+                "replay_buffer.size", "replay_buffer.batch_size", "replay_buffer.seq_len", "eval.episodes",
+                "loss.imagination_horizon"):
+        _positive_int(cfg, key)
+    for key in ("collector.init_random_frames", "optim.warmup_steps", "eval.every", "checkpoint.every"):
+        _positive_int(cfg, key, minimum=0)
+    for key in ("networks.hidden_dim", "networks.rnn_hidden_dim", "networks.num_categoricals",
+                "networks.num_classes", "networks.obs_embed_dim", "networks.mlp_layers", "networks.num_blocks",
+                "networks.cnn_depth"):
+        _positive_int(cfg, key)
+    _need(cfg.collector.frames_per_batch % cfg.collector.num_envs == 0, "collector.frames_per_batch",
+          cfg.collector.frames_per_batch, f"must be a multiple of collector.num_envs={cfg.collector.num_envs}")
+    _need(cfg.networks.rnn_hidden_dim % cfg.networks.num_blocks == 0, "networks.rnn_hidden_dim",
+          cfg.networks.rnn_hidden_dim, f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks}")
+    _need(cfg.replay_buffer.size >= cfg.replay_buffer.batch_size * cfg.replay_buffer.seq_len,
+          "replay_buffer.size", cfg.replay_buffer.size, "must hold at least batch_size * seq_len transitions")
+    _number(cfg, "optim.lr", 0.0, 1.0, open_low=True)
+    _number(cfg, "optim.agc", 0.0)
+    _number(cfg, "optim.train_ratio", 0.0, open_low=True)
+    _number(cfg, "loss.gamma", 0.0, 1.0, open_low=True)
+    _number(cfg, "loss.lmbda", 0.0, 1.0)
+    _number(cfg, "loss.free_bits", 0.0)
+    _number(cfg, "loss.entropy_bonus", 0.0)
+    _number(cfg, "loss.replay_value_loss_weight", 0.0)
+    _number(cfg, "loss.slow_critic_tau", 0.0, 1.0, open_low=True)
+    _number(cfg, "networks.policy_min_std", 0.0, open_low=True)
+    _need(cfg.networks.policy_max_std > cfg.networks.policy_min_std, "networks.policy_max_std",
+          cfg.networks.policy_max_std, "must exceed networks.policy_min_std")
+    backends = ("wandb", "tensorboard", "csv", "none")
+    _need(cfg.logger.backend in backends, "logger.backend", cfg.logger.backend, f"valid choices: {', '.join(backends)}")
+    _need(cfg.logger.wandb_mode in ("offline", "online"), "logger.wandb_mode", cfg.logger.wandb_mode,
+          "valid choices: offline, online")
+    if cfg.resume is not None:
+        _need(Path(str(cfg.resume)).exists(), "resume", cfg.resume, "no such checkpoint file or folder")
+
+
+def run_cli(argv: list[str]) -> None:
+    """Validate ``argv`` overrides; on a bad one print one line and exit with status 2."""
+    try:
+        check_overrides(argv)
+    except (ConfigError, SpecError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+# --------------------------------------------------------------------------- builders
+def resolve_device(cfg: DictConfig) -> torch.device:
+    if cfg.device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(cfg.device)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def build_env(cfg: DictConfig, *, num_envs: int, seed: int, parts=None):
+    env = make_env(cfg.env.name, task=cfg.env.task, spec=cfg.env.spec, num_envs=num_envs, seed=seed)
+    if parts is not None:
+        add_recurrent_primer(env, state_dim=parts.state_dim, belief_dim=parts.belief_dim)
+    return env
+
+
+def build_agent(cfg: DictConfig, env, device: torch.device):
+    obs_key = env.base_env.obs_key
+    obs_shape = tuple(env.observation_spec[obs_key].shape[1:])
+    n = cfg.networks
+    return make_dreamer_v3(
+        obs_key=obs_key,
+        obs_shape=obs_shape,
+        action_spec=env.action_spec,
+        hidden_dim=n.hidden_dim,
+        rnn_hidden_dim=n.rnn_hidden_dim,
+        num_categoricals=n.num_categoricals,
+        num_classes=n.num_classes,
+        obs_embed_dim=n.obs_embed_dim,
+        mlp_layers=n.mlp_layers,
+        num_blocks=n.num_blocks,
+        cnn_depth=n.cnn_depth,
+        policy_min_std=n.policy_min_std,
+        policy_max_std=n.policy_max_std,
+        imagination_horizon=cfg.loss.imagination_horizon,
+        gamma=cfg.loss.gamma,
+        lmbda=cfg.loss.lmbda,
+        free_bits=cfg.loss.free_bits,
+        entropy_bonus=cfg.loss.entropy_bonus,
+        replay_value_loss_weight=cfg.loss.replay_value_loss_weight,
+        slow_critic_tau=cfg.loss.slow_critic_tau,
+        device=device,
+    )
+
+
+def build_replay_buffer(cfg: DictConfig) -> ReplayBuffer:
+    """Sequences of ``seq_len`` steps that never cross a trajectory (``SliceSampler``)."""
+    rb = cfg.replay_buffer
+    return ReplayBuffer(
+        storage=LazyTensorStorage(max_size=rb.size, device="cpu"),
+        sampler=SliceSampler(slice_len=rb.seq_len, traj_key=("collector", "traj_ids"), strict_length=True),
+        batch_size=rb.batch_size * rb.seq_len,
+    )
+
+
+def replay_keys(obs_key: str) -> list:
+    return [
+        obs_key,
+        keys.ACTION,
+        keys.IS_INIT,
+        ("next", obs_key),
+        ("next", keys.REWARD),
+        ("next", "done"),
+        ("next", "terminated"),
+        ("next", keys.STATE_FACTORS),
+        ("collector", "traj_ids"),
+    ]
+
+
+def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frames_done: int) -> Collector:
+    c = cfg.collector
+    remaining = c.total_frames - frames_done
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=c.frames_per_batch,
+        total_frames=max(remaining, c.frames_per_batch) if remaining > 0 else c.frames_per_batch,
+        init_random_frames=max(0, c.init_random_frames - frames_done),
+        policy_device=device,
+        env_device="cpu",
+        storing_device="cpu",
+        exploration_type=ExplorationType.RANDOM,
+    )
+
+
+def build_logger(cfg: DictConfig, run_dir: Path, state_dict=None):
+    if cfg.logger.backend == "none":
+        return None
+    from torchrl.record.loggers import get_logger
+
+    exp_name = cfg.logger.exp_name or f"{cfg.env.name}-{cfg.env.task}-seed{cfg.seed}"
+    kwargs = {}
+    if cfg.logger.backend == "wandb":
+        os.environ.setdefault("WANDB_SILENT", "true")
+        kwargs["wandb_kwargs"] = {"mode": cfg.logger.wandb_mode, "project": cfg.logger.project, "dir": str(run_dir)}
+    return get_logger(cfg.logger.backend, str(run_dir / "logs"), exp_name, state_dict=state_dict, **kwargs)
+
+
+# --------------------------------------------------------------------------- checkpoints
+def save_checkpoint(directory: Path, *, state: dict, replay_buffer: ReplayBuffer) -> Path:
+    """Write ``<directory>/frames_<n>/`` atomically and point ``<directory>/latest`` at it."""
+    directory.mkdir(parents=True, exist_ok=True)
+    final = directory / f"frames_{state['counters']['frames']:09d}"
+    tmp = directory / (final.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    torch.save(state, tmp / "state.pt")
+    replay_buffer.dumps(tmp / "replay")
+    shutil.rmtree(final, ignore_errors=True)
+    tmp.rename(final)
+    (directory / "latest").write_text(final.name + "\n")
+    return final
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint folder, or a checkpoints folder whose ``latest`` file names one."""
+    path = Path(path)
+    if (path / "state.pt").is_file():
+        return path
+    if (path / "latest").is_file():
+        return path / (path / "latest").read_text().strip()
+    raise ConfigError(f"resume={str(path)!r} is neither a checkpoint (no state.pt) nor a folder with a 'latest' file")
+
+
+def load_checkpoint(path: Path, replay_buffer: ReplayBuffer) -> dict:
+    state = torch.load(path / "state.pt", weights_only=True, map_location="cpu")
+    replay_buffer.loads(path / "replay")
+    return state
+
+
+def rng_state(env) -> dict:
+    """Global torch RNG (sampling, exploration noise) and the training env's own generator."""
+    return {"torch": torch.get_rng_state(), "env": env.base_env.generator.get_state()}
+
+
+def set_rng_state(state: dict, env) -> None:
+    torch.set_rng_state(state["torch"])
+    env.base_env.generator.set_state(state["env"])
+
+
+def write_json(path: str | Path, payload: dict) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2) + "\n")

@@ -1,0 +1,52 @@
+"""Return evaluation in the real env: learned, random and oracle policies."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from mist_torchrl import keys
+from mist_torchrl.envs.factored import FactoredPOMDPEnv
+
+__all__ = ["OraclePolicy", "average_return"]
+
+
+class OraclePolicy(TensorDictModuleBase):
+    """Scripted reference policy of a :class:`FactoredPOMDPEnv` (reads ground-truth factors).
+
+    Acts with :meth:`FactoredPOMDPEnv.oracle_action`: greedy one-step lookahead under the true model.
+    """
+
+    def __init__(self, env: FactoredPOMDPEnv):
+        super().__init__()
+        self.env = env
+        self.in_keys = [keys.STATE_FACTORS]
+        self.out_keys = [keys.ACTION]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(keys.ACTION, self.env.oracle_action(tensordict.get(keys.STATE_FACTORS)))
+        return tensordict
+
+
+@torch.no_grad()
+def average_return(env: EnvBase, policy=None, *, max_steps: int, seed: int | None = None) -> float:
+    """Mean undiscounted return of one episode per batched env (deterministic policy).
+
+    Args:
+        env: batched env; every sub-env runs one episode of at most ``max_steps``.
+        policy: tensordict policy, or ``None`` for uniformly random actions.
+        max_steps: episode length cap.
+        seed: re-seed the env first, so that different policies face the same episodes.
+    """
+    if seed is not None:
+        env.set_seed(seed)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(max_steps=max_steps, policy=policy, break_when_any_done=False, auto_cast_to_device=True)
+    reward = rollout.get(("next", keys.REWARD))
+    done = rollout.get(("next", "done"))
+    # Count rewards up to and including each env's first done.
+    after_done = (done.cumsum(-2) - done.long()) > 0
+    return reward.masked_fill(after_done, 0.0).sum(-2).mean().item()

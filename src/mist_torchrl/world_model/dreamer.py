@@ -1,0 +1,389 @@
+"""DreamerV3 assembled from TorchRL's own pieces.
+
+:func:`make_dreamer_v3` binds TorchRL's ``RSSMPriorV3`` / ``RSSMPosteriorV3`` /
+``RSSMRolloutV3``, ``DreamerV3MLP`` (or ``DreamerV3ImageEncoder`` /
+``DreamerV3ImageDecoder`` for pixels), ``SymExpTwoHot`` heads, ``DreamerEnv``
+for imagination and the ``DreamerV3ModelLoss`` / ``DreamerV3ActorLoss`` /
+``DreamerV3ValueLoss`` / ``DreamerV3Loss`` objectives to tensordict keys
+(see :mod:`mist_torchrl.keys`). Nothing here re-implements a TorchRL module.
+
+Time indexing, and the one thing added to TorchRL's wiring
+(:class:`FirstObservationPosterior`): a replay slice ``[B, T]`` holds
+``observation_t``, ``action_t`` and ``("next", observation_{t+1})``, and
+``RSSMRolloutV3`` encodes only the ``next`` observations. With its default
+``reset_key="is_init"`` it zeroes state, belief *and action* at an episode's first
+step, so the first observation of every episode is never encoded and its action is
+dropped, while the collection policy does encode it (``state_0 = q(h=0, o_0)``) and
+acts on it. Here slices never cross an episode (the replay's ``SliceSampler`` cuts
+at trajectory boundaries), the rollout runs with ``reset_key=None``, and
+:class:`FirstObservationPosterior` starts every slice exactly as the policy starts
+an episode: ``belief_0 = 0``, ``state_0 = q(belief_0, encode(observation_0))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import (
+    InteractionType,
+    ProbabilisticTensorDictModule,
+    ProbabilisticTensorDictSequential,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
+from torch import nn
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.model_based.dreamer import DreamerEnv
+from torchrl.modules import (
+    DreamerV3ImageDecoder,
+    DreamerV3ImageEncoder,
+    DreamerV3MLP,
+    RSSMPosteriorV3,
+    RSSMPriorV3,
+    RSSMRolloutV3,
+    SymExpTwoHot,
+    WorldModelWrapper,
+)
+from torchrl.modules.distributions.continuous import TanhNormal
+from torchrl.objectives import (
+    DreamerV3ActorLoss,
+    DreamerV3Loss,
+    DreamerV3ModelLoss,
+    DreamerV3ValueLoss,
+    symexp,
+    symlog,
+)
+from torchrl.objectives.utils import SoftUpdate, ValueEstimators
+
+from mist_torchrl import keys
+
+__all__ = ["VectorEncoder", "DreamerActorNet", "FirstObservationPosterior", "DreamerV3Parts", "make_dreamer_v3"]
+
+
+class VectorEncoder(nn.Module):
+    """``DreamerV3MLP`` on symlog-squashed vector observations."""
+
+    def __init__(self, in_features: int, out_features: int, *, depth: int, num_cells: int, norm_eps: float):
+        super().__init__()
+        self.mlp = DreamerV3MLP(in_features, out_features, depth=depth, num_cells=num_cells, norm_eps=norm_eps)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.mlp(symlog(observation))
+
+
+class VectorDecoder(nn.Module):
+    """``DreamerV3MLP`` predicting symlog observations, decoded with ``symexp``."""
+
+    def __init__(self, in_features: int, out_features: int, *, depth: int, num_cells: int, norm_eps: float):
+        super().__init__()
+        self.mlp = DreamerV3MLP(in_features, out_features, depth=depth, num_cells=num_cells, norm_eps=norm_eps)
+
+    def forward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        return symexp(self.mlp(state, belief))
+
+
+class DreamerActorNet(nn.Module):
+    """Gaussian actor head: ``(state, belief) -> (loc, scale)`` with a bounded scale."""
+
+    def __init__(
+        self, in_features: int, action_dim: int, *, depth: int, num_cells: int, norm_eps: float,
+        min_std: float, max_std: float,
+    ):
+        super().__init__()
+        self.backbone = DreamerV3MLP(
+            in_features, 2 * action_dim, depth=depth, num_cells=num_cells, outscale=0.01, norm_eps=norm_eps
+        )
+        self.action_dim, self.min_std, self.max_std = action_dim, min_std, max_std
+
+    def forward(self, state: torch.Tensor, belief: torch.Tensor):
+        loc, scale = self.backbone(state, belief).split(self.action_dim, -1)
+        return loc, (self.max_std - self.min_std) * torch.sigmoid(scale + 2.0) + self.min_std
+
+
+class FirstObservationPosterior(TensorDictModuleBase):
+    """Start each ``[*B, T]`` slice as the policy starts an episode.
+
+    Writes ``belief[..., 0, :] = 0`` and ``state[..., 0, :] = q(0, encode(obs[..., 0]))``,
+    leaving later steps untouched (the rollout overwrites them). Use it before an
+    ``RSSMRolloutV3`` built with ``reset_key=None`` on slices that do not cross an
+    episode boundary; see the module docstring for why.
+
+    Args:
+        encoder (nn.Module): observation -> embedding (the world model's encoder).
+        posterior (RSSMPosteriorV3): the world model's posterior network.
+        obs_key (NestedKey): root observation key.
+    """
+
+    def __init__(self, encoder: nn.Module, posterior: RSSMPosteriorV3, *, obs_key: str):
+        super().__init__()
+        self.encoder, self.posterior = encoder, posterior
+        self.obs_key = obs_key
+        self.in_keys = [obs_key, keys.STATE, keys.BELIEF]
+        self.out_keys = [keys.STATE, keys.BELIEF]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs0 = tensordict.get(self.obs_key)[(slice(None),) * (tensordict.ndim - 1) + (0,)]
+        state, belief = tensordict.get(keys.STATE), tensordict.get(keys.BELIEF)
+        belief0 = belief.new_zeros(belief[..., 0, :].shape)
+        _, state0 = self.posterior(belief0, self.encoder(obs0))
+        tensordict.set(keys.STATE, torch.cat([state0.unsqueeze(-2), state[..., 1:, :]], -2))
+        tensordict.set(keys.BELIEF, torch.zeros_like(belief))
+        return tensordict
+
+
+@dataclass
+class DreamerV3Parts:
+    """Everything :func:`make_dreamer_v3` builds, by role."""
+
+    world_model: TensorDictSequential  # replay slice -> posterior, reconstructions, reward logits
+    policy: TensorDictSequential  # collection/eval policy on real observations (recurrent)
+    actor: ProbabilisticTensorDictSequential  # (state, belief) -> action
+    value: TensorDictSequential  # (state, belief) -> state_value
+    imagination_env: DreamerEnv
+    loss: DreamerV3Loss  # sum of every loss_* term is the learner objective
+    target_updater: SoftUpdate
+    state_dim: int
+    belief_dim: int
+    obs_key: str
+
+    def sample_template(self, batch: int, time: int, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+        """Zero ``state`` / ``belief`` entries to add to a ``[batch, time]`` replay sample."""
+        return {
+            keys.STATE: torch.zeros(batch, time, self.state_dim, device=device),
+            keys.BELIEF: torch.zeros(batch, time, self.belief_dim, device=device),
+        }
+
+
+def make_dreamer_v3(
+    *,
+    obs_key: str,
+    obs_shape: tuple[int, ...],
+    action_spec: Bounded,
+    hidden_dim: int = 64,
+    rnn_hidden_dim: int = 64,
+    num_categoricals: int = 8,
+    num_classes: int = 8,
+    obs_embed_dim: int = 64,
+    mlp_layers: int = 2,
+    recurrent_model: str = "block_gru",
+    num_blocks: int = 8,
+    unimix: float = 0.01,
+    norm_eps: float = 1e-4,
+    num_reward_bins: int = 255,
+    num_value_bins: int = 255,
+    cnn_depth: int = 16,
+    cnn_mults: tuple[int, ...] = (1, 2, 3, 4),
+    policy_min_std: float = 0.1,
+    policy_max_std: float = 1.0,
+    imagination_horizon: int = 15,
+    gamma: float = 0.985,
+    lmbda: float = 0.95,
+    free_bits: float = 1.0,
+    dynamic_loss_weight: float = 1.0,
+    representation_loss_weight: float = 0.1,
+    continuation_horizon: float = 333.0,
+    entropy_bonus: float = 3e-4,
+    use_reinforce: bool = False,
+    replay_value_loss_weight: float = 0.3,
+    slow_critic_tau: float = 0.02,
+    device: torch.device | str = "cpu",
+) -> DreamerV3Parts:
+    """Build a DreamerV3 agent from TorchRL modules and losses.
+
+    Args:
+        obs_key: observation key read by the encoder (``"observation"`` for
+            vectors, ``"pixels"`` for uint8 ``[C, H, W]`` images).
+        obs_shape: shape of one observation.
+        action_spec: bounded continuous action spec (its last dim is the action size).
+        The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
+        names); ``mlp_layers`` is the depth of every MLP head.
+
+    Returns:
+        DreamerV3Parts: world model, policy, actor, value, imagination env, loss.
+
+    Examples:
+        >>> from mist_torchrl.envs import FactoredPOMDPEnv
+        >>> env = FactoredPOMDPEnv("default", num_envs=2)
+        >>> parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,),
+        ...                         action_spec=env.action_spec, hidden_dim=16, rnn_hidden_dim=16,
+        ...                         num_categoricals=4, num_classes=4, obs_embed_dim=16)
+        >>> sorted(k for k in parts.loss.in_keys if isinstance(k, str))[:3]
+        ['action', 'belief', 'is_init']
+    """
+    action_dim = int(action_spec.shape[-1])
+    low, high = (bound.reshape(-1, action_dim)[0].to(device) for bound in (action_spec.space.low, action_spec.space.high))
+    state_dim = num_categoricals * num_classes
+    feat_dim = state_dim + rnn_hidden_dim
+    pixels = len(obs_shape) == 3
+    mlp = dict(depth=mlp_layers, num_cells=hidden_dim, norm_eps=norm_eps)
+
+    if pixels:
+        conv = DreamerV3ImageEncoder(in_channels=obs_shape[0], depth=cnn_depth, mults=tuple(cnn_mults), norm_eps=norm_eps)
+        encoder = nn.Sequential(conv, nn.Linear(conv.output_features(tuple(obs_shape)), obs_embed_dim))
+        decoder = DreamerV3ImageDecoder(
+            feat_dim, image_shape=tuple(obs_shape), depth=cnn_depth, mults=tuple(cnn_mults), norm_eps=norm_eps
+        )
+    else:
+        encoder = VectorEncoder(obs_shape[-1], obs_embed_dim, **mlp)
+        decoder = VectorDecoder(feat_dim, obs_shape[-1], **mlp)
+
+    prior_net = RSSMPriorV3(
+        action_shape=torch.Size([action_dim]),
+        hidden_dim=hidden_dim,
+        rnn_hidden_dim=rnn_hidden_dim,
+        num_categoricals=num_categoricals,
+        num_classes=num_classes,
+        action_dim=action_dim,
+        unimix=unimix,
+        recurrent_model=recurrent_model,
+        num_blocks=num_blocks,
+        norm_eps=norm_eps,
+    )
+    posterior_net = RSSMPosteriorV3(
+        hidden_dim=hidden_dim,
+        num_categoricals=num_categoricals,
+        num_classes=num_classes,
+        rnn_hidden_dim=rnn_hidden_dim,
+        obs_embed_dim=obs_embed_dim,
+        unimix=unimix,
+        use_rms_norm=True,
+        norm_eps=norm_eps,
+    )
+    reward_net = DreamerV3MLP(feat_dim, num_reward_bins, outscale=0.0, **{**mlp, "depth": 1})
+    reward_decoder = SymExpTwoHot(num_reward_bins)
+    continuation_net = DreamerV3MLP(feat_dim, 1, **{**mlp, "depth": 1})
+
+    nxt = lambda k: ("next", k)  # noqa: E731
+    rollout = RSSMRolloutV3(
+        TensorDictModule(
+            prior_net,
+            in_keys=[keys.STATE, keys.BELIEF, keys.ACTION],
+            out_keys=[nxt("prior_logits"), nxt(keys.STATE), nxt(keys.BELIEF)],
+        ),
+        TensorDictModule(
+            posterior_net,
+            in_keys=[nxt(keys.BELIEF), nxt(keys.ENCODED)],
+            out_keys=[nxt("posterior_logits"), nxt(keys.STATE)],
+        ),
+        reset_key=None,  # slices never cross episodes; FirstObservationPosterior starts them
+    )
+    world_model = TensorDictSequential(
+        FirstObservationPosterior(encoder, posterior_net, obs_key=obs_key),
+        TensorDictModule(encoder, in_keys=[nxt(obs_key)], out_keys=[nxt(keys.ENCODED)]),
+        rollout,
+        TensorDictModule(decoder, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("reco_" + obs_key)]),
+        TensorDictModule(reward_net, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("reward_logits")]),
+        TensorDictModule(reward_decoder, in_keys=[nxt("reward_logits")], out_keys=[nxt(keys.REWARD)]),
+        TensorDictModule(continuation_net, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("continue_pred")]),
+    )
+
+    actor = ProbabilisticTensorDictSequential(
+        TensorDictModule(
+            DreamerActorNet(feat_dim, action_dim, min_std=policy_min_std, max_std=policy_max_std, **mlp),
+            in_keys=[keys.STATE, keys.BELIEF],
+            out_keys=["loc", "scale"],
+        ),
+        ProbabilisticTensorDictModule(
+            in_keys=["loc", "scale"],
+            out_keys=[keys.ACTION],
+            default_interaction_type=InteractionType.RANDOM,
+            distribution_class=TanhNormal,
+            distribution_kwargs={"low": low, "high": high},
+            return_log_prob=True,
+            log_prob_key="action_log_prob",
+        ),
+    )
+    value = TensorDictSequential(
+        TensorDictModule(
+            DreamerV3MLP(feat_dim, num_value_bins, outscale=0.0, **mlp),
+            in_keys=[keys.STATE, keys.BELIEF],
+            out_keys=["state_value_logits"],
+        ),
+        TensorDictModule(SymExpTwoHot(num_value_bins), in_keys=["state_value_logits"], out_keys=["state_value"]),
+    )
+
+    policy = TensorDictSequential(
+        TensorDictModule(encoder, in_keys=[obs_key], out_keys=[keys.ENCODED]),
+        TensorDictModule(posterior_net, in_keys=[keys.BELIEF, keys.ENCODED], out_keys=["_", keys.STATE]),
+        actor,
+        TensorDictModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", "_", nxt(keys.BELIEF)]),
+    )
+
+    imagination = WorldModelWrapper(
+        TensorDictModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", keys.STATE, keys.BELIEF]),
+        TensorDictSequential(
+            TensorDictModule(reward_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["reward_logits"]),
+            TensorDictModule(reward_decoder, in_keys=["reward_logits"], out_keys=[keys.REWARD]),
+        ),
+    )
+    imagination_env = DreamerEnv(
+        imagination, prior_shape=torch.Size([state_dim]), belief_shape=torch.Size([rnn_hidden_dim]), device=device
+    )
+    imagination_env.observation_spec = Composite(
+        {keys.STATE: Unbounded(state_dim), keys.BELIEF: Unbounded(rnn_hidden_dim)}
+    )
+    imagination_env.state_spec = imagination_env.observation_spec.clone()
+    imagination_env.action_spec = Bounded(low, high, (action_dim,))
+    imagination_env.reward_spec = Unbounded((1,))
+    continuation = TensorDictSequential(
+        TensorDictModule(continuation_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["continue_logits"]),
+        TensorDictModule(nn.Sigmoid(), in_keys=["continue_logits"], out_keys=["continuation"]),
+    )
+
+    # Materialise lazy shapes once.
+    with torch.no_grad():
+        probe = TensorDict({keys.STATE: torch.zeros(1, state_dim), keys.BELIEF: torch.zeros(1, rnn_hidden_dim)}, [1])
+        actor(probe.clone())
+        value(probe.clone())
+
+    model_loss = DreamerV3ModelLoss(
+        world_model,
+        num_reward_bins=num_reward_bins,
+        free_bits=free_bits,
+        kl_mode="separate",
+        lambda_dynamic=dynamic_loss_weight,
+        lambda_representation=representation_loss_weight,
+        unimix=unimix,
+        lambda_continue=1.0,
+        continue_target_scale=1.0 - 1.0 / continuation_horizon,
+        reco_symlog=not pixels,
+        detach_output=replay_value_loss_weight == 0,
+    )
+    model_loss.set_keys(pixels=obs_key, reco_pixels="reco_" + obs_key)
+    actor_loss = DreamerV3ActorLoss(
+        actor,
+        value,
+        imagination_env,
+        continuation_model=continuation,
+        imagination_horizon=imagination_horizon,
+        entropy_bonus=entropy_bonus,
+        use_reinforce=use_reinforce,
+    )
+    actor_loss.make_value_estimator(ValueEstimators.TDLambda, gamma=gamma, lmbda=lmbda)
+    value_loss = DreamerV3ValueLoss(
+        value, value_loss="two_hot", num_value_bins=num_value_bins, actor_loss=actor_loss, slow_critic_regularization=1.0
+    )
+    loss = DreamerV3Loss(
+        model_loss,
+        actor_loss,
+        value_loss,
+        replay_value_loss_weight=replay_value_loss_weight,
+        continuation_horizon=continuation_horizon,
+        lmbda=lmbda,
+    ).to(device)
+    target_updater = SoftUpdate(value_loss, tau=slow_critic_tau)
+    return DreamerV3Parts(
+        world_model=world_model,
+        policy=policy.to(device),
+        actor=actor,
+        value=value,
+        imagination_env=imagination_env,
+        loss=loss,
+        target_updater=target_updater,
+        state_dim=state_dim,
+        belief_dim=rnn_hidden_dim,
+        obs_key=obs_key,
+    )
