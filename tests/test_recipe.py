@@ -1,0 +1,172 @@
+"""The recipe as a user runs it: subprocesses on the debug preset."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import ROOT
+
+RECIPE = ROOT / "recipes" / "mist_dreamer.py"
+MIST_KEYS = ("kept_factors", "mask_f1", "factor_r2_masked", "factor_r2_full", "mask_active_dims")
+
+
+def run_recipe(tmp_path, *overrides, timeout=300):
+    env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
+    return subprocess.run(
+        [sys.executable, str(RECIPE), f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+        capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env,
+    )
+
+
+@pytest.mark.parametrize("backend", ["csv", "tensorboard", "wandb", "none"])
+def test_debug_smoke_writes_result(tmp_path, backend):
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", f"eval.out={out}", f"logger.backend={backend}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    for key in ("env", "seed", "frames", "eval_return", "random_return", "oracle_return", "wall_time_s",
+                "mist_factors", "latent_dims", *MIST_KEYS):
+        assert key in result, key
+    assert result["frames"] == 1200 and result["updates"] > 0
+    assert result["mist_factors"] == ["agent_x", "agent_y", "goal_x", "goal_y"]
+    assert all(result[k] is None for k in MIST_KEYS)
+    assert result["oracle_return"] > result["random_return"]
+    assert (tmp_path / "run" / "eval_return.png").stat().st_size > 0
+    if backend == "csv":
+        assert list((tmp_path / "run" / "logs").rglob("loss_model_reco.csv"))
+    if backend == "tensorboard":
+        assert list((tmp_path / "run" / "logs").rglob("events.out.tfevents*"))
+    if backend == "wandb":
+        assert list((tmp_path / "run").rglob("offline-run-*"))
+
+
+def test_debug_smoke_custom_spec_file(tmp_path):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(
+        "action_dim: 1\nobs: {kind: vector, dim: 8}\nepisode_length: 40\n"
+        "factors:\n  a: {parents: [a, 'action:0']}\n  b: {parents: [a]}\n  c: {parents: [c]}\n"
+        "reward_parents: [b]\nreward: {kind: target}\n"
+    )
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", f"env.spec={spec}", f"eval.out={out}", "logger.backend=none")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(out.read_text())["mist_factors"] == ["a", "b"]
+
+
+def _state(path):
+    return torch.load(path / "state.pt", weights_only=True)
+
+
+def test_resume_round_trip(tmp_path):
+    ckpts = tmp_path / "ckpt"
+    proc = run_recipe(tmp_path, "preset=debug", "checkpoint.every=600", f"checkpoint.dir={ckpts}",
+                      "logger.backend=none")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (ckpts / "latest").read_text().strip() == "frames_000001200"
+    half = ckpts / "frames_000000600"
+    saved = _state(half)
+    assert saved["counters"]["frames"] == 600 and saved["counters"]["updates"] > 0
+
+    results = []
+    for i in range(2):
+        out_dir = tmp_path / f"resumed{i}"
+        proc = run_recipe(tmp_path, "preset=debug", f"resume={half}", "checkpoint.every=600",
+                          f"checkpoint.dir={out_dir}", "logger.backend=none", f"eval.out={out_dir}/r.json")
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert "resumed from" in proc.stdout and "at 600 frames" in proc.stdout
+        result = json.loads((out_dir / "r.json").read_text())
+        assert result["frames"] == 1200
+        final = _state(out_dir / "frames_000001200")
+        # The run continued: the counters went on from the checkpoint, the models moved on.
+        assert final["counters"]["updates"] > saved["counters"]["updates"]
+        assert final["history"]["frames"][: len(saved["history"]["frames"])] == saved["history"]["frames"]
+        moved = [k for k in saved["loss"] if saved["loss"][k].is_floating_point()
+                 and not torch.equal(saved["loss"][k], final["loss"][k])]
+        assert moved
+        results.append(final)
+    # Resuming is deterministic: both continuations from one checkpoint agree exactly.
+    for key, value in results[0]["loss"].items():
+        assert torch.equal(value, results[1]["loss"][key]), key
+
+
+def test_resume_loads_exact_weights(tmp_path):
+    """Resuming with no frames left loads and re-saves the checkpoint unchanged."""
+    ckpts = tmp_path / "ckpt"
+    assert run_recipe(tmp_path, "preset=debug", "checkpoint.every=1200", f"checkpoint.dir={ckpts}",
+                      "logger.backend=none").returncode == 0
+    again = tmp_path / "again"
+    proc = run_recipe(tmp_path, "preset=debug", f"resume={ckpts}", "checkpoint.every=1200",
+                      f"checkpoint.dir={again}", "logger.backend=none")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    a, b = _state(ckpts / "frames_000001200"), _state(again / "frames_000001200")
+    assert all(torch.equal(a["loss"][k], b["loss"][k]) for k in a["loss"])
+    assert a["counters"]["updates"] == b["counters"]["updates"]
+
+
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("env=atari", "valid choices for env: factored"),
+        ("preset=huge", "valid choices for preset: debug, default"),
+        ("env.task=maze", "valid factored tasks: default"),
+        ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, lr"),
+        ("colector.total_frames=10", "unknown config key 'colector.total_frames'"),
+        ("collector.total_frames=-5", "collector.total_frames=-5 is out of range"),
+        ("optim.lr=0", "optim.lr=0 is out of range"),
+        ("device=tpu", "valid choices: auto, cpu, cuda"),
+        ("logger.backend=mlflow", "valid choices: wandb, tensorboard, csv, none"),
+        ("loss.gamma=1.5", "loss.gamma=1.5 is out of range"),
+        ("env.spec=/no/such/spec.yaml", "neither a YAML file nor a built-in spec"),
+        ("mist.enabled=maybe", "mist.enabled"),
+        ("resume=/no/such/checkpoint", "resume='/no/such/checkpoint' is out of range"),
+    ],
+)
+def test_bad_input_one_line_before_compute(tmp_path, override, expected):
+    proc = run_recipe(tmp_path, override, timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and expected in lines[0], lines[0]
+    assert not (tmp_path / "run").exists()  # nothing ran
+
+
+def test_malformed_spec_file_named(tmp_path):
+    spec = tmp_path / "bad.yaml"
+    spec.write_text("action_dim: 2\nobs: {kind: vector}\nepisode_length: 10\nfactors: {a: {parents: [b]}}\n"
+                    "reward_parents: [a]\n")
+    proc = run_recipe(tmp_path, f"env.spec={spec}", timeout=60)
+    assert proc.returncode == 2
+    assert "'factors.a.parents[0]'" in proc.stderr and "valid parents: a, action:0, action:1" in proc.stderr
+
+
+def test_non_finite_loss_names_term():
+    from mist_dreamer import NonFiniteLossError, check_finite
+
+    metrics = {"loss_model_reco": torch.tensor(1.0), "loss_actor": torch.tensor(float("nan"))}
+    with pytest.raises(NonFiniteLossError, match="'loss_actor'.*update 7; no checkpoint"):
+        check_finite(metrics, update=7, last_checkpoint=None)
+    check_finite({"loss_value": torch.tensor(0.5), "other": torch.tensor(float("nan"))}, update=1,
+                 last_checkpoint=None)
+
+
+@pytest.mark.slow
+def test_pixels_debug_smoke(tmp_path):
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", "env.task=pixels", f"eval.out={out}", "logger.backend=none",
+                      timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(out.read_text())["frames"] == 1200
+
+
+@pytest.mark.slow
+def test_default_run_beats_random(tmp_path):
+    """The no-argument run (about 10 minutes on 2 cores) learns a policy clearly better than random."""
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, f"eval.out={out}", "logger.backend=none", "logger.progress=false", timeout=1500)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["normalized_return"] > 0.5, result
