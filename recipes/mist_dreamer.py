@@ -116,8 +116,16 @@ def train(cfg: DictConfig) -> dict:
     obs_key = parts.obs_key
     B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
 
+    model_params = list(parts.loss.model_loss.parameters())
+    model_ids = {id(p) for p in model_params}
     optimizer = DreamerV3Optimizer(
-        parts.loss.parameters(), lr=cfg.optim.lr, agc=cfg.optim.agc, warmup_steps=cfg.optim.warmup_steps
+        [
+            {"params": model_params, "lr": cfg.optim.model_lr},
+            {"params": [p for p in parts.loss.parameters() if id(p) not in model_ids], "lr": cfg.optim.lr},
+        ],
+        lr=cfg.optim.lr,
+        agc=cfg.optim.agc,
+        warmup_steps=cfg.optim.warmup_steps,
     )
     stepper = DreamerV3OptimizationStepper(
         parts.loss, optimizer, parts.target_updater, compile_train_step=False, cudagraph=False
@@ -201,6 +209,8 @@ def train(cfg: DictConfig) -> dict:
             if next_ckpt is not None and counters["frames"] >= next_ckpt:
                 last_checkpoint = checkpoint()
                 next_ckpt += ckpt_every
+            if logger is not None:
+                logger.log_scalar("train/reward", data["next", "reward"].mean().item(), step=counters["frames"])
             if logger is not None and metrics is not None:
                 for key, value in metrics.items():
                     if isinstance(key, str) and value.numel() == 1:
@@ -222,7 +232,7 @@ def train(cfg: DictConfig) -> dict:
         pbar.close()
     if not history["eval_return"] or history["frames"][-1] != counters["frames"]:
         evaluate()
-    if ckpt_every and (last_checkpoint is None or not last_checkpoint.name.endswith(f"{counters['frames']:09d}")):
+    if ckpt_every and not (ckpt_dir / f"frames_{counters['frames']:09d}" / "state.pt").is_file():
         last_checkpoint = checkpoint()
     counters["wall_time_s"] += time.perf_counter() - start_segment[0]
 

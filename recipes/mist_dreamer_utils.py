@@ -135,6 +135,7 @@ def validate_config(cfg: DictConfig) -> None:
     _need(cfg.replay_buffer.size >= cfg.replay_buffer.batch_size * cfg.replay_buffer.seq_len,
           "replay_buffer.size", cfg.replay_buffer.size, "must hold at least batch_size * seq_len transitions")
     _number(cfg, "optim.lr", 0.0, 1.0, open_low=True)
+    _number(cfg, "optim.model_lr", 0.0, 1.0, open_low=True)
     _number(cfg, "optim.agc", 0.0)
     _number(cfg, "optim.train_ratio", 0.0, open_low=True)
     _number(cfg, "loss.gamma", 0.0, 1.0, open_low=True)
@@ -151,7 +152,8 @@ def validate_config(cfg: DictConfig) -> None:
     _need(cfg.logger.wandb_mode in ("offline", "online"), "logger.wandb_mode", cfg.logger.wandb_mode,
           "valid choices: offline, online")
     if cfg.resume is not None:
-        _need(Path(str(cfg.resume)).exists(), "resume", cfg.resume, "no such checkpoint file or folder")
+        if not Path(str(cfg.resume)).exists():
+            raise ConfigError(f"resume={str(cfg.resume)!r}: no such checkpoint folder")
 
 
 def run_cli(argv: list[str]) -> None:
@@ -243,7 +245,7 @@ def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frame
         env,
         policy,
         frames_per_batch=c.frames_per_batch,
-        total_frames=max(remaining, c.frames_per_batch) if remaining > 0 else c.frames_per_batch,
+        total_frames=max(remaining, c.frames_per_batch),
         init_random_frames=max(0, c.init_random_frames - frames_done),
         policy_device=device,
         env_device="cpu",

@@ -63,8 +63,7 @@ def _state(path):
 
 def test_resume_round_trip(tmp_path):
     ckpts = tmp_path / "ckpt"
-    proc = run_recipe(tmp_path, "preset=debug", "checkpoint.every=600", f"checkpoint.dir={ckpts}",
-                      "logger.backend=none")
+    proc = run_recipe(tmp_path, "preset=debug", "checkpoint.every=600", f"checkpoint.dir={ckpts}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (ckpts / "latest").read_text().strip() == "frames_000001200"
     half = ckpts / "frames_000000600"
@@ -75,7 +74,7 @@ def test_resume_round_trip(tmp_path):
     for i in range(2):
         out_dir = tmp_path / f"resumed{i}"
         proc = run_recipe(tmp_path, "preset=debug", f"resume={half}", "checkpoint.every=600",
-                          f"checkpoint.dir={out_dir}", "logger.backend=none", f"eval.out={out_dir}/r.json")
+                          f"checkpoint.dir={out_dir}", f"eval.out={out_dir}/r.json")
         assert proc.returncode == 0, proc.stderr[-3000:]
         assert "resumed from" in proc.stdout and "at 600 frames" in proc.stdout
         result = json.loads((out_dir / "r.json").read_text())
@@ -122,7 +121,7 @@ def test_resume_loads_exact_weights(tmp_path):
         ("loss.gamma=1.5", "loss.gamma=1.5 is out of range"),
         ("env.spec=/no/such/spec.yaml", "neither a YAML file nor a built-in spec"),
         ("mist.enabled=maybe", "mist.enabled"),
-        ("resume=/no/such/checkpoint", "resume='/no/such/checkpoint' is out of range"),
+        ("resume=/no/such/checkpoint", "resume='/no/such/checkpoint': no such checkpoint folder"),
     ],
 )
 def test_bad_input_one_line_before_compute(tmp_path, override, expected):

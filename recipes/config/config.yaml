@@ -22,13 +22,14 @@ collector:
 replay_buffer:
   size: 200000          # transitions kept
   batch_size: 16        # sequences per update
-  seq_len: 32           # steps per sequence
+  seq_len: 16           # steps per sequence
 
 optim:
-  lr: 3.0e-4
+  model_lr: 3.0e-3      # world model (encoder, RSSM, decoder, reward and continuation heads)
+  lr: 1.0e-3            # actor and value
   agc: 0.3              # adaptive gradient clip (DreamerV3Optimizer)
   warmup_steps: 100     # learning-rate warm-up, in updates
-  train_ratio: 32       # replayed steps per env step (updates = frames * train_ratio / (batch_size * seq_len))
+  train_ratio: 16       # replayed steps per env step (updates = frames * train_ratio / (batch_size * seq_len))
 
 networks:
   hidden_dim: 64
@@ -43,7 +44,7 @@ networks:
   policy_max_std: 1.0
 
 loss:
-  imagination_horizon: 15
+  imagination_horizon: 10
   gamma: 0.985
   lmbda: 0.95
   free_bits: 1.0
