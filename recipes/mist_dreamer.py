@@ -55,6 +55,7 @@ from torchrl.trainers.algorithms.dreamer_v3 import (  # noqa: E402
 )
 
 from mist_torchrl.evaluation import OraclePolicy, average_return  # noqa: E402
+from mist_torchrl.probes import collect_latents, probe_r2  # noqa: E402
 
 EVAL_SEED_OFFSET = 10_000
 
@@ -236,6 +237,13 @@ def train(cfg: DictConfig) -> dict:
         last_checkpoint = checkpoint()
     counters["wall_time_s"] += time.perf_counter() - start_segment[0]
 
+    factor_r2_full = None
+    if cfg.eval.probe_episodes:
+        probe_env = build_env(cfg, num_envs=cfg.eval.probe_episodes, seed=eval_seed + 1, parts=parts)
+        latents, factors = collect_latents(probe_env, parts.policy, steps=episode_length)
+        full = torch.cat([latents.get("state"), latents.get("belief")], -1)
+        factor_r2_full = probe_r2(full, factors, names=base.factor_names, seed=cfg.seed)
+
     eval_return, random_return, oracle_return = (
         history["eval_return"][-1], history["random_return"], history["oracle_return"]
     )
@@ -255,7 +263,7 @@ def train(cfg: DictConfig) -> dict:
         "kept_factors": None,
         "mask_f1": None,
         "factor_r2_masked": None,
-        "factor_r2_full": None,
+        "factor_r2_full": factor_r2_full,
         "mask_active_dims": None,
         "latent_dims": parts.state_dim + parts.belief_dim,
         "eval_curve": {"frames": history["frames"], "eval_return": history["eval_return"]},
@@ -272,7 +280,14 @@ def train(cfg: DictConfig) -> dict:
         f"  oracle policy  {oracle_return:9.2f}\n"
         f"  normalized     {result['normalized_return']:9.2f}   (0 = random, 1 = oracle)\n"
         f"  true MIST set  {', '.join(base.mist_factors)}\n"
-        f"  run folder     {run_dir}  (eval_return.png{', ' + str(Path(cfg.eval.out)) if cfg.eval.out else ''})"
+        + (
+            "  probe R^2, full latent -> factor (held-out 60%):\n"
+            + "".join(f"    {name:<12} {r2:6.3f}{'  MIST' if name in base.mist_factors else ''}\n"
+                      for name, r2 in factor_r2_full.items())
+            if factor_r2_full
+            else ""
+        )
+        + f"  run folder     {run_dir}  (eval_return.png{', ' + str(Path(cfg.eval.out)) if cfg.eval.out else ''})"
     )
     if logger is not None and hasattr(logger, "experiment") and cfg.logger.backend == "wandb":
         logger.experiment.finish()

@@ -122,7 +122,8 @@ def validate_config(cfg: DictConfig) -> None:
                 "replay_buffer.size", "replay_buffer.batch_size", "replay_buffer.seq_len", "eval.episodes",
                 "loss.imagination_horizon"):
         _positive_int(cfg, key)
-    for key in ("collector.init_random_frames", "optim.warmup_steps", "eval.every", "checkpoint.every"):
+    for key in ("collector.init_random_frames", "optim.warmup_steps", "eval.every", "checkpoint.every",
+                "eval.probe_episodes"):
         _positive_int(cfg, key, minimum=0)
     for key in ("networks.hidden_dim", "networks.rnn_hidden_dim", "networks.num_categoricals",
                 "networks.num_classes", "networks.obs_embed_dim", "networks.mlp_layers", "networks.num_blocks",

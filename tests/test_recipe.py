@@ -11,7 +11,7 @@ import torch
 from conftest import ROOT
 
 RECIPE = ROOT / "recipes" / "mist_dreamer.py"
-MIST_KEYS = ("kept_factors", "mask_f1", "factor_r2_masked", "factor_r2_full", "mask_active_dims")
+MIST_KEYS = ("kept_factors", "mask_f1", "factor_r2_masked", "mask_active_dims")
 
 
 def run_recipe(tmp_path, *overrides, timeout=300):
@@ -34,6 +34,9 @@ def test_debug_smoke_writes_result(tmp_path, backend):
     assert result["frames"] == 1200 and result["updates"] > 0
     assert result["mist_factors"] == ["agent_x", "agent_y", "goal_x", "goal_y"]
     assert all(result[k] is None for k in MIST_KEYS)
+    r2 = result["factor_r2_full"]
+    assert set(r2) == {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
+    assert all(v <= 1.0 for v in r2.values())
     assert result["oracle_return"] > result["random_return"]
     assert (tmp_path / "run" / "eval_return.png").stat().st_size > 0
     if backend == "csv":

@@ -56,6 +56,7 @@ eval:
   every: 5000           # env steps between evaluations (0: only at the end)
   episodes: 16          # parallel evaluation episodes
   out: null             # path of a JSON result file to write at the end
+  probe_episodes: 64    # episodes (random factor configurations) for the R^2 probes at the end (0: skip)
 
 checkpoint:
   every: 0              # env steps between checkpoints (0: none)

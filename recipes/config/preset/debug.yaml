@@ -26,3 +26,4 @@ loss:
 eval:
   every: 600
   episodes: 4
+  probe_episodes: 8

@@ -1,0 +1,146 @@
+"""Gated mask over the world-model latent (paper Appendix D.1).
+
+    gate(s)      = 1(|s| + b_gate > 0)
+    magnitude(s) = exp(r_mag) * s + b_mag
+    m (.) s      = gate(s) * magnitude(s)
+
+The step gate has no gradient. This module trains it with a straight-through
+estimator: the forward pass uses the exact step, the backward pass the
+derivative of ``sigmoid(pi / temperature)`` with ``pi = |s| + b_gate``, so
+``b_gate`` learns from whatever loss reads the masked latent (sufficiency,
+minimality). The gated-SAE alternative (an auxiliary reconstruction through
+``ReLU(pi)``, Rajamanoharan et al. 2024) needs a decoder of its own; the
+straight-through path needs nothing beyond the mask and lets the sufficiency
+loss open exactly the coordinates it uses. The sparsity term of Eq. (l1mask),
+``||ReLU(Gate)||_1``, is taken on the relaxed gate ``sigmoid(pi / temperature)``
+(see :meth:`GatedMask.sparsity`), whose gradient pushes ``b_gate`` down.
+
+Which part of the latent: the paper masks "the latent state s" and leaves "the
+stochastic component unchanged"; in DreamerV3 terms we read that as the mask
+acting on the features the heads read, and expose the choice as ``cover``:
+``"both"`` (default: ``state`` and ``belief``), ``"belief"`` or ``"state"``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from mist_torchrl import keys
+
+__all__ = ["GatedMask", "GatedMaskModule", "MASKED_STATE", "MASKED_BELIEF", "MASK_GATE"]
+
+MASKED_STATE = "mist_state"
+MASKED_BELIEF = "mist_belief"
+MASK_GATE = "mask_gate"
+_COVERS = ("both", "belief", "state")
+
+
+class _StraightThroughStep(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, pre: torch.Tensor, temperature: float) -> torch.Tensor:
+        ctx.save_for_backward(pre)
+        ctx.temperature = temperature
+        return (pre > 0).to(pre.dtype)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (pre,) = ctx.saved_tensors
+        s = torch.sigmoid(pre / ctx.temperature)
+        return grad * s * (1 - s) / ctx.temperature, None
+
+
+class GatedMask(nn.Module):
+    """Per-coordinate gated mask ``gate(s) * (exp(r_mag) * s + b_mag)`` over a ``dim``-vector.
+
+    Args:
+        dim: latent size.
+
+    Keyword Args:
+        temperature (float): width of the straight-through surrogate. Default: 0.1.
+        init_open (float): initial ``b_gate`` (positive: every gate starts open). Default: 1.0.
+        active (Tensor, optional): boolean ``[dim]``; coordinates outside it are passed through
+            unmasked (gate fixed to 1) and never counted. Default: all coordinates are masked.
+
+    Examples:
+        >>> mask = GatedMask(4)
+        >>> masked, gate = mask(torch.randn(2, 4))
+        >>> gate.tolist()
+        [[1.0, 1.0, 1.0, 1.0], [1.0, 1.0, 1.0, 1.0]]
+    """
+
+    def __init__(self, dim: int, *, temperature: float = 0.1, init_open: float = 1.0,
+                 active: torch.Tensor | None = None):
+        super().__init__()
+        if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+            raise ValueError(f"dim must be a positive integer, got {dim!r}")
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature!r}")
+        self.b_gate = nn.Parameter(torch.full((dim,), float(init_open)))
+        self.r_mag = nn.Parameter(torch.zeros(dim))
+        self.b_mag = nn.Parameter(torch.zeros(dim))
+        self.temperature = temperature
+        active = torch.ones(dim, dtype=torch.bool) if active is None else active.to(torch.bool).reshape(dim)
+        self.register_buffer("active", active)
+
+    def pre_gate(self, latent: torch.Tensor) -> torch.Tensor:
+        return latent.abs() + self.b_gate
+
+    def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return ``(masked latent, binary gate)``, both shaped like ``latent``."""
+        gate = _StraightThroughStep.apply(self.pre_gate(latent), self.temperature)
+        gate = torch.where(self.active, gate, torch.ones_like(gate))
+        magnitude = torch.where(self.active, torch.exp(self.r_mag) * latent + self.b_mag, latent)
+        return gate * magnitude, gate
+
+    def sparsity(self, latent: torch.Tensor) -> torch.Tensor:
+        """Relaxed L1 of the gate: mean over the batch of ``sum sigmoid(pi / T)`` on active coordinates."""
+        relaxed = torch.sigmoid(self.pre_gate(latent) / self.temperature) * self.active
+        return relaxed.reshape(-1, relaxed.shape[-1]).sum(-1).mean()
+
+
+class GatedMaskModule(TensorDictModuleBase):
+    """Apply a :class:`GatedMask` to ``state`` / ``belief`` and write the MIST keys.
+
+    Reads ``state_key`` and ``belief_key``; writes ``mist_state``, ``mist_belief`` and
+    ``mask_gate`` (the binary gate over ``[state, belief]``), under the same prefix
+    (pass ``("next", "state")`` etc. to mask the posterior of a world-model output).
+
+    Args:
+        mask: a :class:`GatedMask` over ``state_dim + belief_dim`` coordinates.
+
+    Keyword Args:
+        state_dim, belief_dim: sizes of the two parts.
+        cover: ``"both"``, ``"belief"`` or ``"state"``; uncovered coordinates pass through.
+        state_key, belief_key: input keys. Defaults: ``"state"``, ``"belief"``.
+    """
+
+    def __init__(self, mask: GatedMask, *, state_dim: int, belief_dim: int, cover: str = "both",
+                 state_key=keys.STATE, belief_key=keys.BELIEF):
+        super().__init__()
+        if cover not in _COVERS:
+            raise ValueError(f"cover must be one of {', '.join(_COVERS)}, got {cover!r}")
+        if mask.b_gate.numel() != state_dim + belief_dim:
+            raise ValueError(f"mask has {mask.b_gate.numel()} coordinates, expected state_dim + belief_dim = "
+                             f"{state_dim + belief_dim}")
+        with torch.no_grad():
+            mask.active.copy_(torch.cat([torch.full((state_dim,), cover in ("both", "state")),
+                                         torch.full((belief_dim,), cover in ("both", "belief"))]))
+        self.mask, self.state_dim, self.cover = mask, state_dim, cover
+        prefix = state_key[:-1] if isinstance(state_key, tuple) else ()
+
+        def key(name):
+            return (*prefix, name) if prefix else name
+
+        self.in_keys = [state_key, belief_key]
+        self.out_keys = [key(MASKED_STATE), key(MASKED_BELIEF), key(MASK_GATE)]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        latent = torch.cat([tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1])], -1)
+        masked, gate = self.mask(latent)
+        tensordict.set(self.out_keys[0], masked[..., : self.state_dim])
+        tensordict.set(self.out_keys[1], masked[..., self.state_dim:])
+        tensordict.set(self.out_keys[2], gate)
+        return tensordict

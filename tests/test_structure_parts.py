@@ -1,0 +1,121 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mist_torchrl.probes import probe_r2
+from mist_torchrl.structure.mask import GatedMask, GatedMaskModule
+from mist_torchrl.structure.mine import MINE, gaussian_mi
+
+
+def _gaussians(n, d, rho):
+    x = torch.randn(n, d)
+    return x, rho * x + math.sqrt(1 - rho**2) * torch.randn(n, d)
+
+
+def _train_mine(rho, steps=400):
+    mine = MINE(1, 1, hidden=64)
+    opt = torch.optim.Adam(mine.parameters(), lr=2e-3)
+    for _ in range(steps):
+        surrogate, _ = mine(*_gaussians(512, 1, rho))
+        opt.zero_grad()
+        (-surrogate).backward()
+        opt.step()
+    return mine
+
+
+def test_mine_estimates_correlated_gaussian_mi():
+    """A short run already lands near the truth; the full grid is benchmarks/mine_gaussians.py."""
+    truth = gaussian_mi(1, 0.9)
+    estimate = _train_mine(0.9).estimate(*_gaussians(20000, 1, 0.9))
+    assert abs(estimate - truth) / truth < 0.1, (estimate, truth)
+    assert abs(_train_mine(0.0).estimate(*_gaussians(20000, 1, 0.0))) < 0.05
+
+
+def test_mine_surrogate_gradient_is_the_dv_gradient_when_ema_is_the_batch():
+    mine = MINE(2, 2, hidden=8, ema_rate=1.0)
+    x, y = _gaussians(64, 2, 0.5)
+    params = list(mine.parameters())
+    torch.manual_seed(3)
+    surrogate, estimate = mine(x, y)
+    ours = torch.autograd.grad(surrogate, params)
+    torch.manual_seed(3)
+    perm = torch.randperm(64)
+    marg = mine.statistics(x, y[perm])
+    dv = mine.statistics(x, y).mean() - (torch.logsumexp(marg, 0) - math.log(64))
+    reference = torch.autograd.grad(dv, params)
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(ours, reference))
+    assert torch.allclose(estimate, dv.detach())
+    assert not estimate.requires_grad
+
+
+def test_mine_moving_average_lags_the_batch():
+    mine = MINE(1, 1, hidden=8, ema_rate=0.1)
+    mine(*_gaussians(64, 1, 0.5))
+    first = mine.log_ema.clone()
+    with torch.no_grad():
+        mine.statistics.net[-1].bias.add_(3.0)  # shifts log E_Q[exp T] by exactly 3
+    mine(*_gaussians(64, 1, 0.5))
+    # log((1 - r) ema + r ema e^3) - log(ema) = log(0.9 + 0.1 e^3) = 1.07 (up to batch noise), not the full 3
+    assert 0.9 < (mine.log_ema - first).item() < 1.25
+
+
+def test_mine_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="ema_rate"):
+        MINE(1, 1, ema_rate=0.0)
+    with pytest.raises(ValueError, match="num_shuffles"):
+        MINE(1, 1, num_shuffles=0)
+    with pytest.raises(ValueError, match="same batch size"):
+        MINE(1, 1)(torch.zeros(4, 1), torch.zeros(3, 1))
+
+
+def test_gated_mask_forward_and_straight_through_gradient():
+    mask = GatedMask(3, init_open=0.0)
+    with torch.no_grad():
+        mask.b_gate.copy_(torch.tensor([1.0, -5.0, -0.5]))
+        mask.r_mag.copy_(torch.tensor([math.log(2.0), 0.0, 0.0]))
+    latent = torch.tensor([[0.2, 0.3, 1.0], [0.2, 0.3, 0.1]])
+    masked, gate = mask(latent)
+    assert gate.tolist() == [[1.0, 0.0, 1.0], [1.0, 0.0, 0.0]]
+    assert torch.allclose(masked, torch.tensor([[0.4, 0.0, 1.0], [0.4, 0.0, 0.0]]))
+    masked.sum().backward()
+    assert mask.b_gate.grad[2] != 0  # a gate near its threshold gets a gradient through the surrogate
+    sparsity = mask.sparsity(latent)
+    assert 0 < sparsity.item() < 3
+
+
+def test_sparsity_alone_closes_gates():
+    mask = GatedMask(4)
+    opt = torch.optim.Adam(mask.parameters(), lr=0.05)
+    latent = torch.randn(64, 4) * 0.1
+    for _ in range(200):
+        loss = mask.sparsity(latent)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert mask(latent)[1].mean() < 0.05
+
+
+def test_gated_mask_module_keys_and_cover():
+    mask = GatedMask(5)
+    module = GatedMaskModule(mask, state_dim=2, belief_dim=3, cover="belief", state_key=("next", "state"),
+                             belief_key=("next", "belief"))
+    with torch.no_grad():
+        mask.b_gate.fill_(-10.0)
+    td = TensorDict({"next": {"state": torch.ones(4, 2), "belief": torch.ones(4, 3)}}, [4])
+    module(td)
+    assert torch.equal(td["next", "mist_state"], torch.ones(4, 2))  # not covered: passes through
+    assert torch.equal(td["next", "mist_belief"], torch.zeros(4, 3))  # covered and closed
+    assert td["next", "mask_gate"].shape == (4, 5)
+    with pytest.raises(ValueError, match="cover must be one of both, belief, state"):
+        GatedMaskModule(GatedMask(5), state_dim=2, belief_dim=3, cover="stoch")
+
+
+def test_probe_r2_separates_encoded_from_absent_factors():
+    factors = torch.rand(3000, 3) * 2 - 1
+    latent = torch.cat([torch.tanh(factors[:, :2] @ torch.tensor([[1.0, 0.5], [-0.3, 1.0]])),
+                        torch.randn(3000, 2)], -1)
+    r2 = probe_r2(latent, factors, names=["a", "b", "c"], steps=600)
+    assert r2["a"] > 0.9 and r2["b"] > 0.9 and r2["c"] < 0.1
+    assert probe_r2(latent[:, :0], factors, names=["a", "b", "c"]) == {"a": 0.0, "b": 0.0, "c": 0.0}
