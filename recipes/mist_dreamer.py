@@ -55,7 +55,7 @@ from torchrl.trainers.algorithms.dreamer_v3 import (  # noqa: E402
 )
 
 from mist_torchrl.evaluation import OraclePolicy, average_return  # noqa: E402
-from mist_torchrl.probes import collect_latents, probe_r2  # noqa: E402
+from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2  # noqa: E402
 
 EVAL_SEED_OFFSET = 10_000
 
@@ -92,6 +92,58 @@ def plot_curve(path: Path, history: dict, references: dict) -> None:
     plt.close(fig)
 
 
+def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims) -> str:
+    if not full:
+        return ""
+    lines = ["  probe R^2 by factor (held-out 60%):", f"    {'factor':<12} {'full':>7} {'masked':>7}  in MIST  kept"]
+    for name, r2 in full.items():
+        m = f"{masked[name]:7.3f}" if masked else "      -"
+        k = ("yes" if name in kept else "no") if kept is not None else "-"
+        lines.append(f"    {name:<12} {r2:7.3f} {m}  {'yes' if name in mist else 'no':<7}  {k}")
+    if f1 is not None:
+        lines.append(f"  mask F1 {f1:.2f}, open gates {active_dims}/{latent_dims}")
+    return "\n".join(lines) + "\n"
+
+
+def plot_r2_matrix(path: Path, rows: dict, mist_factors) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(next(iter(rows.values())))
+    values = [[max(rows[r][n], 0.0) for n in names] for r in rows]
+    fig, ax = plt.subplots(figsize=(1.1 * len(names) + 2.5, 0.6 * len(rows) + 1.5))
+    image = ax.imshow(values, vmin=0, vmax=1, cmap="viridis")
+    ax.set_xticks(range(len(names)), [n + ("*" if n in mist_factors else "") for n in names], rotation=30)
+    ax.set_yticks(range(len(rows)), list(rows))
+    for i, row in enumerate(values):
+        for j, v in enumerate(row):
+            ax.text(j, i, f"{v:.2f}", ha="center", va="center", color="white" if v < 0.6 else "black", fontsize=8)
+    ax.set_title("probe R^2: latent group -> true factor (* = MIST)")
+    fig.colorbar(image, ax=ax, fraction=0.03)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_active_fraction(path: Path, history: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(history["gate_frames"], history["active_fraction"])
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("open-gate fraction")
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
 def main(cfg: DictConfig) -> None:
     try:
@@ -118,12 +170,16 @@ def train(cfg: DictConfig) -> dict:
     B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
 
     model_params = list(parts.loss.model_loss.parameters())
-    model_ids = {id(p) for p in model_params}
+    structure_params = list(parts.structure.parameters()) if parts.structure is not None else []
+    taken = {id(p) for p in model_params + structure_params}
+    groups = [
+        {"params": model_params, "lr": cfg.optim.model_lr},
+        {"params": [p for p in parts.loss.parameters() if id(p) not in taken], "lr": cfg.optim.lr},
+    ]
+    if structure_params:
+        groups.append({"params": structure_params, "lr": cfg.mist.lr})
     optimizer = DreamerV3Optimizer(
-        [
-            {"params": model_params, "lr": cfg.optim.model_lr},
-            {"params": [p for p in parts.loss.parameters() if id(p) not in model_ids], "lr": cfg.optim.lr},
-        ],
+        groups,
         lr=cfg.optim.lr,
         agc=cfg.optim.agc,
         warmup_steps=cfg.optim.warmup_steps,
@@ -199,11 +255,16 @@ def train(cfg: DictConfig) -> dict:
             counters["frames"] += data.numel()
             if counters["frames"] >= warmup_frames:
                 for _ in range(schedule(counters["frames"])):
+                    if parts.structure is not None:
+                        parts.loss.structure_loss.set_progress(counters["frames"] / total)
                     sample = replay_buffer.sample().reshape(B, T).to(device)
                     sample.update(parts.sample_template(B, T, device))
                     metrics = stepper.step(None, sample)
                     counters["updates"] += 1
                     check_finite(metrics, update=counters["updates"], last_checkpoint=last_checkpoint)
+            if metrics is not None and "mist_active_fraction" in metrics.keys():
+                history.setdefault("gate_frames", []).append(counters["frames"])
+                history.setdefault("active_fraction", []).append(metrics["mist_active_fraction"].item())
             if counters["frames"] >= next_eval or counters["frames"] >= total:
                 evaluate()
                 next_eval += eval_every
@@ -237,12 +298,32 @@ def train(cfg: DictConfig) -> dict:
         last_checkpoint = checkpoint()
     counters["wall_time_s"] += time.perf_counter() - start_segment[0]
 
-    factor_r2_full = None
+    factor_r2_full = factor_r2_masked = kept = mask_f1 = active_dims = None
+    r2_rows = {}
     if cfg.eval.probe_episodes:
         probe_env = build_env(cfg, num_envs=cfg.eval.probe_episodes, seed=eval_seed + 1, parts=parts)
         latents, factors = collect_latents(probe_env, parts.policy, steps=episode_length)
-        full = torch.cat([latents.get("state"), latents.get("belief")], -1)
-        factor_r2_full = probe_r2(full, factors, names=base.factor_names, seed=cfg.seed)
+        state, belief = latents.get("state"), latents.get("belief")
+        full = torch.cat([state, belief], -1)
+        names = base.factor_names
+        factor_r2_full = probe_r2(full, factors, names=names, seed=cfg.seed)
+        r2_rows["full latent"] = factor_r2_full
+        if parts.structure is not None:
+            with torch.no_grad():
+                masked, gate = parts.structure.masked(state.to(device), belief.to(device))
+            open_dims = gate.float().mean(0).cpu() > 0.5
+            active_dims = int(open_dims.sum())
+            factor_r2_masked = probe_r2(masked.cpu(), factors, names=names, seed=cfg.seed)
+            kept = kept_factors(factor_r2_masked)
+            mask_f1 = f1_score(kept, base.mist_factors)
+            r2_rows["masked latent"] = factor_r2_masked
+            r2_rows["open coordinates"] = probe_r2(full[:, open_dims], factors, names=names, seed=cfg.seed)
+            r2_rows["closed coordinates"] = probe_r2(full[:, ~open_dims], factors, names=names, seed=cfg.seed)
+        r2_rows["state (z)"] = probe_r2(state, factors, names=names, seed=cfg.seed)
+        r2_rows["belief (h)"] = probe_r2(belief, factors, names=names, seed=cfg.seed)
+        plot_r2_matrix(run_dir / "r2_matrix.png", r2_rows, base.mist_factors)
+    if history.get("active_fraction"):
+        plot_active_fraction(run_dir / "active_gates.png", history)
 
     eval_return, random_return, oracle_return = (
         history["eval_return"][-1], history["random_return"], history["oracle_return"]
@@ -260,11 +341,12 @@ def train(cfg: DictConfig) -> dict:
         "normalized_return": (eval_return - random_return) / span if span else None,
         "wall_time_s": round(counters["wall_time_s"], 2),
         "mist_factors": list(base.mist_factors),
-        "kept_factors": None,
-        "mask_f1": None,
-        "factor_r2_masked": None,
+        "kept_factors": kept,
+        "mask_f1": mask_f1,
+        "factor_r2_masked": factor_r2_masked,
         "factor_r2_full": factor_r2_full,
-        "mask_active_dims": None,
+        "mask_active_dims": active_dims,
+        "mist": OmegaConf.to_container(cfg.mist) if cfg.mist.enabled else None,
         "latent_dims": parts.state_dim + parts.belief_dim,
         "eval_curve": {"frames": history["frames"], "eval_return": history["eval_return"]},
         "checkpoint": str(last_checkpoint) if last_checkpoint else None,
@@ -280,13 +362,8 @@ def train(cfg: DictConfig) -> dict:
         f"  oracle policy  {oracle_return:9.2f}\n"
         f"  normalized     {result['normalized_return']:9.2f}   (0 = random, 1 = oracle)\n"
         f"  true MIST set  {', '.join(base.mist_factors)}\n"
-        + (
-            "  probe R^2, full latent -> factor (held-out 60%):\n"
-            + "".join(f"    {name:<12} {r2:6.3f}{'  MIST' if name in base.mist_factors else ''}\n"
-                      for name, r2 in factor_r2_full.items())
-            if factor_r2_full
-            else ""
-        )
+        + r2_table(factor_r2_full, factor_r2_masked, base.mist_factors, kept, mask_f1, active_dims,
+                   parts.state_dim + parts.belief_dim)
         + f"  run folder     {run_dir}  (eval_return.png{', ' + str(Path(cfg.eval.out)) if cfg.eval.out else ''})"
     )
     if logger is not None and hasattr(logger, "experiment") and cfg.logger.backend == "wandb":

@@ -20,6 +20,7 @@ from torchrl.envs.utils import ExplorationType
 
 from mist_torchrl import keys
 from mist_torchrl.envs import SUITES, SpecError, add_recurrent_primer, builtin_specs, load_spec, make_env
+from mist_torchrl.structure import MistStructure, MistStructureLoss
 from mist_torchrl.world_model import make_dreamer_v3
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
@@ -113,11 +114,14 @@ def validate_config(cfg: DictConfig) -> None:
     _need(isinstance(cfg.seed, int) and not isinstance(cfg.seed, bool) and cfg.seed >= 0, "seed", cfg.seed,
           "must be an integer >= 0")
     _need(isinstance(cfg.mist.enabled, bool), "mist.enabled", cfg.mist.enabled, "valid choices: true, false")
-    if cfg.mist.enabled:
-        raise ConfigError(
-            "mist.enabled=true: the structured world model (mask, sufficiency, minimality) is not part of this "
-            "release yet; valid choice now: false (plain DreamerV3)"
-        )
+    for key in ("mist.mask",):
+        _need(isinstance(OmegaConf.select(cfg, key), bool), key, OmegaConf.select(cfg, key), "valid choices: true, false")
+    _need(cfg.mist.cover in ("both", "belief", "state"), "mist.cover", cfg.mist.cover,
+          "valid choices: both, belief, state")
+    for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
+        _number(cfg, key, 0.0)
+    _number(cfg, "mist.schedule_start", 0.0, 0.99)
+    _number(cfg, "mist.lr", 0.0, 1.0, open_low=True)
     for key in ("collector.total_frames", "collector.num_envs", "collector.frames_per_batch",
                 "replay_buffer.size", "replay_buffer.batch_size", "replay_buffer.seq_len", "eval.episodes",
                 "loss.imagination_horizon"):
@@ -186,11 +190,35 @@ def build_env(cfg: DictConfig, *, num_envs: int, seed: int, parts=None):
     return env
 
 
+def build_structure_loss(cfg: DictConfig, env):
+    """The MIST structure loss when ``mist.enabled``, else ``None`` (plain DreamerV3)."""
+    if not cfg.mist.enabled:
+        return None
+    n, m = cfg.networks, cfg.mist
+    structure = MistStructure(
+        state_dim=n.num_categoricals * n.num_classes,
+        belief_dim=n.rnn_hidden_dim,
+        action_dim=int(env.action_spec.shape[-1]),
+        cover=m.cover,
+        use_mask=m.mask,
+        hidden_dim=n.hidden_dim,
+        mine_hidden=m.mine_hidden,
+    )
+    return MistStructureLoss(
+        structure,
+        lambda_sufficiency=m.sufficiency,
+        mi_weight_end=m.mi_weight,
+        sparsity_end=m.sparsity,
+        schedule_start=m.schedule_start,
+    )
+
+
 def build_agent(cfg: DictConfig, env, device: torch.device):
     obs_key = env.base_env.obs_key
     obs_shape = tuple(env.observation_spec[obs_key].shape[1:])
     n = cfg.networks
     return make_dreamer_v3(
+        structure_loss=build_structure_loss(cfg, env),
         obs_key=obs_key,
         obs_shape=obs_shape,
         action_spec=env.action_spec,

@@ -12,6 +12,14 @@ resume: null            # path of a checkpoint (or of a checkpoint folder: its l
 
 mist:
   enabled: false        # the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
+  mask: true            # false: "w/o mask" ablation (gate fixed open, policy sees the full latent)
+  cover: both           # latent part the mask covers: both | belief | state
+  sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
+  mi_weight: 0.1        # final weight of -MI(masked latent, task descriptor) on the mask (0: "w/o MI")
+  sparsity: 1.0         # final weight of the gate L1 (as a fraction of masked coordinates)
+  schedule_start: 0.1   # fraction of training before the cosine schedules start
+  lr: 1.0e-3            # mask, masked reward head, MINE
+  mine_hidden: 128
 
 collector:
   total_frames: 40000   # env steps, summed over the parallel envs

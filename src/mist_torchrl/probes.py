@@ -16,7 +16,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mist_torchrl import keys
 
-__all__ = ["probe_r2", "collect_latents"]
+__all__ = ["probe_r2", "collect_latents", "kept_factors", "f1_score"]
 
 
 def probe_r2(
@@ -98,3 +98,17 @@ def collect_latents(env: EnvBase, policy, *, steps: int, latent_keys=(keys.STATE
         rollout = env.rollout(max_steps=steps, policy=policy, break_when_any_done=False)
     flat = rollout.reshape(-1)
     return flat.select(*latent_keys), flat.get(keys.STATE_FACTORS)
+
+
+def kept_factors(r2_masked: dict[str, float], *, threshold: float = 0.5) -> list[str]:
+    """Factors the masked latent still encodes: masked R^2 at least ``threshold``."""
+    return [name for name, r2 in r2_masked.items() if r2 >= threshold]
+
+
+def f1_score(predicted, truth) -> float:
+    """F1 of a predicted factor set against the true one (1.0 when both are empty)."""
+    predicted, truth = set(predicted), set(truth)
+    if not predicted and not truth:
+        return 1.0
+    tp = len(predicted & truth)
+    return 0.0 if tp == 0 else 2 * tp / (len(predicted) + len(truth))

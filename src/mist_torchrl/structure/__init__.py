@@ -1,5 +1,27 @@
 """Structure learning parts of MIST-WM (paper Section 3.1, Appendix D.1)."""
 
+from mist_torchrl.structure.loss import (
+    MaskedFeatures,
+    MistDreamerV3Loss,
+    MistStructure,
+    MistStructureLoss,
+    cosine_schedule,
+)
+from mist_torchrl.structure.mask import MASK_GATE, MASKED_BELIEF, MASKED_STATE, GatedMask, GatedMaskModule
 from mist_torchrl.structure.mine import MINE, MINEStatistics, gaussian_mi
 
-__all__ = ["MINE", "MINEStatistics", "gaussian_mi"]
+__all__ = [
+    "GatedMask",
+    "GatedMaskModule",
+    "MASK_GATE",
+    "MASKED_BELIEF",
+    "MASKED_STATE",
+    "MINE",
+    "MINEStatistics",
+    "MaskedFeatures",
+    "MistDreamerV3Loss",
+    "MistStructure",
+    "MistStructureLoss",
+    "cosine_schedule",
+    "gaussian_mi",
+]

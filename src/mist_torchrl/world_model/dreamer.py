@@ -148,6 +148,7 @@ class DreamerV3Parts:
     state_dim: int
     belief_dim: int
     obs_key: str
+    structure: object = None  # MistStructure when the MIST switches are on
 
     def sample_template(self, batch: int, time: int, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
         """Zero ``state`` / ``belief`` entries to add to a ``[batch, time]`` replay sample."""
@@ -189,6 +190,7 @@ def make_dreamer_v3(
     use_reinforce: bool = False,
     replay_value_loss_weight: float = 0.3,
     slow_critic_tau: float = 0.02,
+    structure_loss=None,
     device: torch.device | str = "cpu",
 ) -> DreamerV3Parts:
     """Build a DreamerV3 agent from TorchRL modules and losses.
@@ -198,6 +200,11 @@ def make_dreamer_v3(
             vectors, ``"pixels"`` for uint8 ``[C, H, W]`` images).
         obs_shape: shape of one observation.
         action_spec: bounded continuous action spec (its last dim is the action size).
+        structure_loss: a :class:`~mist_torchrl.structure.MistStructureLoss`. When given,
+            the actor and value read only the masked latent (``mist_state``,
+            ``mist_belief``), imagination rewards come from the masked reward head, and
+            ``loss`` is a :class:`~mist_torchrl.structure.MistDreamerV3Loss`. ``None``:
+            plain DreamerV3.
         The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
         names); ``mlp_layers`` is the depth of every MLP head.
 
@@ -280,10 +287,25 @@ def make_dreamer_v3(
         TensorDictModule(continuation_net, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("continue_pred")]),
     )
 
+    structure = structure_loss.structure if structure_loss is not None else None
+    if structure is not None:
+        from mist_torchrl.structure.loss import MaskedReward, masked_policy_modules
+        from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE
+
+        if (structure.state_dim, structure.belief_dim, structure.action_dim) != (state_dim, rnn_hidden_dim, action_dim):
+            raise ValueError(
+                f"structure sizes (state {structure.state_dim}, belief {structure.belief_dim}, action "
+                f"{structure.action_dim}) do not match the model ({state_dim}, {rnn_hidden_dim}, {action_dim})"
+            )
+        head_keys = [MASKED_STATE, MASKED_BELIEF]
+        prefix = [masked_policy_modules(structure)]
+    else:
+        head_keys, prefix = [keys.STATE, keys.BELIEF], []
     actor = ProbabilisticTensorDictSequential(
+        *prefix,
         TensorDictModule(
             DreamerActorNet(feat_dim, action_dim, min_std=policy_min_std, max_std=policy_max_std, **mlp),
-            in_keys=[keys.STATE, keys.BELIEF],
+            in_keys=head_keys,
             out_keys=["loc", "scale"],
         ),
         ProbabilisticTensorDictModule(
@@ -297,9 +319,10 @@ def make_dreamer_v3(
         ),
     )
     value = TensorDictSequential(
+        *prefix,
         TensorDictModule(
             DreamerV3MLP(feat_dim, num_value_bins, outscale=0.0, **mlp),
-            in_keys=[keys.STATE, keys.BELIEF],
+            in_keys=head_keys,
             out_keys=["state_value_logits"],
         ),
         TensorDictModule(SymExpTwoHot(num_value_bins), in_keys=["state_value_logits"], out_keys=["state_value"]),
@@ -317,6 +340,10 @@ def make_dreamer_v3(
         TensorDictSequential(
             TensorDictModule(reward_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["reward_logits"]),
             TensorDictModule(reward_decoder, in_keys=["reward_logits"], out_keys=[keys.REWARD]),
+        )
+        if structure is None
+        else TensorDictModule(
+            MaskedReward(structure), in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["reward_logits", keys.REWARD]
         ),
     )
     imagination_env = DreamerEnv(
@@ -366,14 +393,15 @@ def make_dreamer_v3(
     value_loss = DreamerV3ValueLoss(
         value, value_loss="two_hot", num_value_bins=num_value_bins, actor_loss=actor_loss, slow_critic_regularization=1.0
     )
-    loss = DreamerV3Loss(
-        model_loss,
-        actor_loss,
-        value_loss,
-        replay_value_loss_weight=replay_value_loss_weight,
-        continuation_horizon=continuation_horizon,
-        lmbda=lmbda,
-    ).to(device)
+    loss_kwargs = dict(replay_value_loss_weight=replay_value_loss_weight, continuation_horizon=continuation_horizon,
+                       lmbda=lmbda)
+    if structure_loss is None:
+        loss = DreamerV3Loss(model_loss, actor_loss, value_loss, **loss_kwargs)
+    else:
+        from mist_torchrl.structure.loss import MistDreamerV3Loss
+
+        loss = MistDreamerV3Loss(model_loss, actor_loss, value_loss, structure_loss, **loss_kwargs)
+    loss = loss.to(device)
     target_updater = SoftUpdate(value_loss, tau=slow_critic_tau)
     return DreamerV3Parts(
         world_model=world_model,
@@ -386,4 +414,5 @@ def make_dreamer_v3(
         state_dim=state_dim,
         belief_dim=rnn_hidden_dim,
         obs_key=obs_key,
+        structure=structure,
     )

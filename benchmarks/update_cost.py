@@ -1,0 +1,64 @@
+"""Cost of one full training update with the MIST terms against the same update without them.
+
+Same sizes (the recipe's default preset unless overridden), one process, the two
+variants interleaved; prints one JSON line with the medians ``mist_s``,
+``baseline_s`` and their ``ratio``.
+
+    python benchmarks/update_cost.py [--repeats 30] [--batch 16] [--seq-len 16] [overrides ...]
+"""
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+
+from hydra import compose, initialize_config_dir  # noqa: E402
+from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env  # noqa: E402
+from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper, DreamerV3Optimizer  # noqa: E402
+
+
+def make(cfg, env, batch):
+    torch.manual_seed(0)
+    parts = build_agent(cfg, env, torch.device("cpu"))
+    optimizer = DreamerV3Optimizer(parts.loss.parameters(), lr=1e-4, warmup_steps=0)
+    stepper = DreamerV3OptimizationStepper(parts.loss, optimizer, parts.target_updater, compile_train_step=False,
+                                           cudagraph=False)
+    sample = batch.clone()
+    sample.update(parts.sample_template(*batch.shape))
+    return stepper, sample
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. networks.hidden_dim=128")
+    args = parser.parse_args()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        base = compose("config", overrides=args.overrides)
+        mist = compose("config", overrides=[*args.overrides, "mist.enabled=true"])
+    B, T = base.replay_buffer.batch_size, base.replay_buffer.seq_len
+    env = build_env(base, num_envs=B, seed=0)
+    batch = env.rollout(T)
+    steppers = {"baseline": make(base, env, batch), "mist": make(mist, env, batch)}
+    steppers["mist"][0].loss_module.structure_loss.set_progress(0.5)  # every term active
+    times = {name: [] for name in steppers}
+    for i in range(args.repeats + 3):
+        for name, (stepper, sample) in steppers.items():
+            start = time.perf_counter()
+            stepper.step(None, sample.clone())
+            if i >= 3:  # warm-up
+                times[name].append(time.perf_counter() - start)
+    mist_s, baseline_s = statistics.median(times["mist"]), statistics.median(times["baseline"])
+    print(json.dumps({"benchmark": "update_cost", "batch": B, "seq_len": T, "repeats": args.repeats,
+                      "mist_s": round(mist_s, 4), "baseline_s": round(baseline_s, 4),
+                      "ratio": round(mist_s / baseline_s, 3), "torch_threads": torch.get_num_threads()}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,275 @@
+"""MIST structure objectives: sufficiency (Eq. 2) and minimality (Eq. 3) over a gated mask.
+
+Paper symbols -> code:
+
+============================  ===========================================================
+``m (.) s_t``                 :class:`~mist_torchrl.structure.mask.GatedMask` on ``[state, belief]``
+``log p(r_t | m (.) s_t, a_t)``  masked reward head (two-hot, as DreamerV3's reward head)
+``MI(m (.) s_{1:T}, g)``        :class:`~mist_torchrl.structure.mine.MINE`; ``g`` = task
+                              descriptor, or the reward when the task has none (paper's fallback)
+``lambda_M ||m||_1``           relaxed gate L1, as a fraction of the masked coordinates
+``alpha_MI(t)``               cosine schedule, starting after ``schedule_start`` of training
+============================  ===========================================================
+
+Gradient flow (paper Table "gradient flow"): the structure losses read the
+posterior *detached* from the encoder and RSSM, and train only the mask, the
+masked reward head and MINE. MINE's statistics network maximises the DV bound
+at full weight from the first update (a max over ``T`` that points the same way
+as the mask's maximisation of MI, so one backward suffices), while the mask gets
+the MI gradient scaled by ``alpha_MI(t)`` through a copy of the statistics
+network with detached weights.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import nn
+from torch.func import functional_call
+from torchrl.modules import DreamerV3MLP, SymExpTwoHot
+from torchrl.objectives import DreamerV3Loss, LossModule, symlog
+
+from mist_torchrl import keys
+from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE, GatedMask
+from mist_torchrl.structure.mine import MINE
+
+__all__ = ["cosine_schedule", "MistStructure", "MaskedFeatures", "MistStructureLoss", "MistDreamerV3Loss"]
+
+
+def cosine_schedule(progress: float, start: float, end: float, *, delay: float = 0.0) -> float:
+    """Paper Eq. (mi-schedule): cosine from ``start`` to ``end`` over ``progress in [0, 1]``,
+    held at ``start`` for the first ``delay`` of training."""
+    if delay >= 1.0:
+        return start
+    t = min(max((progress - delay) / (1.0 - delay), 0.0), 1.0)
+    if end > start:
+        return start + 0.5 * (end - start) * (1.0 - math.cos(math.pi * t))
+    return end + 0.5 * (start - end) * (1.0 + math.cos(math.pi * t))
+
+
+class MistStructure(nn.Module):
+    """The structure-learning networks: gated mask, masked reward head and MINE.
+
+    Args (keyword-only):
+        state_dim, belief_dim: sizes of DreamerV3's ``state`` (z) and ``belief`` (h).
+        action_dim: action size (the masked reward head reads ``[m (.) s, a]``).
+        task_dim: size of the task descriptor (1 for the reward fallback).
+        cover: which part of the latent the mask covers: ``"both"``, ``"belief"`` or ``"state"``.
+        use_mask: ``False`` gives the "w/o mask" ablation: the gate is fixed open.
+        hidden_dim, mlp_layers, num_reward_bins: masked reward head sizes.
+        mine_hidden, mine_shuffles: MINE statistics-network width, marginal shuffles.
+        temperature: straight-through width of the gate.
+    """
+
+    def __init__(
+        self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 1, cover: str = "both",
+        use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
+        mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1,
+    ):
+        super().__init__()
+        dim = state_dim + belief_dim
+        active = torch.cat([torch.full((state_dim,), cover in ("both", "state")),
+                            torch.full((belief_dim,), cover in ("both", "belief"))])
+        if cover not in ("both", "belief", "state"):
+            raise ValueError(f"cover must be one of both, belief, state, got {cover!r}")
+        self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim))
+        self.use_mask = use_mask
+        self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
+        self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,
+                                        outscale=0.0)
+        self.two_hot = SymExpTwoHot(num_reward_bins)
+        self.mine = MINE(dim, task_dim, hidden=mine_hidden, num_shuffles=mine_shuffles)
+
+    def masked(self, state: torch.Tensor, belief: torch.Tensor, *, frozen: bool = False):
+        """``(masked latent [.., D], gate [.., D])``; ``frozen`` detaches the mask's parameters."""
+        latent = torch.cat([state, belief], -1)
+        if not frozen:
+            return self.mask(latent)
+        params = {k: v.detach() for k, v in self.mask.named_parameters()}
+        params.update(dict(self.mask.named_buffers()))
+        return functional_call(self.mask, params, (latent,))
+
+    def reward_logits(self, masked: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.reward_head(torch.cat([masked, action.to(masked.dtype)], -1))
+
+
+class MaskedFeatures(nn.Module):
+    """``(state, belief) -> (mist_state, mist_belief)`` with the mask's weights detached.
+
+    Put it in front of the actor and value so that they read only the MIST states while
+    RL gradients never reach the mask. The structure is held by reference, not as a
+    submodule: the actor / value (and the value loss's slow copy) do not own its weights.
+    """
+
+    def __init__(self, structure: MistStructure):
+        super().__init__()
+        self.__dict__["structure"] = structure
+
+    def forward(self, state: torch.Tensor, belief: torch.Tensor):
+        masked, _ = self.structure.masked(state, belief, frozen=True)
+        return masked[..., : self.structure.state_dim], masked[..., self.structure.state_dim:]
+
+
+class MaskedReward(nn.Module):
+    """Imagination reward from the masked reward head: ``(state, belief, action) -> reward``."""
+
+    def __init__(self, structure: MistStructure):
+        super().__init__()
+        self.__dict__["structure"] = structure
+
+    def forward(self, state, belief, action):
+        masked, _ = self.structure.masked(state, belief, frozen=True)
+        logits = self.structure.reward_logits(masked, action)
+        return logits, self.structure.two_hot(logits)
+
+
+class MistStructureLoss(LossModule):
+    """Sufficiency + minimality over a :class:`MistStructure`, on detached posterior latents.
+
+    Args:
+        structure: the networks.
+
+    Keyword Args:
+        lambda_sufficiency: weight of the masked reward NLL (0: "w/o sufficiency").
+        mi_weight_start, mi_weight_end: cosine-scheduled weight of ``-MI`` on the mask (0: "w/o MI").
+        sparsity_start, sparsity_end: cosine-scheduled weight of the gate L1 (fraction of coordinates).
+        schedule_start: fraction of training before the schedules move (paper: 0.1).
+        task_key: key of the task descriptor; ``None`` uses the reward (paper's fallback).
+
+    ``forward(td)`` reads ``state``, ``belief`` (``[B, T, .]``), ``action`` and ``reward`` and returns
+    ``loss_mist_sufficiency``, ``loss_mist_mi`` (statistics network + mask), ``loss_mist_sparsity``
+    and detached diagnostics ``mist_mi_estimate``, ``mist_active_fraction``, ``mist_mi_weight``,
+    ``mist_sparsity_weight``. Call :meth:`set_progress` with the fraction of training done.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by the loss.
+
+        Attributes:
+            state (NestedKey): posterior stochastic latent z. Default ``("next", "state")``.
+            belief (NestedKey): posterior deterministic latent h. Default ``("next", "belief")``.
+            action (NestedKey): action a_t. Default ``"action"``.
+            reward (NestedKey): true reward r. Default ``("next", "reward")``.
+            task (NestedKey): task descriptor g (used when ``task_key`` is given). Default ``"task"``.
+        """
+
+        state: NestedKey = ("next", keys.STATE)
+        belief: NestedKey = ("next", keys.BELIEF)
+        action: NestedKey = keys.ACTION
+        reward: NestedKey = ("next", keys.REWARD)
+        task: NestedKey = "task"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self, structure: MistStructure, *, lambda_sufficiency: float = 1.0, mi_weight_start: float = 0.0,
+        mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
+        schedule_start: float = 0.1, use_task: bool = False,
+    ):
+        super().__init__()
+        for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
+                            ("mi_weight_end", mi_weight_end), ("sparsity_start", sparsity_start),
+                            ("sparsity_end", sparsity_end)):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not 0.0 <= schedule_start < 1.0:
+            raise ValueError(f"schedule_start must be in [0, 1), got {schedule_start!r}")
+        self.structure = structure
+        self.lambda_sufficiency = lambda_sufficiency
+        self.mi_weights = (mi_weight_start, mi_weight_end)
+        self.sparsity_weights = (sparsity_start, sparsity_end)
+        self.schedule_start = schedule_start
+        self.use_task = use_task
+        self.register_buffer("progress", torch.zeros(()))
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def set_progress(self, fraction: float) -> None:
+        self.progress.fill_(min(max(float(fraction), 0.0), 1.0))
+
+    def weights(self) -> tuple[float, float]:
+        p = float(self.progress)
+        return (cosine_schedule(p, *self.mi_weights, delay=self.schedule_start),
+                cosine_schedule(p, *self.sparsity_weights, delay=self.schedule_start))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        s = self.structure
+        state = tensordict.get(self.tensor_keys.state).detach()
+        belief = tensordict.get(self.tensor_keys.belief).detach()
+        action = tensordict.get(self.tensor_keys.action).detach()
+        reward = tensordict.get(self.tensor_keys.reward).detach()
+        mi_weight, sparsity_weight = self.weights()
+        masked, gate = s.masked(state, belief)
+        out = {}
+        sufficiency = s.two_hot.loss(s.reward_logits(masked, action), reward).mean()
+        out["loss_mist_sufficiency"] = self.lambda_sufficiency * sufficiency
+        task = tensordict.get(self.tensor_keys.task).detach() if self.use_task else symlog(reward)
+        x = masked.reshape(-1, masked.shape[-1])
+        y = task.reshape(x.shape[0], -1).to(x.dtype)
+        surrogate, estimate = s.mine(x.detach(), y)  # trains T at full weight
+        loss_mi = -surrogate
+        if mi_weight > 0 and s.use_mask:
+            params = {k: v.detach() for k, v in s.mine.named_parameters()}
+            params.update(dict(s.mine.named_buffers()))
+            was_training = s.mine.training
+            s.mine.eval()  # the EMA is updated once per step, by the statistics term above
+            mask_surrogate, _ = functional_call(s.mine, params, (x, y))
+            s.mine.train(was_training)
+            loss_mi = loss_mi - mi_weight * mask_surrogate
+        out["loss_mist_mi"] = loss_mi
+        out["loss_mist_sparsity"] = sparsity_weight * s.mask.sparsity(torch.cat([state, belief], -1)) / max(
+            int(s.mask.active.sum()), 1)
+        active = gate[..., s.mask.active]
+        out.update(
+            mist_mi_estimate=estimate,
+            mist_sufficiency=sufficiency.detach(),
+            mist_active_fraction=active.mean().detach() if active.numel() else gate.new_ones(()),
+            mist_mi_weight=torch.tensor(mi_weight),
+            mist_sparsity_weight=torch.tensor(sparsity_weight),
+        )
+        return TensorDict(out, [])
+
+
+class MistDreamerV3Loss(DreamerV3Loss):
+    """:class:`~torchrl.objectives.DreamerV3Loss` plus the MIST structure terms, in one objective.
+
+    The structure loss reads the detached posterior that ``DreamerV3Loss`` already returns
+    under ``replay_context``, with the sample's actions and rewards, so the world model runs
+    once and ``DreamerV3OptimizationStepper`` still does one backward over every ``loss_*``.
+    """
+
+    def __init__(self, model_loss, actor_loss, value_loss, structure_loss: MistStructureLoss, **kwargs):
+        super().__init__(model_loss, actor_loss, value_loss, **kwargs)
+        self.structure_loss = structure_loss
+
+    def forward(self, sample: TensorDictBase) -> TensorDictBase:
+        result = super().forward(sample)
+        context = result.get(self.tensor_keys.replay_context)
+        keys_ = self.structure_loss.tensor_keys
+        inputs = TensorDict(
+            {
+                keys_.state: context.get(self.tensor_keys.state),
+                keys_.belief: context.get(self.tensor_keys.belief),
+                keys_.action: sample.get(keys_.action),
+                keys_.reward: sample.get(keys_.reward),
+            },
+            sample.batch_size,
+        )
+        if self.structure_loss.use_task:
+            inputs.set(keys_.task, sample.get(keys_.task))
+        result.update(self.structure_loss(inputs))
+        return result
+
+
+def masked_policy_modules(structure: MistStructure) -> TensorDictModule:
+    """``TensorDictModule`` writing ``mist_state`` / ``mist_belief`` from ``state`` / ``belief``."""
+    return TensorDictModule(MaskedFeatures(structure), in_keys=[keys.STATE, keys.BELIEF],
+                            out_keys=[MASKED_STATE, MASKED_BELIEF])

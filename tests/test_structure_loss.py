@@ -1,0 +1,127 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.modules import DreamerV3MLP, RSSMPosteriorV3, RSSMPriorV3, RSSMRolloutV3, SymExpTwoHot
+from torchrl.objectives import DreamerV3ModelLoss
+
+from mist_torchrl.envs import make_env
+from mist_torchrl.structure import MaskedFeatures, MistStructure, MistStructureLoss, cosine_schedule
+from mist_torchrl.world_model import make_dreamer_v3
+
+
+def test_cosine_schedule_matches_paper():
+    assert cosine_schedule(0.05, 0.0, 1.0, delay=0.1) == 0.0
+    assert cosine_schedule(1.0, 0.0, 1.0, delay=0.1) == pytest.approx(1.0)
+    assert cosine_schedule(0.55, 0.0, 1.0, delay=0.1) == pytest.approx(0.5)
+    assert cosine_schedule(0.5, 1.0, 0.2) == pytest.approx(0.6)  # decreasing branch
+    values = [cosine_schedule(p / 20, 0.0, 2.0, delay=0.1) for p in range(21)]
+    assert values == sorted(values)
+
+
+def test_stock_torchrl_dreamer_plus_mist_loss_in_a_few_lines():
+    """A TorchRL user's DreamerV3 world model, plus the MIST structure loss."""
+    S, H, E, A = 16, 8, 8, 2
+    prior = RSSMPriorV3(action_shape=(A,), hidden_dim=8, rnn_hidden_dim=H, num_categoricals=4, num_classes=4,
+                        action_dim=A)
+    posterior = RSSMPosteriorV3(hidden_dim=8, rnn_hidden_dim=H, num_categoricals=4, num_classes=4, obs_embed_dim=E)
+    encoder = torch.nn.Linear(5, E)
+    world_model = TensorDictSequential(
+        TensorDictModule(encoder, in_keys=[("next", "observation")], out_keys=[("next", "encoded_latents")]),
+        RSSMRolloutV3(
+            TensorDictModule(prior, in_keys=["state", "belief", "action"],
+                             out_keys=[("next", "prior_logits"), ("next", "state"), ("next", "belief")]),
+            TensorDictModule(posterior, in_keys=[("next", "belief"), ("next", "encoded_latents")],
+                             out_keys=[("next", "posterior_logits"), ("next", "state")]),
+        ),
+        TensorDictModule(DreamerV3MLP(S + H, 5, depth=1, num_cells=8), in_keys=[("next", "state"), ("next", "belief")],
+                         out_keys=[("next", "reco_pixels")]),
+        TensorDictModule(DreamerV3MLP(S + H, 255, depth=1, num_cells=8), in_keys=[("next", "state"), ("next", "belief")],
+                         out_keys=[("next", "reward_logits")]),
+        TensorDictModule(SymExpTwoHot(255), in_keys=[("next", "reward_logits")], out_keys=[("next", "reward")]),
+    )
+    model_loss = DreamerV3ModelLoss(world_model)
+    model_loss.set_keys(pixels="observation")
+    sample = TensorDict({"state": torch.zeros(3, 6, S), "belief": torch.zeros(3, 6, H), "action": torch.randn(3, 6, A),
+                         "next": {"observation": torch.randn(3, 6, 5), "reward": torch.randn(3, 6, 1)}}, [3, 6])
+
+    # --- the few lines a user adds ---
+    structure = MistStructure(state_dim=S, belief_dim=H, action_dim=A, hidden_dim=16)
+    mist_loss = MistStructureLoss(structure)
+    mist_loss.set_keys(reward=("next", "true_reward"))  # DreamerV3ModelLoss keeps the true reward there
+    mist_loss.set_progress(0.5)
+    model_terms, posterior = model_loss(sample)
+    mist_terms = mist_loss(posterior)
+    # ---------------------------------
+
+    structure_total = sum(v for k, v in mist_terms.items() if k.startswith("loss_"))
+    structure_total.backward()
+    assert structure.mask.b_gate.grad is not None and structure.mask.b_gate.grad.abs().sum() > 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in structure.mine.parameters())
+    assert all(p.grad is None for p in encoder.parameters())  # structure losses never reach the encoder
+    assert all(p.grad is None for p in prior.parameters())
+    assert set(mist_terms.keys()) >= {"loss_mist_sufficiency", "loss_mist_mi", "loss_mist_sparsity",
+                                      "mist_mi_estimate", "mist_active_fraction"}
+    with pytest.raises(ValueError):
+        mist_loss.set_keys(rewrd="x")
+
+
+def _synthetic(n=2048):
+    latent = torch.randn(n, 1, 6)
+    reward = -(latent[..., 0:1] - latent[..., 1:2]).abs()  # reads coordinates 0 and 1 only
+    return TensorDict({("next", "state"): latent[..., :3], ("next", "belief"): latent[..., 3:],
+                       "action": torch.zeros(n, 1, 1), ("next", "reward"): reward}, [n, 1])
+
+
+def test_mask_keeps_reward_coordinates_and_drops_distractors():
+    torch.manual_seed(0)
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, hidden_dim=64, mine_hidden=32)
+    loss = MistStructureLoss(structure, mi_weight_end=0.0, sparsity_end=0.5, schedule_start=0.0)
+    opt = torch.optim.Adam(structure.parameters(), lr=3e-3)
+    for step in range(600):
+        loss.set_progress(step / 600)
+        batch = _synthetic(256)
+        terms = loss(batch)
+        opt.zero_grad()
+        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
+        opt.step()
+    batch = _synthetic(4096)
+    _, gate = structure.masked(batch["next", "state"], batch["next", "belief"])
+    open_fraction = gate.reshape(-1, 6).mean(0)
+    assert (open_fraction[:2] > 0.8).all(), open_fraction  # the gate also reads |s|: small values close it
+    assert (open_fraction[2:] < 0.15).all(), open_fraction
+
+
+def test_ablation_switches():
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, use_mask=False)
+    batch = _synthetic(32)
+    masked, gate = structure.masked(batch["next", "state"], batch["next", "belief"])
+    assert torch.equal(masked, torch.cat([batch["next", "state"], batch["next", "belief"]], -1))
+    assert (gate == 1).all()
+    terms = MistStructureLoss(structure, lambda_sufficiency=0.0)(batch)
+    assert terms["loss_mist_sufficiency"] == 0 and terms["loss_mist_sparsity"] == 0
+    with pytest.raises(ValueError, match="lambda_sufficiency"):
+        MistStructureLoss(structure, lambda_sufficiency=-1.0)
+    with pytest.raises(ValueError, match="cover must be one of"):
+        MistStructure(state_dim=3, belief_dim=3, action_dim=1, cover="z")
+
+
+def test_policy_and_value_read_only_masked_latent_and_never_train_the_mask():
+    env = make_env("factored", task="default", num_envs=1)
+    structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16)
+    parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, hidden_dim=16,
+                            rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
+                            imagination_horizon=3, structure_loss=MistStructureLoss(structure))
+    assert isinstance(parts.actor[0].module, MaskedFeatures)
+    assert parts.actor[1].in_keys == ["mist_state", "mist_belief"]
+    assert not any(p is structure.mask.b_gate for p in parts.actor.parameters())
+    with torch.no_grad():
+        structure.mask.b_gate.fill_(-10.0)  # close every gate: the actor must then ignore the latent
+    td = TensorDict({"state": torch.randn(5, 16), "belief": torch.randn(5, 16)}, [5])
+    parts.actor(td)
+    assert torch.allclose(td["loc"], td["loc"][:1].expand_as(td["loc"]))
+    actor_terms, _ = parts.loss.actor_loss(TensorDict({"state": torch.randn(4, 16), "belief": torch.randn(4, 16)}, [4]))
+    actor_terms["loss_actor"].backward()
+    assert structure.mask.b_gate.grad is None
