@@ -172,3 +172,18 @@ def test_default_run_beats_random(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out.read_text())
     assert result["normalized_return"] > 0.5, result
+
+
+def test_mist_debug_fills_structure_keys_and_plots(tmp_path):
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", "mist.enabled=true", f"eval.out={out}", "logger.backend=none")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    names = {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
+    assert set(result["factor_r2_masked"]) == names and set(result["factor_r2_full"]) == names
+    assert 0.0 <= result["mask_f1"] <= 1.0 and set(result["kept_factors"]) <= names
+    assert 0 <= result["mask_active_dims"] <= result["latent_dims"]
+    assert result["mist"]["enabled"] is True
+    assert "mask F1" in proc.stdout
+    for plot in ("r2_matrix.png", "active_gates.png", "eval_return.png"):
+        assert (tmp_path / "run" / plot).stat().st_size > 0
