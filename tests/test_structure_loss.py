@@ -125,3 +125,18 @@ def test_policy_and_value_read_only_masked_latent_and_never_train_the_mask():
     actor_terms, _ = parts.loss.actor_loss(TensorDict({"state": torch.randn(4, 16), "belief": torch.randn(4, 16)}, [4]))
     actor_terms["loss_actor"].backward()
     assert structure.mask.b_gate.grad is None
+
+
+def test_imagination_reward_is_read_only_for_the_actor():
+    env = make_env("factored", task="default", num_envs=1)
+    structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16)
+    with torch.no_grad():
+        for p in structure.reward_head.parameters():
+            p.normal_(0, 0.1)
+    parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, hidden_dim=16,
+                            rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
+                            imagination_horizon=3, structure_loss=MistStructureLoss(structure))
+    actor_terms, _ = parts.loss.actor_loss(TensorDict({"state": torch.randn(4, 16), "belief": torch.randn(4, 16)}, [4]))
+    actor_terms["loss_actor"].backward()
+    assert all(p.grad is None for p in structure.reward_head.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in parts.actor.parameters())

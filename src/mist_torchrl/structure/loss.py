@@ -52,6 +52,15 @@ def cosine_schedule(progress: float, start: float, end: float, *, delay: float =
     return end + 0.5 * (start - end) * (1.0 + math.cos(math.pi * t))
 
 
+def _call(module: nn.Module, args: tuple, *, frozen: bool):
+    """Run ``module``; with ``frozen`` its parameters are detached (a read-only view)."""
+    if not frozen:
+        return module(*args)
+    params = {k: v.detach() for k, v in module.named_parameters()}
+    params.update(dict(module.named_buffers()))
+    return functional_call(module, params, args)
+
+
 class MistStructure(nn.Module):
     """The structure-learning networks: gated mask, masked reward head and MINE.
 
@@ -88,14 +97,11 @@ class MistStructure(nn.Module):
     def masked(self, state: torch.Tensor, belief: torch.Tensor, *, frozen: bool = False):
         """``(masked latent [.., D], gate [.., D])``; ``frozen`` detaches the mask's parameters."""
         latent = torch.cat([state, belief], -1)
-        if not frozen:
-            return self.mask(latent)
-        params = {k: v.detach() for k, v in self.mask.named_parameters()}
-        params.update(dict(self.mask.named_buffers()))
-        return functional_call(self.mask, params, (latent,))
+        return _call(self.mask, (latent,), frozen=frozen)
 
-    def reward_logits(self, masked: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.reward_head(torch.cat([masked, action.to(masked.dtype)], -1))
+    def reward_logits(self, masked: torch.Tensor, action: torch.Tensor, *, frozen: bool = False) -> torch.Tensor:
+        """Masked reward head logits; ``frozen`` detaches its parameters (gradients still reach the inputs)."""
+        return _call(self.reward_head, (torch.cat([masked, action.to(masked.dtype)], -1),), frozen=frozen)
 
 
 class MaskedFeatures(nn.Module):
@@ -116,7 +122,12 @@ class MaskedFeatures(nn.Module):
 
 
 class MaskedReward(nn.Module):
-    """Imagination reward from the masked reward head: ``(state, belief, action) -> reward``."""
+    """Imagination reward from the masked reward head: ``(state, belief, action) -> reward``.
+
+    Mask and head weights are read-only here: the actor's imagined returns must not train
+    the reward model (``hold_out_net`` of the imagination env cannot see these weights,
+    which the structure owns).
+    """
 
     def __init__(self, structure: MistStructure):
         super().__init__()
@@ -124,7 +135,7 @@ class MaskedReward(nn.Module):
 
     def forward(self, state, belief, action):
         masked, _ = self.structure.masked(state, belief, frozen=True)
-        logits = self.structure.reward_logits(masked, action)
+        logits = self.structure.reward_logits(masked, action, frozen=True)
         return logits, self.structure.two_hot(logits)
 
 
@@ -217,11 +228,9 @@ class MistStructureLoss(LossModule):
         surrogate, estimate = s.mine(x.detach(), y)  # trains T at full weight
         loss_mi = -surrogate
         if mi_weight > 0 and s.use_mask:
-            params = {k: v.detach() for k, v in s.mine.named_parameters()}
-            params.update(dict(s.mine.named_buffers()))
             was_training = s.mine.training
             s.mine.eval()  # the EMA is updated once per step, by the statistics term above
-            mask_surrogate, _ = functional_call(s.mine, params, (x, y))
+            mask_surrogate, _ = _call(s.mine, (x, y), frozen=True)
             s.mine.train(was_training)
             loss_mi = loss_mi - mi_weight * mask_surrogate
         out["loss_mist_mi"] = loss_mi
