@@ -118,6 +118,7 @@ def validate_config(cfg: DictConfig) -> None:
         _need(isinstance(OmegaConf.select(cfg, key), bool), key, OmegaConf.select(cfg, key), "valid choices: true, false")
     _need(cfg.mist.cover in ("both", "belief", "state"), "mist.cover", cfg.mist.cover,
           "valid choices: both, belief, state")
+    _need(cfg.mist.gate in ("paper", "coordinate"), "mist.gate", cfg.mist.gate, "valid choices: paper, coordinate")
     for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
         _number(cfg, key, 0.0)
     _number(cfg, "mist.schedule_start", 0.0, 0.99)
@@ -203,6 +204,7 @@ def build_structure_loss(cfg: DictConfig, env):
         use_mask=m.mask,
         hidden_dim=n.hidden_dim,
         mine_hidden=m.mine_hidden,
+        gate=m.gate,
     )
     return MistStructureLoss(
         structure,

@@ -119,3 +119,28 @@ def test_probe_r2_separates_encoded_from_absent_factors():
     r2 = probe_r2(latent, factors, names=["a", "b", "c"], steps=600)
     assert r2["a"] > 0.9 and r2["b"] > 0.9 and r2["c"] < 0.1
     assert probe_r2(latent[:, :0], factors, names=["a", "b", "c"]) == {"a": 0.0, "b": 0.0, "c": 0.0}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("d, rho", [(1, 0.5), (1, 0.9), (5, 0.5), (5, 0.9), (10, 0.5)])
+def test_mine_within_five_percent_on_standard_grid(d, rho):
+    """The issue's protocol: 2x256 ELU, Adam 5e-4, batch 4096, 2000 steps, 100k evaluation samples."""
+    import sys
+
+    from conftest import ROOT
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from mine_gaussians import run_case
+
+    result = run_case(d, rho, batch=4096, steps=2000, lr=5e-4, shuffles=1, eval_samples=100_000, seed=0)
+    assert abs(result["rel_error"]) < 0.05, result
+
+
+def test_coordinate_gate_ignores_the_input():
+    mask = GatedMask(3, gate="coordinate")
+    with torch.no_grad():
+        mask.b_gate.copy_(torch.tensor([0.5, -0.5, 0.5]))
+    _, gate = mask(torch.tensor([[0.0, 5.0, -3.0], [9.0, 0.1, 0.0]]))
+    assert gate.tolist() == [[1.0, 0.0, 1.0], [1.0, 0.0, 1.0]]
+    with pytest.raises(ValueError, match="gate must be"):
+        GatedMask(3, gate="soft")

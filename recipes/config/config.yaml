@@ -14,6 +14,7 @@ mist:
   enabled: false        # the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
   mask: true            # false: "w/o mask" ablation (gate fixed open, policy sees the full latent)
   cover: both           # latent part the mask covers: both | belief | state
+  gate: paper           # paper: 1(|s| + b_gate > 0) (Appendix D.1); coordinate: 1(b_gate > 0), input-independent
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
   mi_weight: 0.1        # final weight of -MI(masked latent, task descriptor) on the mask (0: "w/o MI")
   sparsity: 1.0         # final weight of the gate L1 (as a fraction of masked coordinates)

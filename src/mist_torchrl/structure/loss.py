@@ -73,12 +73,14 @@ class MistStructure(nn.Module):
         hidden_dim, mlp_layers, num_reward_bins: masked reward head sizes.
         mine_hidden, mine_shuffles: MINE statistics-network width, marginal shuffles.
         temperature: straight-through width of the gate.
+        gate: ``"paper"`` (``1(|s| + b_gate > 0)``) or ``"coordinate"`` (``1(b_gate > 0)``), see
+            :class:`~mist_torchrl.structure.mask.GatedMask`.
     """
 
     def __init__(
         self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 1, cover: str = "both",
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
-        mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1,
+        mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
     ):
         super().__init__()
         dim = state_dim + belief_dim
@@ -86,7 +88,7 @@ class MistStructure(nn.Module):
                             torch.full((belief_dim,), cover in ("both", "belief"))])
         if cover not in ("both", "belief", "state"):
             raise ValueError(f"cover must be one of both, belief, state, got {cover!r}")
-        self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim))
+        self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate)
         self.use_mask = use_mask
         self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
         self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,

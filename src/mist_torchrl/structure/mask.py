@@ -63,6 +63,9 @@ class GatedMask(nn.Module):
         init_open (float): initial ``b_gate`` (positive: every gate starts open). Default: 1.0.
         active (Tensor, optional): boolean ``[dim]``; coordinates outside it are passed through
             unmasked (gate fixed to 1) and never counted. Default: all coordinates are masked.
+        gate (str): ``"paper"``: ``1(|s| + b_gate > 0)``, as in Appendix D.1 (the gate of a
+            coordinate opens whenever ``|s|`` is large enough); ``"coordinate"``: ``1(b_gate > 0)``,
+            one open/closed decision per coordinate, independent of the input. Default: ``"paper"``.
 
     Examples:
         >>> mask = GatedMask(4)
@@ -72,8 +75,11 @@ class GatedMask(nn.Module):
     """
 
     def __init__(self, dim: int, *, temperature: float = 0.1, init_open: float = 1.0,
-                 active: torch.Tensor | None = None):
+                 active: torch.Tensor | None = None, gate: str = "paper"):
         super().__init__()
+        if gate not in ("paper", "coordinate"):
+            raise ValueError(f"gate must be 'paper' or 'coordinate', got {gate!r}")
+        self.gate = gate
         if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
             raise ValueError(f"dim must be a positive integer, got {dim!r}")
         if not temperature > 0:
@@ -86,6 +92,8 @@ class GatedMask(nn.Module):
         self.register_buffer("active", active)
 
     def pre_gate(self, latent: torch.Tensor) -> torch.Tensor:
+        if self.gate == "coordinate":
+            return self.b_gate.expand_as(latent)
         return latent.abs() + self.b_gate
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
