@@ -18,9 +18,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
-from hydra import compose, initialize_config_dir  # noqa: E402
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env  # noqa: E402
-from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper, DreamerV3Optimizer  # noqa: E402
+from hydra import compose, initialize_config_dir
+from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env
+from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
 
 def make(cfg, env, batch):

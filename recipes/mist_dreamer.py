@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mist_dreamer_utils import (  # noqa: E402
+from mist_dreamer_utils import (
     ConfigError,
     build_agent,
     build_collector,
@@ -48,14 +48,14 @@ from mist_dreamer_utils import (  # noqa: E402
     validate_config,
     write_json,
 )
-from torchrl.trainers.algorithms.dreamer_v3 import (  # noqa: E402
+from torchrl.trainers.algorithms.dreamer_v3 import (
     DreamerV3OptimizationStepper,
     DreamerV3Optimizer,
     DreamerV3UpdateRatio,
 )
 
-from mist_torchrl.evaluation import OraclePolicy, average_return  # noqa: E402
-from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2  # noqa: E402
+from mist_torchrl.evaluation import OraclePolicy, average_return
+from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2
 
 EVAL_SEED_OFFSET = 10_000
 

@@ -4,12 +4,11 @@ import sys
 
 import pytest
 import torch
+from conftest import ROOT
 from torchrl.envs.utils import check_env_specs
 
 from mist_torchrl.envs import FactoredPOMDPEnv, SpecError, builtin_specs, load_spec, make_env
 from mist_torchrl.evaluation import OraclePolicy, average_return
-
-from conftest import ROOT
 
 CHAIN_SPEC = {
     # velocity drives agent; push drives velocity (two steps from the reward: not in MIST)

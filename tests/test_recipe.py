@@ -7,7 +7,6 @@ import sys
 
 import pytest
 import torch
-
 from conftest import ROOT
 
 RECIPE = ROOT / "recipes" / "mist_dreamer.py"

@@ -16,7 +16,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mist_torchrl import keys
 
-__all__ = ["probe_r2", "collect_latents", "kept_factors", "f1_score"]
+__all__ = ["collect_latents", "f1_score", "kept_factors", "probe_r2"]
 
 
 def probe_r2(

@@ -5,10 +5,10 @@ from mist_torchrl.envs.make import SUITES, add_recurrent_primer, make_env
 from mist_torchrl.envs.spec import FactoredSpec, SpecError, builtin_specs, load_spec, mist_set
 
 __all__ = [
+    "SUITES",
     "FactoredPOMDPEnv",
     "FactoredSpec",
     "SpecError",
-    "SUITES",
     "add_recurrent_primer",
     "builtin_specs",
     "load_spec",

@@ -22,8 +22,8 @@ Ground truth is written under ``"state_factors"`` (the agent never reads it);
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import torch
 from tensordict import TensorDict, TensorDictBase

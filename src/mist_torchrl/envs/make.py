@@ -12,7 +12,7 @@ from mist_torchrl import keys
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
 from mist_torchrl.envs.spec import builtin_specs
 
-__all__ = ["SUITES", "make_env", "add_recurrent_primer"]
+__all__ = ["SUITES", "add_recurrent_primer", "make_env"]
 
 #: Suites the recipe knows, by ``env=<suite>`` name.
 SUITES = ("factored",)

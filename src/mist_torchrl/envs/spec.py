@@ -27,19 +27,20 @@ per step for factors that are their own parent, default 0.1), ``init``
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import yaml
 
 __all__ = [
-    "SpecError",
     "FactorSpec",
     "FactoredSpec",
-    "load_spec",
+    "SpecError",
     "builtin_specs",
+    "load_spec",
     "mist_set",
 ]
 

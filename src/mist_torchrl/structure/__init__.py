@@ -11,12 +11,12 @@ from mist_torchrl.structure.mask import MASK_GATE, MASKED_BELIEF, MASKED_STATE, 
 from mist_torchrl.structure.mine import MINE, MINEStatistics, gaussian_mi
 
 __all__ = [
-    "GatedMask",
-    "GatedMaskModule",
-    "MASK_GATE",
     "MASKED_BELIEF",
     "MASKED_STATE",
+    "MASK_GATE",
     "MINE",
+    "GatedMask",
+    "GatedMaskModule",
     "MINEStatistics",
     "MaskedFeatures",
     "MistDreamerV3Loss",

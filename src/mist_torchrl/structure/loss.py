@@ -38,7 +38,7 @@ from mist_torchrl import keys
 from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE, GatedMask
 from mist_torchrl.structure.mine import MINE
 
-__all__ = ["cosine_schedule", "MistStructure", "MaskedFeatures", "MistStructureLoss", "MistDreamerV3Loss"]
+__all__ = ["MaskedFeatures", "MistDreamerV3Loss", "MistStructure", "MistStructureLoss", "cosine_schedule"]
 
 
 def cosine_schedule(progress: float, start: float, end: float, *, delay: float = 0.0) -> float:

@@ -30,7 +30,7 @@ from torch import nn
 
 from mist_torchrl import keys
 
-__all__ = ["GatedMask", "GatedMaskModule", "MASKED_STATE", "MASKED_BELIEF", "MASK_GATE"]
+__all__ = ["MASKED_BELIEF", "MASKED_STATE", "MASK_GATE", "GatedMask", "GatedMaskModule"]
 
 MASKED_STATE = "mist_state"
 MASKED_BELIEF = "mist_belief"

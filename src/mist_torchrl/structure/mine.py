@@ -27,7 +27,7 @@ import math
 import torch
 from torch import nn
 
-__all__ = ["MINEStatistics", "MINE", "gaussian_mi"]
+__all__ = ["MINE", "MINEStatistics", "gaussian_mi"]
 
 
 def gaussian_mi(dim: int, rho: float) -> float:

@@ -60,7 +60,7 @@ from torchrl.objectives.utils import SoftUpdate, ValueEstimators
 
 from mist_torchrl import keys
 
-__all__ = ["VectorEncoder", "DreamerActorNet", "FirstObservationPosterior", "DreamerV3Parts", "make_dreamer_v3"]
+__all__ = ["DreamerActorNet", "DreamerV3Parts", "FirstObservationPosterior", "VectorEncoder", "make_dreamer_v3"]
 
 
 class VectorEncoder(nn.Module):
@@ -263,7 +263,7 @@ def make_dreamer_v3(
     reward_decoder = SymExpTwoHot(num_reward_bins)
     continuation_net = DreamerV3MLP(feat_dim, 1, **{**mlp, "depth": 1})
 
-    nxt = lambda k: ("next", k)  # noqa: E731
+    nxt = lambda k: ("next", k)
     rollout = RSSMRolloutV3(
         TensorDictModule(
             prior_net,
