@@ -35,7 +35,7 @@ from torchrl.modules import DreamerV3MLP, SymExpTwoHot
 from torchrl.objectives import DreamerV3Loss, LossModule, symlog
 
 from mist_torchrl import keys
-from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE, GatedMask
+from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE, GatedMask, cover_mask
 from mist_torchrl.structure.mine import MINE
 
 __all__ = ["MaskedFeatures", "MistDreamerV3Loss", "MistStructure", "MistStructureLoss", "cosine_schedule"]
@@ -84,10 +84,7 @@ class MistStructure(nn.Module):
     ):
         super().__init__()
         dim = state_dim + belief_dim
-        active = torch.cat([torch.full((state_dim,), cover in ("both", "state")),
-                            torch.full((belief_dim,), cover in ("both", "belief"))])
-        if cover not in ("both", "belief", "state"):
-            raise ValueError(f"cover must be one of both, belief, state, got {cover!r}")
+        active = cover_mask(state_dim, belief_dim, cover)
         self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate)
         self.use_mask = use_mask
         self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
@@ -280,7 +277,7 @@ class MistDreamerV3Loss(DreamerV3Loss):
         return result
 
 
-def masked_policy_modules(structure: MistStructure) -> TensorDictModule:
+def masked_features_module(structure: MistStructure) -> TensorDictModule:
     """``TensorDictModule`` writing ``mist_state`` / ``mist_belief`` from ``state`` / ``belief``."""
     return TensorDictModule(MaskedFeatures(structure), in_keys=[keys.STATE, keys.BELIEF],
                             out_keys=[MASKED_STATE, MASKED_BELIEF])

@@ -38,6 +38,14 @@ MASK_GATE = "mask_gate"
 _COVERS = ("both", "belief", "state")
 
 
+def cover_mask(state_dim: int, belief_dim: int, cover: str) -> torch.Tensor:
+    """Boolean ``[state_dim + belief_dim]``: the coordinates of ``[state, belief]`` the mask covers."""
+    if cover not in _COVERS:
+        raise ValueError(f"cover must be one of {', '.join(_COVERS)}, got {cover!r}")
+    return torch.cat([torch.full((state_dim,), cover in ("both", "state")),
+                      torch.full((belief_dim,), cover in ("both", "belief"))])
+
+
 class _StraightThroughStep(torch.autograd.Function):
     @staticmethod
     def forward(ctx, pre: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -128,14 +136,12 @@ class GatedMaskModule(TensorDictModuleBase):
     def __init__(self, mask: GatedMask, *, state_dim: int, belief_dim: int, cover: str = "both",
                  state_key=keys.STATE, belief_key=keys.BELIEF):
         super().__init__()
-        if cover not in _COVERS:
-            raise ValueError(f"cover must be one of {', '.join(_COVERS)}, got {cover!r}")
+        active = cover_mask(state_dim, belief_dim, cover)
         if mask.b_gate.numel() != state_dim + belief_dim:
             raise ValueError(f"mask has {mask.b_gate.numel()} coordinates, expected state_dim + belief_dim = "
                              f"{state_dim + belief_dim}")
         with torch.no_grad():
-            mask.active.copy_(torch.cat([torch.full((state_dim,), cover in ("both", "state")),
-                                         torch.full((belief_dim,), cover in ("both", "belief"))]))
+            mask.active.copy_(active)
         self.mask, self.state_dim, self.cover = mask, state_dim, cover
         prefix = state_key[:-1] if isinstance(state_key, tuple) else ()
 

@@ -289,7 +289,7 @@ def make_dreamer_v3(
 
     structure = structure_loss.structure if structure_loss is not None else None
     if structure is not None:
-        from mist_torchrl.structure.loss import MaskedReward, masked_policy_modules
+        from mist_torchrl.structure.loss import MaskedReward, masked_features_module
         from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE
 
         if (structure.state_dim, structure.belief_dim, structure.action_dim) != (state_dim, rnn_hidden_dim, action_dim):
@@ -298,7 +298,7 @@ def make_dreamer_v3(
                 f"{structure.action_dim}) do not match the model ({state_dim}, {rnn_hidden_dim}, {action_dim})"
             )
         head_keys = [MASKED_STATE, MASKED_BELIEF]
-        prefix = [masked_policy_modules(structure)]
+        prefix = [masked_features_module(structure)]
     else:
         head_keys, prefix = [keys.STATE, keys.BELIEF], []
     actor = ProbabilisticTensorDictSequential(
