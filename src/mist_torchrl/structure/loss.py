@@ -16,13 +16,14 @@ posterior *detached* from the encoder and RSSM, and train only the mask, the
 masked reward head and MINE. MINE's statistics network maximises the DV bound
 at full weight from the first update (a max over ``T`` that points the same way
 as the mask's maximisation of MI, so one backward suffices), while the mask gets
-the MI gradient scaled by ``alpha_MI(t)`` through a copy of the statistics
-network with detached weights.
+the MI gradient of the same pass scaled by ``alpha_MI(t)`` (a gradient scale on
+the masked latent).
 """
 
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -30,7 +31,6 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
-from torch.func import functional_call
 from torchrl.modules import DreamerV3MLP, SymExpTwoHot
 from torchrl.objectives import DreamerV3Loss, LossModule, symlog
 
@@ -52,13 +52,28 @@ def cosine_schedule(progress: float, start: float, end: float, *, delay: float =
     return end + 0.5 * (start - end) * (1.0 + math.cos(math.pi * t))
 
 
-def _call(module: nn.Module, args: tuple, *, frozen: bool):
-    """Run ``module``; with ``frozen`` its parameters are detached (a read-only view)."""
-    if not frozen:
-        return module(*args)
-    params = {k: v.detach() for k, v in module.named_parameters()}
-    params.update(dict(module.named_buffers()))
-    return functional_call(module, params, args)
+@contextmanager
+def _read_only(*modules: nn.Module):
+    """Within the block, ops on the modules' parameters record no gradient for them.
+
+    Gradients still flow to the inputs. Cheaper than a ``functional_call`` on detached
+    copies (this runs at every imagination step); the same device as TorchRL's
+    ``hold_out_net``, for weights that the imagination env does not own.
+    """
+    params = [p for m in modules for p in m.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
+def _scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
+    """``x`` in the forward pass; its gradient multiplied by ``scale`` in the backward pass."""
+    detached = x.detach()
+    return detached + scale * (x - detached)
 
 
 class MistStructure(nn.Module):
@@ -94,13 +109,34 @@ class MistStructure(nn.Module):
         self.mine = MINE(dim, task_dim, hidden=mine_hidden, num_shuffles=mine_shuffles)
 
     def masked(self, state: torch.Tensor, belief: torch.Tensor, *, frozen: bool = False):
-        """``(masked latent [.., D], gate [.., D])``; ``frozen`` detaches the mask's parameters."""
-        latent = torch.cat([state, belief], -1)
-        return _call(self.mask, (latent,), frozen=frozen)
+        """``(masked latent [.., D], gate [.., D])``; ``frozen``: no gradient reaches the mask's weights.
+
+        Frozen calls on the very same ``state`` / ``belief`` tensors (unchanged since, same mask
+        weights, same grad mode) return the previous result: in imagination the masked reward
+        of step ``t`` and the actor at step ``t + 1`` read one latent, and mask it once.
+        """
+        if not frozen:
+            return self.mask(torch.cat([state, belief], -1))
+        if state.is_inference() or belief.is_inference():  # no version counter to check
+            with _read_only(self.mask):
+                return self.mask(torch.cat([state, belief], -1))
+        stamp = (state._version, belief._version, torch.is_grad_enabled(),
+                 *(p._version for p in self.mask.parameters()))
+        cached = self.__dict__.get("_frozen_cache")
+        if cached is not None and cached[0] is state and cached[1] is belief and cached[2] == stamp:
+            return cached[3]
+        with _read_only(self.mask):
+            out = self.mask(torch.cat([state, belief], -1))
+        self.__dict__["_frozen_cache"] = (state, belief, stamp, out)
+        return out
 
     def reward_logits(self, masked: torch.Tensor, action: torch.Tensor, *, frozen: bool = False) -> torch.Tensor:
-        """Masked reward head logits; ``frozen`` detaches its parameters (gradients still reach the inputs)."""
-        return _call(self.reward_head, (torch.cat([masked, action.to(masked.dtype)], -1),), frozen=frozen)
+        """Masked reward head logits; ``frozen``: no gradient reaches its weights (inputs still get one)."""
+        inputs = torch.cat([masked, action.to(masked.dtype)], -1)
+        if not frozen:
+            return self.reward_head(inputs)
+        with _read_only(self.reward_head):
+            return self.reward_head(inputs)
 
 
 class MaskedFeatures(nn.Module):
@@ -224,14 +260,12 @@ class MistStructureLoss(LossModule):
         task = tensordict.get(self.tensor_keys.task).detach() if self.use_task else symlog(reward)
         x = masked.reshape(-1, masked.shape[-1])
         y = task.reshape(x.shape[0], -1).to(x.dtype)
-        surrogate, estimate = s.mine(x.detach(), y)  # trains T at full weight
+        # One MINE pass: the statistics network gets the full gradient of the DV surrogate (its
+        # max over T), the mask gets it scaled by alpha_MI(t) (zero: no MI gradient on the mask).
+        mask_scale = mi_weight if s.use_mask else 0.0
+        x_in = _scale_grad(x, mask_scale) if mask_scale > 0 else x.detach()
+        surrogate, estimate = s.mine(x_in, y)
         loss_mi = -surrogate
-        if mi_weight > 0 and s.use_mask:
-            was_training = s.mine.training
-            s.mine.eval()  # the EMA is updated once per step, by the statistics term above
-            mask_surrogate, _ = _call(s.mine, (x, y), frozen=True)
-            s.mine.train(was_training)
-            loss_mi = loss_mi - mi_weight * mask_surrogate
         out["loss_mist_mi"] = loss_mi
         out["loss_mist_sparsity"] = sparsity_weight * s.mask.sparsity(torch.cat([state, belief], -1)) / max(
             int(s.mask.active.sum()), 1)

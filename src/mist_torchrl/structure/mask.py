@@ -106,10 +106,14 @@ class GatedMask(nn.Module):
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Return ``(masked latent, binary gate)``, both shaped like ``latent``."""
-        gate = _StraightThroughStep.apply(self.pre_gate(latent), self.temperature)
-        gate = torch.where(self.active, gate, torch.ones_like(gate))
-        magnitude = torch.where(self.active, torch.exp(self.r_mag) * latent + self.b_mag, latent)
-        return gate * magnitude, gate
+        # Uncovered coordinates: gate bias +inf (always open), magnitude the identity. Folding
+        # ``active`` into the per-coordinate parameters keeps the batch-sized work to a few ops.
+        bias = torch.where(self.active, self.b_gate, torch.full_like(self.b_gate, float("inf")))
+        scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
+        shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
+        pre = bias.expand_as(latent) if self.gate == "coordinate" else latent.abs() + bias
+        gate = _StraightThroughStep.apply(pre, self.temperature)
+        return gate * torch.addcmul(shift, latent, scale), gate
 
     def sparsity(self, latent: torch.Tensor) -> torch.Tensor:
         """Relaxed L1 of the gate: mean over the batch of ``sum sigmoid(pi / T)`` on active coordinates."""
