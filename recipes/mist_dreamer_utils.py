@@ -121,6 +121,7 @@ def validate_config(cfg: DictConfig) -> None:
     _need(cfg.mist.gate in ("paper", "coordinate"), "mist.gate", cfg.mist.gate, "valid choices: paper, coordinate")
     for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
         _number(cfg, key, 0.0)
+    _positive_int(cfg, "mist.sufficiency_horizon")
     _number(cfg, "mist.schedule_start", 0.0, 0.99)
     _number(cfg, "mist.lr", 0.0, 1.0, open_low=True)
     for key in ("collector.total_frames", "collector.num_envs", "collector.frames_per_batch",
@@ -205,6 +206,7 @@ def build_structure_loss(cfg: DictConfig, env):
         hidden_dim=n.hidden_dim,
         mine_hidden=m.mine_hidden,
         gate=m.gate,
+        masked_dynamics=m.sufficiency_horizon > 1,
     )
     return MistStructureLoss(
         structure,
@@ -212,6 +214,7 @@ def build_structure_loss(cfg: DictConfig, env):
         mi_weight_end=m.mi_weight,
         sparsity_end=m.sparsity,
         schedule_start=m.schedule_start,
+        sufficiency_horizon=m.sufficiency_horizon,
     )
 
 

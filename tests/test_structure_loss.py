@@ -93,6 +93,43 @@ def test_mask_keeps_reward_coordinates_and_drops_distractors():
     assert (open_fraction[2:] < 0.15).all(), open_fraction
 
 
+def _drifting(n=256, t=6):
+    """Reward r_t sits in coordinate 0; coordinate 1 is its per-sequence drift (r_{t+1} = r_t + v)."""
+    v = torch.rand(n, 1, 1) * 2 - 1
+    r0 = torch.randn(n, 1, 1)
+    reward = r0 + v * torch.arange(t).view(1, t, 1)
+    latent = torch.cat([reward, v.expand(n, t, 1), torch.randn(n, t, 4)], -1)
+    return TensorDict({("next", "state"): latent[..., :3], ("next", "belief"): latent[..., 3:],
+                       "action": torch.zeros(n, t, 1), ("next", "reward"): reward}, [n, t])
+
+
+def _open_after_training(horizon: int) -> torch.Tensor:
+    torch.manual_seed(0)
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, hidden_dim=64, mine_hidden=16,
+                              gate="coordinate", masked_dynamics=horizon > 1)
+    loss = MistStructureLoss(structure, mi_weight_end=0.0, sparsity_end=0.3, schedule_start=0.0,
+                             sufficiency_horizon=horizon)
+    opt = torch.optim.Adam(structure.parameters(), lr=3e-3)
+    for step in range(300):
+        loss.set_progress(step / 300)
+        terms = loss(_drifting(128))
+        opt.zero_grad()
+        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
+        opt.step()
+    return structure.mask.b_gate.detach() > 0
+
+
+def test_multi_step_sufficiency_keeps_what_moves_the_reward():
+    """One-step sufficiency is met by the coordinate holding the reward; rewards ahead need its drift."""
+    one_step, multi_step = _open_after_training(1), _open_after_training(3)
+    assert one_step[0] and not one_step[1:].any(), one_step
+    assert multi_step[:2].all() and not multi_step[2:].any(), multi_step
+    with pytest.raises(ValueError, match="masked_dynamics"):
+        MistStructureLoss(MistStructure(state_dim=3, belief_dim=3, action_dim=1), sufficiency_horizon=2)
+    with pytest.raises(ValueError, match="sufficiency_horizon"):
+        MistStructureLoss(MistStructure(state_dim=3, belief_dim=3, action_dim=1), sufficiency_horizon=0)
+
+
 def test_ablation_switches():
     structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, use_mask=False)
     batch = _synthetic(32)

@@ -16,6 +16,7 @@ mist:
   cover: both           # latent part the mask covers: both | belief | state
   gate: paper           # paper: 1(|s| + b_gate > 0) (Appendix D.1); coordinate: 1(b_gate > 0), input-independent
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
+  sufficiency_horizon: 1  # 1: Eq. 2 (same-step reward); H > 1: also the next H-1 rewards through masked dynamics
   mi_weight: 0.1        # final weight of -MI(masked latent, task descriptor) on the mask (0: "w/o MI")
   sparsity: 1.0         # final weight of the gate L1 (as a fraction of masked coordinates)
   schedule_start: 0.1   # fraction of training before the cosine schedules start

@@ -90,12 +90,15 @@ class MistStructure(nn.Module):
         temperature: straight-through width of the gate.
         gate: ``"paper"`` (``1(|s| + b_gate > 0)``) or ``"coordinate"`` (``1(b_gate > 0)``), see
             :class:`~mist_torchrl.structure.mask.GatedMask`.
+        masked_dynamics: add a residual one-step model in the masked space (``dynamics``), needed by
+            :class:`MistStructureLoss` with ``sufficiency_horizon > 1``.
     """
 
     def __init__(
         self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 1, cover: str = "both",
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
+        masked_dynamics: bool = False,
     ):
         super().__init__()
         dim = state_dim + belief_dim
@@ -107,6 +110,10 @@ class MistStructure(nn.Module):
                                         outscale=0.0)
         self.two_hot = SymExpTwoHot(num_reward_bins)
         self.mine = MINE(dim, task_dim, hidden=mine_hidden, num_shuffles=mine_shuffles)
+        # Multi-step sufficiency: a residual one-step model that lives in the masked space, so
+        # rewards several steps ahead can only use what the mask lets through.
+        self.dynamics = (DreamerV3MLP(dim + action_dim, dim, depth=mlp_layers, num_cells=hidden_dim, outscale=0.0)
+                         if masked_dynamics else None)
 
     def masked(self, state: torch.Tensor, belief: torch.Tensor, *, frozen: bool = False):
         """``(masked latent [.., D], gate [.., D])``; ``frozen``: no gradient reaches the mask's weights.
@@ -129,6 +136,12 @@ class MistStructure(nn.Module):
             out = self.mask(torch.cat([state, belief], -1))
         self.__dict__["_frozen_cache"] = (state, belief, stamp, out)
         return out
+
+    def step_masked(self, masked: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Predicted next masked latent: ``x + dynamics([x, a])``."""
+        if self.dynamics is None:
+            raise RuntimeError("this MistStructure has no masked dynamics; build it with masked_dynamics=True")
+        return masked + self.dynamics(torch.cat([masked, action.to(masked.dtype)], -1))
 
     def reward_logits(self, masked: torch.Tensor, action: torch.Tensor, *, frozen: bool = False) -> torch.Tensor:
         """Masked reward head logits; ``frozen``: no gradient reaches its weights (inputs still get one)."""
@@ -182,10 +195,16 @@ class MistStructureLoss(LossModule):
 
     Keyword Args:
         lambda_sufficiency: weight of the masked reward NLL (0: "w/o sufficiency").
+        sufficiency_horizon: rewards predicted from the masked latent of each step: 1 is Eq. (2)
+            (the reward of the same step); ``H > 1`` also predicts the next ``H - 1`` rewards under
+            the actions taken, through the structure's masked dynamics (one-step reward can be met
+            by a coordinate that encodes the reward itself; rewards further ahead need the factors
+            that move it). The NLL is averaged over every (start, lead) pair.
         mi_weight_start, mi_weight_end: cosine-scheduled weight of ``-MI`` on the mask (0: "w/o MI").
         sparsity_start, sparsity_end: cosine-scheduled weight of the gate L1 (fraction of coordinates).
         schedule_start: fraction of training before the schedules move (paper: 0.1).
-        task_key: key of the task descriptor; ``None`` uses the reward (paper's fallback).
+        use_task: read the task descriptor ``g`` from the ``task`` key (rename it with ``set_keys``);
+            ``False`` uses the symlog reward, the paper's fallback when a task has no instruction.
 
     ``forward(td)`` reads ``state``, ``belief`` (``[B, T, .]``), ``action`` and ``reward`` and returns
     ``loss_mist_sufficiency``, ``loss_mist_mi`` (statistics network + mask), ``loss_mist_sparsity``
@@ -202,7 +221,7 @@ class MistStructureLoss(LossModule):
             belief (NestedKey): posterior deterministic latent h. Default ``("next", "belief")``.
             action (NestedKey): action a_t. Default ``"action"``.
             reward (NestedKey): true reward r. Default ``("next", "reward")``.
-            task (NestedKey): task descriptor g (used when ``task_key`` is given). Default ``"task"``.
+            task (NestedKey): task descriptor g (read when ``use_task``). Default ``"task"``.
         """
 
         state: NestedKey = ("next", keys.STATE)
@@ -217,7 +236,7 @@ class MistStructureLoss(LossModule):
     def __init__(
         self, structure: MistStructure, *, lambda_sufficiency: float = 1.0, mi_weight_start: float = 0.0,
         mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
-        schedule_start: float = 0.1, use_task: bool = False,
+        schedule_start: float = 0.1, use_task: bool = False, sufficiency_horizon: int = 1,
     ):
         super().__init__()
         for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
@@ -225,6 +244,10 @@ class MistStructureLoss(LossModule):
                             ("sparsity_end", sparsity_end)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if isinstance(sufficiency_horizon, bool) or not isinstance(sufficiency_horizon, int) or sufficiency_horizon < 1:
+            raise ValueError(f"sufficiency_horizon must be an integer >= 1, got {sufficiency_horizon!r}")
+        if sufficiency_horizon > 1 and structure.dynamics is None:
+            raise ValueError(f"sufficiency_horizon={sufficiency_horizon} needs MistStructure(masked_dynamics=True)")
         if not 0.0 <= schedule_start < 1.0:
             raise ValueError(f"schedule_start must be in [0, 1), got {schedule_start!r}")
         self.structure = structure
@@ -233,6 +256,7 @@ class MistStructureLoss(LossModule):
         self.sparsity_weights = (sparsity_start, sparsity_end)
         self.schedule_start = schedule_start
         self.use_task = use_task
+        self.sufficiency_horizon = sufficiency_horizon
         self.register_buffer("progress", torch.zeros(()))
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -246,6 +270,21 @@ class MistStructureLoss(LossModule):
         return (cosine_schedule(p, *self.mi_weights, delay=self.schedule_start),
                 cosine_schedule(p, *self.sparsity_weights, delay=self.schedule_start))
 
+    def _sufficiency(self, masked: torch.Tensor, action: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
+        """Masked reward NLL; ``[B, T, .]`` inputs, leads ``0 .. H - 1`` within each sequence."""
+        s = self.structure
+        nll = s.two_hot.loss(s.reward_logits(masked, action), reward).reshape(-1)
+        horizon = min(self.sufficiency_horizon, masked.shape[-2]) if masked.ndim >= 3 else 1
+        terms, total = [nll.sum()], nll.numel()
+        x = masked
+        for lead in range(1, horizon):
+            # x[..., t, :] predicts the masked latent after step t + lead, from step t's.
+            x = s.step_masked(x[..., :-1, :], action[..., lead:, :])
+            step = s.two_hot.loss(s.reward_logits(x, action[..., lead:, :]), reward[..., lead:, :]).reshape(-1)
+            terms.append(step.sum())
+            total += step.numel()
+        return torch.stack(terms).sum() / total
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         s = self.structure
         state = tensordict.get(self.tensor_keys.state).detach()
@@ -255,7 +294,7 @@ class MistStructureLoss(LossModule):
         mi_weight, sparsity_weight = self.weights()
         masked, gate = s.masked(state, belief)
         out = {}
-        sufficiency = s.two_hot.loss(s.reward_logits(masked, action), reward).mean()
+        sufficiency = self._sufficiency(masked, action, reward)
         out["loss_mist_sufficiency"] = self.lambda_sufficiency * sufficiency
         task = tensordict.get(self.tensor_keys.task).detach() if self.use_task else symlog(reward)
         x = masked.reshape(-1, masked.shape[-1])
