@@ -50,6 +50,8 @@ def test_check_env_specs_custom_and_transformed():
         ("default", ("agent_x", "agent_y", "goal_x", "goal_y")),
         ("pair_reach", ("agent_x", "agent_y", "goal_x", "goal_y")),
         ("pair_lamp", ("lamp", "heat")),
+        ("distractors", ("agent_x", "agent_y", "goal_x", "goal_y")),
+        ("chain", ("heater", "temp")),
         (CHAIN_SPEC, ("agent", "velocity", "goal")),
     ],
 )
