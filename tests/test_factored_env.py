@@ -260,11 +260,11 @@ def test_malformed_spec_names_field(spec, field):
 
 
 def test_unknown_builtin_or_path_lists_choices():
-    with pytest.raises(SpecError, match="built-in specs: default"):
+    with pytest.raises(SpecError, match="built-in specs: .*default"):
         load_spec("no_such_spec")
     with pytest.raises(ValueError, match="valid suites: factored"):
         make_env("atari")
-    with pytest.raises(ValueError, match="valid tasks: default"):
+    with pytest.raises(ValueError, match="valid tasks: .*default"):
         make_env("factored", task="nope")
 
 
