@@ -113,7 +113,8 @@ def test_resume_loads_exact_weights(tmp_path):
     [
         ("env=atari", "valid choices for env: factored"),
         ("preset=huge", "valid choices for preset: debug, default"),
-        ("env.task=maze", "valid factored tasks: default"),
+        ("env.task=maze", "valid factored tasks: chain, default, distractors"),
+        ("mist.sufficiency_horizon=0", "mist.sufficiency_horizon=0"),
         ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, lr"),
         ("colector.total_frames=10", "unknown config key 'colector.total_frames'"),
         ("collector.total_frames=-5", "collector.total_frames=-5 is out of range"),
