@@ -321,6 +321,10 @@ def train(cfg: DictConfig) -> dict:
             r2_rows["closed coordinates"] = probe_r2(full[:, ~open_dims], factors, names=names, seed=cfg.seed)
         r2_rows["state (z)"] = probe_r2(state, factors, names=names, seed=cfg.seed)
         r2_rows["belief (h)"] = probe_r2(belief, factors, names=names, seed=cfg.seed)
+        if parts.latent_blocks is not None:  # the paper's latent groups: one row per independent block
+            for block in range(int(parts.latent_blocks.max()) + 1):
+                r2_rows[f"block {block}"] = probe_r2(full[:, parts.latent_blocks == block], factors, names=names,
+                                                     seed=cfg.seed)
         plot_r2_matrix(run_dir / "r2_matrix.png", r2_rows, base.mist_factors)
     if history.get("active_fraction"):
         plot_active_fraction(run_dir / "active_gates.png", history)
@@ -348,6 +352,8 @@ def train(cfg: DictConfig) -> dict:
         "mask_active_dims": active_dims,
         "mist": OmegaConf.to_container(cfg.mist) if cfg.mist.enabled else None,
         "latent_dims": parts.state_dim + parts.belief_dim,
+        "independent_blocks": cfg.networks.independent_blocks,
+        "r2_rows": r2_rows,
         "eval_curve": {"frames": history["frames"], "eval_return": history["eval_return"]},
         "checkpoint": str(last_checkpoint) if last_checkpoint else None,
     }

@@ -21,7 +21,8 @@ from torchrl.envs.utils import ExplorationType
 from mist_torchrl import keys
 from mist_torchrl.envs import SUITES, SpecError, add_recurrent_primer, builtin_specs, load_spec, make_env
 from mist_torchrl.structure import MistStructure, MistStructureLoss
-from mist_torchrl.world_model import make_dreamer_v3
+from mist_torchrl.structure.mask import GATES
+from mist_torchrl.world_model import latent_blocks, make_dreamer_v3
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 GROUPS = ("env", "preset")
@@ -118,7 +119,9 @@ def validate_config(cfg: DictConfig) -> None:
         _need(isinstance(OmegaConf.select(cfg, key), bool), key, OmegaConf.select(cfg, key), "valid choices: true, false")
     _need(cfg.mist.cover in ("both", "belief", "state"), "mist.cover", cfg.mist.cover,
           "valid choices: both, belief, state")
-    _need(cfg.mist.gate in ("paper", "coordinate"), "mist.gate", cfg.mist.gate, "valid choices: paper, coordinate")
+    _need(cfg.mist.gate in GATES, "mist.gate", cfg.mist.gate, f"valid choices: {', '.join(GATES)}")
+    if cfg.mist.gate == "block" and cfg.networks.independent_blocks is not True:
+        raise ConfigError("mist.gate=block gates whole latent blocks; it needs networks.independent_blocks=true")
     for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
         _number(cfg, key, 0.0)
     _positive_int(cfg, "mist.sufficiency_horizon")
@@ -142,6 +145,12 @@ def validate_config(cfg: DictConfig) -> None:
           cfg.collector.frames_per_batch, f"must be a multiple of collector.num_envs={cfg.collector.num_envs}")
     _need(cfg.networks.rnn_hidden_dim % cfg.networks.num_blocks == 0, "networks.rnn_hidden_dim",
           cfg.networks.rnn_hidden_dim, f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks}")
+    _need(isinstance(cfg.networks.independent_blocks, bool), "networks.independent_blocks",
+          cfg.networks.independent_blocks, "valid choices: true, false")
+    if cfg.networks.independent_blocks:
+        for key in ("networks.hidden_dim", "networks.num_categoricals"):
+            _need(OmegaConf.select(cfg, key) % cfg.networks.num_blocks == 0, key, OmegaConf.select(cfg, key),
+                  f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks} with independent blocks")
     _need(cfg.replay_buffer.size >= cfg.replay_buffer.batch_size * cfg.replay_buffer.seq_len,
           "replay_buffer.size", cfg.replay_buffer.size, "must hold at least batch_size * seq_len transitions")
     _number(cfg, "optim.lr", 0.0, 1.0, open_low=True)
@@ -210,6 +219,8 @@ def build_structure_loss(cfg: DictConfig, env):
         mine_hidden=m.mine_hidden,
         gate=m.gate,
         masked_dynamics=m.sufficiency_horizon > 1,
+        groups=latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
+                             num_blocks=n.num_blocks) if m.gate == "block" else None,
     )
     return MistStructureLoss(
         structure,
@@ -237,6 +248,7 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
         obs_embed_dim=n.obs_embed_dim,
         mlp_layers=n.mlp_layers,
         num_blocks=n.num_blocks,
+        independent_blocks=n.independent_blocks,
         cnn_depth=n.cnn_depth,
         policy_min_std=n.policy_min_std,
         policy_max_std=n.policy_max_std,

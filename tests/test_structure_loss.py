@@ -93,6 +93,26 @@ def test_mask_keeps_reward_coordinates_and_drops_distractors():
     assert (open_fraction[2:] < 0.15).all(), open_fraction
 
 
+def test_block_gate_opens_or_closes_whole_blocks():
+    torch.manual_seed(0)
+    groups = torch.tensor([0, 0, 1, 1, 2, 2])  # the reward reads coordinates 0 and 1: block 0
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, hidden_dim=64, mine_hidden=16, gate="block",
+                              groups=groups)
+    loss = MistStructureLoss(structure, mi_weight_end=0.0, sparsity_end=0.3, schedule_start=0.0)
+    opt = torch.optim.Adam(structure.parameters(), lr=3e-3)
+    for step in range(300):
+        loss.set_progress(step / 300)
+        terms = loss(_synthetic(256))
+        opt.zero_grad()
+        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
+        opt.step()
+    _, gate = structure.masked(torch.randn(5, 3), torch.randn(5, 3))
+    assert gate[0].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0], gate[0]
+    assert (gate == gate[0]).all()  # input-independent
+    with pytest.raises(ValueError, match="needs groups"):
+        MistStructure(state_dim=3, belief_dim=3, action_dim=1, gate="block")
+
+
 def _drifting(n=256, t=6):
     """Reward r_t sits in coordinate 0; coordinate 1 is its per-sequence drift (r_{t+1} = r_t + v)."""
     v = torch.rand(n, 1, 1) * 2 - 1

@@ -14,7 +14,8 @@ mist:
   enabled: false        # the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
   mask: true            # false: "w/o mask" ablation (gate fixed open, policy sees the full latent)
   cover: both           # latent part the mask covers: both | belief | state
-  gate: paper           # paper: 1(|s| + b_gate > 0) (Appendix D.1); coordinate: 1(b_gate > 0), input-independent
+  gate: paper           # paper: 1(|s| + b_gate > 0) (Appendix D.1); coordinate: 1(b_gate > 0), input-independent;
+                        # block: one input-independent gate per latent block (needs networks.independent_blocks)
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
   sufficiency_horizon: 1  # 1: Eq. 2 (same-step reward); H > 1: also the next H-1 rewards through masked dynamics
   mi_weight: 0.1        # final weight of -MI(masked latent, task descriptor) on the mask (0: "w/o MI")
@@ -48,7 +49,8 @@ networks:
   num_classes: 8
   obs_embed_dim: 64
   mlp_layers: 2
-  num_blocks: 8
+  num_blocks: 8         # blocks of DreamerV3's block GRU
+  independent_blocks: false  # true: the blocks evolve independently (an independent-mechanism prior; see world_model/blocks.py)
   cnn_depth: 16         # pixels only
   policy_min_std: 0.1
   policy_max_std: 1.0

@@ -90,6 +90,7 @@ class MistStructure(nn.Module):
         temperature: straight-through width of the gate.
         gate: ``"paper"`` (``1(|s| + b_gate > 0)``) or ``"coordinate"`` (``1(b_gate > 0)``), see
             :class:`~mist_torchrl.structure.mask.GatedMask`.
+        groups: block of each ``[state, belief]`` coordinate, for ``gate="block"``.
         masked_dynamics: add a residual one-step model in the masked space (``dynamics``), needed by
             :class:`MistStructureLoss` with ``sufficiency_horizon > 1``.
     """
@@ -98,12 +99,13 @@ class MistStructure(nn.Module):
         self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 1, cover: str = "both",
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
-        masked_dynamics: bool = False,
+        masked_dynamics: bool = False, groups: torch.Tensor | None = None,
     ):
         super().__init__()
         dim = state_dim + belief_dim
         active = cover_mask(state_dim, belief_dim, cover)
-        self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate)
+        self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate,
+                              groups=groups)
         self.use_mask = use_mask
         self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
         self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,

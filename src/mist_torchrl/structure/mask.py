@@ -30,12 +30,13 @@ from torch import nn
 
 from mist_torchrl import keys
 
-__all__ = ["MASKED_BELIEF", "MASKED_STATE", "MASK_GATE", "GatedMask", "GatedMaskModule"]
+__all__ = ["GATES", "MASKED_BELIEF", "MASKED_STATE", "MASK_GATE", "GatedMask", "GatedMaskModule"]
 
 MASKED_STATE = "mist_state"
 MASKED_BELIEF = "mist_belief"
 MASK_GATE = "mask_gate"
 _COVERS = ("both", "belief", "state")
+GATES = ("paper", "coordinate", "block")
 
 
 def cover_mask(state_dim: int, belief_dim: int, cover: str) -> torch.Tensor:
@@ -73,7 +74,11 @@ class GatedMask(nn.Module):
             unmasked (gate fixed to 1) and never counted. Default: all coordinates are masked.
         gate (str): ``"paper"``: ``1(|s| + b_gate > 0)``, as in Appendix D.1 (the gate of a
             coordinate opens whenever ``|s|`` is large enough); ``"coordinate"``: ``1(b_gate > 0)``,
-            one open/closed decision per coordinate, independent of the input. Default: ``"paper"``.
+            one open/closed decision per coordinate, independent of the input; ``"block"``: one
+            input-independent decision per group of coordinates (``groups``), for latents made of
+            independent blocks (:func:`~mist_torchrl.world_model.make_independent_blocks`); the
+            group's gate bias is the mean of its coordinates' ``b_gate``. Default: ``"paper"``.
+        groups (Tensor, optional): long ``[dim]``, the group of each coordinate (``gate="block"`` only).
 
     Examples:
         >>> mask = GatedMask(4)
@@ -83,10 +88,12 @@ class GatedMask(nn.Module):
     """
 
     def __init__(self, dim: int, *, temperature: float = 0.1, init_open: float = 1.0,
-                 active: torch.Tensor | None = None, gate: str = "paper"):
+                 active: torch.Tensor | None = None, gate: str = "paper", groups: torch.Tensor | None = None):
         super().__init__()
-        if gate not in ("paper", "coordinate"):
-            raise ValueError(f"gate must be 'paper' or 'coordinate', got {gate!r}")
+        if gate not in GATES:
+            raise ValueError(f"gate must be one of {', '.join(GATES)}, got {gate!r}")
+        if (gate == "block") != (groups is not None):
+            raise ValueError("gate='block' needs groups (the block of each coordinate), and only it takes them")
         self.gate = gate
         if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
             raise ValueError(f"dim must be a positive integer, got {dim!r}")
@@ -98,20 +105,29 @@ class GatedMask(nn.Module):
         self.temperature = temperature
         active = torch.ones(dim, dtype=torch.bool) if active is None else active.to(torch.bool).reshape(dim)
         self.register_buffer("active", active)
+        if groups is not None:
+            groups = torch.as_tensor(groups, dtype=torch.long).reshape(-1)
+            if groups.numel() != dim:
+                raise ValueError(f"groups has {groups.numel()} entries, expected dim={dim}")
+            same = (groups[:, None] == groups[None, :]).float()
+            self.register_buffer("group_average", same / same.sum(1, keepdim=True))
+
+    def _bias(self) -> torch.Tensor:
+        return self.group_average @ self.b_gate if self.gate == "block" else self.b_gate
 
     def pre_gate(self, latent: torch.Tensor) -> torch.Tensor:
-        if self.gate == "coordinate":
-            return self.b_gate.expand_as(latent)
-        return latent.abs() + self.b_gate
+        if self.gate == "paper":
+            return latent.abs() + self.b_gate
+        return self._bias().expand_as(latent)
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Return ``(masked latent, binary gate)``, both shaped like ``latent``."""
         # Uncovered coordinates: gate bias +inf (always open), magnitude the identity. Folding
         # ``active`` into the per-coordinate parameters keeps the batch-sized work to a few ops.
-        bias = torch.where(self.active, self.b_gate, torch.full_like(self.b_gate, float("inf")))
+        bias = torch.where(self.active, self._bias(), torch.full_like(self.b_gate, float("inf")))
         scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
         shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
-        pre = bias.expand_as(latent) if self.gate == "coordinate" else latent.abs() + bias
+        pre = latent.abs() + bias if self.gate == "paper" else bias.expand_as(latent)
         gate = _StraightThroughStep.apply(pre, self.temperature)
         return gate * torch.addcmul(shift, latent, scale), gate
 

@@ -1,5 +1,7 @@
 """World models: DreamerV3 from TorchRL's modules and losses."""
 
+from mist_torchrl.world_model.blocks import latent_blocks, make_independent_blocks
 from mist_torchrl.world_model.dreamer import DreamerV3Parts, FirstObservationPosterior, make_dreamer_v3
 
-__all__ = ["DreamerV3Parts", "FirstObservationPosterior", "make_dreamer_v3"]
+__all__ = ["DreamerV3Parts", "FirstObservationPosterior", "latent_blocks", "make_dreamer_v3",
+           "make_independent_blocks"]

@@ -59,6 +59,7 @@ from torchrl.objectives import (
 from torchrl.objectives.utils import SoftUpdate, ValueEstimators
 
 from mist_torchrl import keys
+from mist_torchrl.world_model.blocks import latent_blocks, make_independent_blocks
 
 __all__ = ["DreamerActorNet", "DreamerV3Parts", "FirstObservationPosterior", "VectorEncoder", "make_dreamer_v3"]
 
@@ -149,6 +150,7 @@ class DreamerV3Parts:
     belief_dim: int
     obs_key: str
     structure: object = None  # MistStructure when the MIST switches are on
+    latent_blocks: torch.Tensor | None = None  # block index of each [state, belief] coordinate (independent_blocks)
 
     def sample_template(self, batch: int, time: int, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
         """Zero ``state`` / ``belief`` entries to add to a ``[batch, time]`` replay sample."""
@@ -190,6 +192,7 @@ def make_dreamer_v3(
     use_reinforce: bool = False,
     replay_value_loss_weight: float = 0.3,
     slow_critic_tau: float = 0.02,
+    independent_blocks: bool = False,
     structure_loss=None,
     device: torch.device | str = "cpu",
 ) -> DreamerV3Parts:
@@ -205,6 +208,9 @@ def make_dreamer_v3(
             ``mist_belief``), imagination rewards come from the masked reward head, and
             ``loss`` is a :class:`~mist_torchrl.structure.MistDreamerV3Loss`. ``None``:
             plain DreamerV3.
+        independent_blocks: factorise the RSSM into ``num_blocks`` independent blocks
+            (:func:`~mist_torchrl.world_model.blocks.make_independent_blocks`), so that
+            latent coordinates can align with independent factors of the world.
         The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
         names); ``mlp_layers`` is the depth of every MLP head.
 
@@ -259,6 +265,10 @@ def make_dreamer_v3(
         use_rms_norm=True,
         norm_eps=norm_eps,
     )
+    if independent_blocks:
+        make_independent_blocks(prior_net, posterior_net, num_blocks=num_blocks)
+    blocks = (latent_blocks(state_dim=state_dim, belief_dim=rnn_hidden_dim, num_blocks=num_blocks)
+              if independent_blocks else None)
     reward_net = DreamerV3MLP(feat_dim, num_reward_bins, outscale=0.0, **{**mlp, "depth": 1})
     reward_decoder = SymExpTwoHot(num_reward_bins)
     continuation_net = DreamerV3MLP(feat_dim, 1, **{**mlp, "depth": 1})
@@ -415,4 +425,5 @@ def make_dreamer_v3(
         belief_dim=rnn_hidden_dim,
         obs_key=obs_key,
         structure=structure,
+        latent_blocks=blocks,
     )
