@@ -115,6 +115,7 @@ def test_resume_loads_exact_weights(tmp_path):
         ("preset=huge", "valid choices for preset: debug, default"),
         ("env.task=maze", "valid factored tasks: chain, default, distractors"),
         ("mist.sufficiency_horizon=0", "mist.sufficiency_horizon=0"),
+        ("mist.gate=block", "needs networks.independent_blocks=true"),
         ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, lr"),
         ("colector.total_frames=10", "unknown config key 'colector.total_frames'"),
         ("collector.total_frames=-5", "collector.total_frames=-5 is out of range"),
@@ -187,3 +188,14 @@ def test_mist_debug_fills_structure_keys_and_plots(tmp_path):
     assert "mask F1" in proc.stdout
     for plot in ("r2_matrix.png", "active_gates.png", "eval_return.png"):
         assert (tmp_path / "run" / plot).stat().st_size > 0
+
+
+def test_independent_blocks_with_block_gate_and_multi_step_sufficiency(tmp_path):
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", "mist.enabled=true", "networks.independent_blocks=true",
+                      "mist.gate=block", "mist.sufficiency_horizon=3", f"eval.out={out}", "logger.backend=none")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["independent_blocks"] is True and result["mist"]["gate"] == "block"
+    assert {f"block {b}" for b in range(4)} <= set(result["r2_rows"])  # debug preset: 4 blocks
+    assert result["mask_active_dims"] % (result["latent_dims"] // 4) == 0  # whole blocks open or closed
