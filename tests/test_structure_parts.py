@@ -121,6 +121,17 @@ def test_probe_r2_separates_encoded_from_absent_factors():
     assert probe_r2(latent[:, :0], factors, names=["a", "b", "c"]) == {"a": 0.0, "b": 0.0, "c": 0.0}
 
 
+def test_probe_r2_is_not_blown_up_by_a_rarely_open_gate():
+    """A masked coordinate that is zero on the whole fitting split but moves on held-out samples."""
+    torch.manual_seed(0)
+    factors = torch.rand(3000, 2) * 2 - 1
+    rare = torch.zeros(3000)
+    rare[torch.randperm(3000)[:3]] = 5.0  # almost always closed
+    latent = torch.stack([torch.tanh(factors[:, 0]), rare], -1)
+    r2 = probe_r2(latent, factors, names=["a", "b"], steps=600)
+    assert r2["a"] > 0.9 and -0.1 < r2["b"] < 0.1, r2
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("d, rho", [(1, 0.5), (1, 0.9), (5, 0.5), (5, 0.9), (10, 0.5)])
 def test_mine_within_five_percent_on_standard_grid(d, rho):

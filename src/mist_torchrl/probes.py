@@ -34,7 +34,8 @@ def probe_r2(
 
     Args:
         latent: ``[N, D]`` features (a group of latent coordinates; ``D`` may be 0,
-            which scores every factor at R^2 = 0).
+            which scores every factor at R^2 = 0). Coordinates constant on the fitting split
+            are dropped; standardised inputs are clipped to ``[-10, 10]``.
         factors: ``[N, F]`` ground truth.
         names: factor names (default ``"0"``, ``"1"``, ...).
 
@@ -60,11 +61,17 @@ def probe_r2(
     cut = int(train_fraction * n)
     train, test = order[:cut], order[cut:]
     latent, factors = latent.detach().float().cpu(), factors.detach().float().cpu()
-    if latent.shape[1] == 0:
+    # A coordinate that is constant on the fitting split teaches the probe nothing, and scaling it
+    # by a near-zero std would blow up the held-out predictions wherever it moves (a gated
+    # coordinate that is almost always closed): drop such coordinates and clip the rest.
+    x_std = latent[train].std(0) if cut > 1 else torch.zeros(latent.shape[1])
+    varying = x_std > 1e-4
+    if not bool(varying.any()):
         return {name: 0.0 for name in names}
-    x_mean, x_std = latent[train].mean(0), latent[train].std(0).clamp_min(1e-6)
+    latent, x_std = latent[:, varying], x_std[varying]
+    x_mean = latent[train].mean(0)
     y_mean, y_std = factors[train].mean(0), factors[train].std(0).clamp_min(1e-6)
-    x = (latent - x_mean) / x_std
+    x = ((latent - x_mean) / x_std).clamp(-10.0, 10.0)
     y = (factors - y_mean) / y_std
     with torch.random.fork_rng():
         torch.manual_seed(seed)
