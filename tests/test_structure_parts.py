@@ -126,7 +126,8 @@ def test_probe_r2_is_not_blown_up_by_a_rarely_open_gate():
     torch.manual_seed(0)
     factors = torch.rand(3000, 2) * 2 - 1
     rare = torch.zeros(3000)
-    rare[torch.randperm(3000)[:3]] = 5.0  # almost always closed
+    held_out = torch.randperm(3000, generator=torch.Generator().manual_seed(0))[1200:]  # probe_r2's split, seed 0
+    rare[held_out[:3]] = 5.0  # closed on every fitting sample, open on three held-out ones
     latent = torch.stack([torch.tanh(factors[:, 0]), rare], -1)
     r2 = probe_r2(latent, factors, names=["a", "b"], steps=600)
     assert r2["a"] > 0.9 and -0.1 < r2["b"] < 0.1, r2
