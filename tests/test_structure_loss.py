@@ -196,3 +196,23 @@ def test_imagination_reward_is_read_only_for_the_actor():
     actor_terms["loss_actor"].backward()
     assert all(p.grad is None for p in structure.reward_head.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in parts.actor.parameters())
+
+
+def test_frozen_mask_is_reused_only_for_the_same_unchanged_latent():
+    import copy
+
+    torch.manual_seed(0)
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1)
+    z, h = torch.randn(4, 3, requires_grad=True), torch.randn(4, 3)
+    first, _ = structure.masked(z, h, frozen=True)
+    again, _ = structure.masked(z, h, frozen=True)
+    assert again is first  # imagination: the reward at t and the actor at t + 1 share one mask pass
+    (first.sum() + 2 * again.sum()).backward()
+    reference = torch.autograd.grad(3 * structure.mask(torch.cat([z, h], -1))[0].sum(), z)[0]
+    assert torch.allclose(z.grad, reference)
+    assert structure.mask.b_gate.grad is None  # frozen: the mask's weights never learn here
+    with torch.no_grad():
+        structure.mask.b_mag.add_(1.0)  # an optimizer step
+    assert not torch.equal(structure.masked(z, h, frozen=True)[0], first)
+    assert structure.masked(z.detach().clone(), h, frozen=True)[0] is not first  # another tensor
+    copy.deepcopy(structure)  # the cached graph is never copied

@@ -139,6 +139,11 @@ class MistStructure(nn.Module):
         self.__dict__["_frozen_cache"] = (state, belief, stamp, out)
         return out
 
+    def __getstate__(self):
+        state = super().__getstate__()
+        state.pop("_frozen_cache", None)  # holds autograd graph tensors: never copied or pickled
+        return state
+
     def step_masked(self, masked: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Predicted next masked latent: ``x + dynamics([x, a])``."""
         if self.dynamics is None:
