@@ -124,6 +124,8 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError("mist.gate=block gates whole latent blocks; it needs networks.independent_blocks=true")
     for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
         _number(cfg, key, 0.0)
+    _need(cfg.mist.imagination_reward in ("masked", "world_model"), "mist.imagination_reward",
+          cfg.mist.imagination_reward, "valid choices: masked, world_model")
     _positive_int(cfg, "mist.sufficiency_horizon")
     if isinstance(cfg.replay_buffer.seq_len, int) and cfg.mist.sufficiency_horizon > cfg.replay_buffer.seq_len:
         raise ConfigError(f"mist.sufficiency_horizon={cfg.mist.sufficiency_horizon} is longer than the replayed "
@@ -238,6 +240,7 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
     n = cfg.networks
     return make_dreamer_v3(
         structure_loss=build_structure_loss(cfg, env),
+        imagination_reward=cfg.mist.imagination_reward,
         obs_key=obs_key,
         obs_shape=obs_shape,
         action_spec=env.action_spec,

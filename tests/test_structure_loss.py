@@ -216,3 +216,18 @@ def test_frozen_mask_is_reused_only_for_the_same_unchanged_latent():
     assert not torch.equal(structure.masked(z, h, frozen=True)[0], first)
     assert structure.masked(z.detach().clone(), h, frozen=True)[0] is not first  # another tensor
     copy.deepcopy(structure)  # the cached graph is never copied
+
+
+@pytest.mark.parametrize("source", ["masked", "world_model"])
+def test_imagination_reward_source(source):
+    from mist_torchrl.structure.loss import MaskedReward
+
+    env = make_env("factored", task="default", num_envs=1)
+    structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16)
+    parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, hidden_dim=16,
+                            rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
+                            structure_loss=MistStructureLoss(structure), imagination_reward=source)
+    uses_masked = any(isinstance(m, MaskedReward) for m in parts.imagination_env.modules())
+    assert uses_masked == (source == "masked")
+    with pytest.raises(ValueError, match="imagination_reward"):
+        make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, imagination_reward="x")

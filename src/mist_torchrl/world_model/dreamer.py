@@ -194,6 +194,7 @@ def make_dreamer_v3(
     slow_critic_tau: float = 0.02,
     independent_blocks: bool = False,
     structure_loss=None,
+    imagination_reward: str = "masked",
     device: torch.device | str = "cpu",
 ) -> DreamerV3Parts:
     """Build a DreamerV3 agent from TorchRL modules and losses.
@@ -205,9 +206,12 @@ def make_dreamer_v3(
         action_spec: bounded continuous action spec (its last dim is the action size).
         structure_loss: a :class:`~mist_torchrl.structure.MistStructureLoss`. When given,
             the actor and value read only the masked latent (``mist_state``,
-            ``mist_belief``), imagination rewards come from the masked reward head, and
+            ``mist_belief``), imagination rewards come from the masked reward head (or, with
+            ``imagination_reward="world_model"``, from the world model's own reward head), and
             ``loss`` is a :class:`~mist_torchrl.structure.MistDreamerV3Loss`. ``None``:
             plain DreamerV3.
+        imagination_reward: ``"masked"`` or ``"world_model"``; which reward head scores imagined
+            steps when ``structure_loss`` is given.
         independent_blocks: factorise the RSSM into ``num_blocks`` independent blocks
             (:func:`~mist_torchrl.world_model.blocks.make_independent_blocks`), so that
             latent coordinates can align with independent factors of the world.
@@ -226,6 +230,8 @@ def make_dreamer_v3(
         >>> sorted(k for k in parts.loss.in_keys if isinstance(k, str))[:3]
         ['action', 'belief', 'is_init']
     """
+    if imagination_reward not in ("masked", "world_model"):
+        raise ValueError(f"imagination_reward must be 'masked' or 'world_model', got {imagination_reward!r}")
     action_dim = int(action_spec.shape[-1])
     low, high = (bound.reshape(-1, action_dim)[0].to(device) for bound in (action_spec.space.low, action_spec.space.high))
     state_dim = num_categoricals * num_classes
@@ -351,7 +357,7 @@ def make_dreamer_v3(
             TensorDictModule(reward_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["reward_logits"]),
             TensorDictModule(reward_decoder, in_keys=["reward_logits"], out_keys=[keys.REWARD]),
         )
-        if structure is None
+        if structure is None or imagination_reward == "world_model"
         else TensorDictModule(
             MaskedReward(structure), in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["reward_logits", keys.REWARD]
         ),
