@@ -16,6 +16,10 @@ e_t                  ``"encoded_latents"``           observation embedding (Torc
 a_t                  ``"action"``                    action
 r_t                  ``"reward"``                    reward
 episode start        ``"is_init"``                   set by ``InitTracker``
+g (task descriptor)  ``"task"``                      encoded task instruction
+success              ``"success"``                   task solved (suites that define it)
+subtask success      ``"subtask_success"``           per subtask of a sequence (Franka Kitchen)
+simulator failure    ``"sim_error"``                 the step ended because the simulator raised
 ===================  ==============================  =====================================
 """
 
@@ -29,3 +33,7 @@ ACTION = "action"
 REWARD = "reward"
 IS_INIT = "is_init"
 INTERVENTION = "intervention"
+TASK = "task"
+SUCCESS = "success"
+SUBTASK_SUCCESS = "subtask_success"
+SIM_ERROR = "sim_error"

@@ -2,20 +2,70 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
 from torchrl.data import Unbounded
-from torchrl.envs import EnvBase, InitTracker, TensorDictPrimer, TransformedEnv
+from torchrl.envs import EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, TensorDictPrimer, TransformedEnv
 
 from mist_torchrl import keys
+from mist_torchrl.envs.common import SuiteInfo
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
 from mist_torchrl.envs.spec import builtin_specs
 
-__all__ = ["SUITES", "add_recurrent_primer", "make_env"]
+__all__ = ["SUITES", "SUITE_EXTRAS", "add_recurrent_primer", "make_env", "suite_tasks"]
 
 #: Suites the recipe knows, by ``env=<suite>`` name.
-SUITES = ("factored",)
+SUITES = ("factored", "dmc", "metaworld", "robosuite", "kitchen")
+#: The package extra that installs each simulator suite.
+SUITE_EXTRAS = {"dmc": "dmc", "metaworld": "metaworld", "robosuite": "robosuite", "kitchen": "kitchen"}
+
+
+def _worker_factory(suite: str) -> Callable:
+    if suite == "dmc":
+        from mist_torchrl.envs.dmc import make_dmc_worker
+
+        return make_dmc_worker
+    if suite == "metaworld":
+        from mist_torchrl.envs.metaworld import make_metaworld_worker
+
+        return make_metaworld_worker
+    if suite == "robosuite":
+        from mist_torchrl.envs.robosuite import make_robosuite_worker
+
+        return make_robosuite_worker
+    from mist_torchrl.envs.kitchen import make_kitchen_worker
+
+    return make_kitchen_worker
+
+
+def suite_tasks(suite: str) -> list[str]:
+    """Valid ``task`` names of a suite (raises :class:`MissingDependencyError` if its extra is missing)."""
+    if suite not in SUITES:
+        raise ValueError(f"unknown env suite {suite!r}; valid suites: {', '.join(SUITES)}")
+    if suite == "factored":
+        return sorted(builtin_specs())
+    if suite == "dmc":
+        from mist_torchrl.envs.dmc import dmc_tasks
+
+        return dmc_tasks()
+    if suite == "metaworld":
+        from mist_torchrl.envs.metaworld import metaworld_tasks
+
+        return metaworld_tasks()
+    if suite == "robosuite":
+        from mist_torchrl.envs.robosuite import ROBOSUITE_TASKS
+
+        return list(ROBOSUITE_TASKS)
+    from mist_torchrl.envs.kitchen import KITCHEN_TASKS
+
+    return list(KITCHEN_TASKS)
+
+
+def _only_env(factory: Callable, **kwargs) -> EnvBase:
+    return factory(**kwargs)[0]
 
 
 def make_env(
@@ -26,22 +76,45 @@ def make_env(
     num_envs: int = 1,
     device: str | torch.device = "cpu",
     seed: int = 0,
+    from_pixels: bool = False,
+    action_repeat: int | None = None,
+    render: Mapping | None = None,
+    max_episode_steps: int | None = None,
+    parallel: bool = False,
+    suite_kwargs: Mapping | None = None,
+    transforms: list | tuple = (),
 ) -> TransformedEnv:
     """Build a batched env of a suite, with ``InitTracker`` (``"is_init"``) appended.
 
+    The result carries a :class:`~mist_torchrl.envs.common.SuiteInfo` as ``env.suite_info``
+    (observation key, factor names, episode length, instruction, success keys).
+
     Args:
         suite: one of :data:`SUITES`.
-        task: task name within the suite (factored: a built-in spec name).
+        task: task name within the suite (factored: a built-in spec name; see :func:`suite_tasks`).
         spec: factored only: a spec YAML path or dict; overrides ``task``.
         num_envs: batch size.
         device: env device.
-        seed: seed of the env's per-episode randomness.
+        seed: seed of the env's per-episode randomness (worker ``i`` gets ``seed + i``).
+        from_pixels: simulator suites: ``"pixels"`` (uint8 ``[3, H, W]``) instead of ``"observation"``.
+        action_repeat: simulator suites: simulator steps per agent step (default: the suite's, dmc 2).
+        render: simulator suites: ``{"width", "height", "camera", "fast"}`` (64, 64, suite default, True);
+            ``fast`` turns shadows and multisampling off (about 5x faster on software EGL).
+        max_episode_steps: cap episodes (``StepCounter`` truncation) below the suite's own length.
+        parallel: simulator suites: one process per env (``ParallelEnv``) instead of ``SerialEnv``.
+        suite_kwargs: extra keyword arguments of the suite's worker factory (e.g. robosuite's
+            ``probe_variant``).
+        transforms: more TorchRL transforms (e.g. :class:`DistractorTransform`), applied before
+            ``InitTracker``.
 
     Raises:
         ValueError: unknown suite or task, naming the valid ones.
+        MissingDependencyError: the suite's extra is not installed (names the extra).
     """
     if suite not in SUITES:
         raise ValueError(f"unknown env suite {suite!r}; valid suites: {', '.join(SUITES)}")
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
     if suite == "factored":
         if spec is None:
             names = builtin_specs()
@@ -49,7 +122,51 @@ def make_env(
                 raise ValueError(f"unknown factored task {task!r}; valid tasks: {', '.join(sorted(names))}")
             spec = task
         base: EnvBase = FactoredPOMDPEnv(spec, num_envs=num_envs, device=device, seed=seed)
-    env = TransformedEnv(base, InitTracker())
+        info = SuiteInfo(
+            suite="factored",
+            task=str(task if spec == task else spec),
+            obs_key=base.obs_key,
+            factor_names=tuple(base.factor_names),
+            episode_length=base.spec_.episode_length,
+            instruction="",
+            mist_factors=tuple(base.mist_factors),
+        )
+        env = TransformedEnv(base)
+    else:
+        factory = _worker_factory(suite)
+        render = dict(render or {})
+        unknown = set(render) - {"width", "height", "camera", "fast"}
+        if unknown:
+            raise ValueError(f"unknown render option(s) {sorted(unknown)}; valid: camera, fast, height, width")
+        options = dict(suite_kwargs or {})
+        options.update(from_pixels=from_pixels, device="cpu", seed=seed)
+        if action_repeat is not None:
+            options["action_repeat"] = action_repeat
+        for key, name in (("width", "width"), ("height", "height"), ("fast", "fast_render"), ("camera", "camera")):
+            if render.get(key) is not None:
+                options[name] = render[key]
+        if parallel:
+            first, info = factory(task, **options)
+            first.close()
+            fns = [functools.partial(_only_env, factory, task=task, **{**options, "seed": seed + i})
+                   for i in range(num_envs)]
+            batched = ParallelEnv(num_envs, fns, device=device)
+        else:
+            built = [factory(task, **{**options, "seed": seed + i}) for i in range(num_envs)]
+            info = built[0][1]
+            batched = SerialEnv(num_envs, [functools.partial(lambda e: e, e) for e, _ in built], device=device)
+        env = TransformedEnv(batched)
+        length = info.episode_length
+        if max_episode_steps is not None:
+            if max_episode_steps < 1:
+                raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+            length = min(length, max_episode_steps)
+            info = SuiteInfo(**{**info.__dict__, "episode_length": length})
+        env.append_transform(StepCounter(max_steps=length))
+    for transform in transforms:
+        env.append_transform(transform)
+    env.append_transform(InitTracker())
+    env.suite_info = info
     env.set_seed(seed)
     return env
 
