@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical
+from torchrl.envs import EnvBase
 
 from mist_torchrl import keys
 
@@ -187,6 +188,7 @@ class SuiteObservation:
         self.observation_space = gym.spaces.Dict(spaces)
         self.action_space = env.action_space
         self.num_subtasks = num_subtasks
+        self.has_success = success_fn is not None
         self.metadata = getattr(env, "metadata", {})
         self.render_mode = None
         self.spec = None
@@ -213,7 +215,7 @@ class SuiteObservation:
     def _info(self, info: dict) -> dict:
         info = dict(info)
         if self._success_fn is not None:
-            info["success"] = bool(self._success_fn(info))
+            info["success"] = np.array([bool(self._success_fn(info))])
         if self._subtask_fn is not None:
             info["subtask_success"] = np.asarray(self._subtask_fn(info), dtype=bool)
         return info
@@ -293,3 +295,46 @@ class SimulatorGuard:
                                                  device=out.device))
             out.set(keys.SIM_ERROR, true.clone())
             return out
+
+
+def gym_wrapper_class():
+    """TorchRL's ``GymWrapper`` with :class:`SimulatorGuard` (built lazily: gymnasium is imported here)."""
+    global _GYM_WRAPPER
+    if _GYM_WRAPPER is None:
+        from torchrl.envs.libs.gym import GymWrapper
+
+        class GymSuiteEnv(SimulatorGuard, GymWrapper):
+            """``GymWrapper`` over a :class:`SuiteObservation` adapter, guarded against simulator errors.
+
+            Guards :class:`SimulatorInstabilityError` (MuJoCo's ``mjWARN_BADQACC``) and
+            ``mujoco.FatalError``.
+            """
+
+            guarded_errors = (SimulatorInstabilityError, _mujoco_fatal_error())
+
+        _GYM_WRAPPER = GymSuiteEnv
+    return _GYM_WRAPPER
+
+
+_GYM_WRAPPER = None
+
+
+def _mujoco_fatal_error() -> type[BaseException]:
+    import mujoco
+
+    return mujoco.FatalError
+
+
+def wrap_adapter(adapter: SuiteObservation, *, action_repeat: int, device) -> EnvBase:
+    """A guarded TorchRL ``GymWrapper`` over ``adapter``, reading ``success`` (and ``subtask_success``) from info."""
+    from torchrl.envs.gym_like import default_info_dict_reader
+
+    env = gym_wrapper_class()(adapter, frame_skip=action_repeat, device=device)
+    info_specs = {}
+    if adapter.has_success:
+        info_specs[keys.SUCCESS] = Categorical(2, shape=(1,), dtype=torch.bool)
+    if adapter.num_subtasks:
+        info_specs[keys.SUBTASK_SUCCESS] = Categorical(2, shape=(adapter.num_subtasks,), dtype=torch.bool)
+    if info_specs:
+        env.set_info_dict_reader(default_info_dict_reader(list(info_specs), spec=info_specs))
+    return env
