@@ -151,11 +151,11 @@ class SuiteObservation:
 
     Keyword Args:
         obs_fn: ``(raw_obs) -> float vector``, the state observation.
-        factors_fn: ``() -> float vector``, the ground-truth factors (read from the simulator).
+        factors_fn: ``(raw_obs) -> float vector``, the ground-truth factors (read from the simulator).
         num_factors: length of ``factors_fn()``.
         success_fn: ``(info) -> bool`` or ``None`` (no success defined).
         subtask_fn: ``(info) -> bool vector`` or ``None``; with ``num_subtasks`` entries.
-        render_fn: ``() -> uint8 [H, W, 3]`` image, or ``None`` for states.
+        render_fn: ``(raw_obs) -> uint8 [H, W, 3]`` image, or ``None`` for states.
         pixel_shape: ``(3, H, W)`` when ``render_fn`` is given.
         data_fn: ``() -> mujoco.MjData`` for the instability check, or ``None``.
     """
@@ -166,12 +166,12 @@ class SuiteObservation:
         *,
         obs_fn: Callable,
         obs_dim: int,
-        factors_fn: Callable[[], np.ndarray],
+        factors_fn: Callable[[object], np.ndarray],
         num_factors: int,
         success_fn: Callable[[dict], bool] | None = None,
         subtask_fn: Callable[[dict], np.ndarray] | None = None,
         num_subtasks: int = 0,
-        render_fn: Callable[[], np.ndarray] | None = None,
+        render_fn: Callable[[object], np.ndarray] | None = None,
         pixel_shape: tuple[int, int, int] | None = None,
         data_fn: Callable | None = None,
     ):
@@ -204,11 +204,11 @@ class SuiteObservation:
         return getattr(self.env, "np_random", None)
 
     def _observe(self, raw) -> dict:
-        out = {keys.STATE_FACTORS: np.asarray(self._factors_fn(), dtype=np.float32)}
+        out = {keys.STATE_FACTORS: np.asarray(self._factors_fn(raw), dtype=np.float32)}
         if self._render_fn is None:
             out[keys.OBSERVATION] = np.asarray(self._obs_fn(raw), dtype=np.float32)
         else:
-            frame = np.asarray(self._render_fn())
+            frame = np.asarray(self._render_fn(raw))
             out[keys.PIXELS] = np.ascontiguousarray(frame.transpose(2, 0, 1))
         return out
 
@@ -239,7 +239,7 @@ class SuiteObservation:
         self.env.close()
 
     def render(self):
-        return None if self._render_fn is None else self._render_fn()
+        return None
 
 
 class SimulatorGuard:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -64,8 +63,22 @@ def suite_tasks(suite: str) -> list[str]:
     return list(KITCHEN_TASKS)
 
 
-def _only_env(factory: Callable, **kwargs) -> EnvBase:
-    return factory(**kwargs)[0]
+class _WorkerCreator:
+    """Builds one worker env of a suite; keeps the :class:`SuiteInfo` of the first one it builds.
+
+    One creator for all workers, so TorchRL's batched env treats them as one task and builds a
+    single metadata env (in this process) besides the workers. Picklable for ``ParallelEnv``.
+    """
+
+    def __init__(self, factory: Callable, task: str | None, options: dict):
+        self.factory, self.task, self.options = factory, task, options
+        self.info: SuiteInfo | None = None
+
+    def __call__(self) -> EnvBase:
+        env, info = self.factory(self.task, **self.options)
+        if self.info is None:
+            self.info = info
+        return env
 
 
 def make_env(
@@ -145,16 +158,9 @@ def make_env(
         for key, name in (("width", "width"), ("height", "height"), ("fast", "fast_render"), ("camera", "camera")):
             if render.get(key) is not None:
                 options[name] = render[key]
-        if parallel:
-            first, info = factory(task, **options)
-            first.close()
-            fns = [functools.partial(_only_env, factory, task=task, **{**options, "seed": seed + i})
-                   for i in range(num_envs)]
-            batched = ParallelEnv(num_envs, fns, device=device)
-        else:
-            built = [factory(task, **{**options, "seed": seed + i}) for i in range(num_envs)]
-            info = built[0][1]
-            batched = SerialEnv(num_envs, [functools.partial(lambda e: e, e) for e, _ in built], device=device)
+        creator = _WorkerCreator(factory, task, options)
+        batched = (ParallelEnv if parallel else SerialEnv)(num_envs, creator, device=device)
+        info = creator.info  # the batched env built one worker in this process for its metadata
         env = TransformedEnv(batched)
         length = info.episode_length
         if max_episode_steps is not None:

@@ -101,7 +101,7 @@ def make_metaworld_worker(
         names += [f"obj{i}_{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
     names += ["goal_x", "goal_y", "goal_z"]
 
-    def factors() -> np.ndarray:
+    def factors(raw) -> np.ndarray:
         # Read from the simulator without side effects (``_get_obs`` would advance the frame stack).
         current = sim._get_curr_obs_combined_no_goal()
         return np.concatenate([current[: 4 + 7 * num_objects], sim._target_pos])
@@ -114,7 +114,7 @@ def make_metaworld_worker(
         num_factors=len(names),
         success_fn=lambda info: info.get("success", 0.0) > 0,
         # Meta-World's corner cameras render upside down: flip rows.
-        render_fn=(lambda: env.render()[::-1]) if from_pixels else None,
+        render_fn=(lambda raw: env.render()[::-1]) if from_pixels else None,
         pixel_shape=(3, height, width),
         data_fn=lambda: sim.data,
     )
