@@ -1,17 +1,27 @@
-"""Environments: the built-in factored POMDP (more suites in later releases)."""
+"""Environments: the built-in factored POMDP and the simulator suites (DMControl, Meta-World,
+RoboSuite, Franka Kitchen), all built by :func:`make_env` with one tensordict layout."""
 
+from mist_torchrl.envs.common import MissingDependencyError, SimulatorGuard, SuiteInfo, UnknownTaskError
+from mist_torchrl.envs.distractors import DistractorTransform
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
-from mist_torchrl.envs.make import SUITES, add_recurrent_primer, make_env
+from mist_torchrl.envs.make import SUITE_EXTRAS, SUITES, add_recurrent_primer, make_env, suite_tasks
 from mist_torchrl.envs.spec import FactoredSpec, SpecError, builtin_specs, load_spec, mist_set
 
 __all__ = [
     "SUITES",
+    "SUITE_EXTRAS",
+    "DistractorTransform",
     "FactoredPOMDPEnv",
     "FactoredSpec",
+    "MissingDependencyError",
+    "SimulatorGuard",
     "SpecError",
+    "SuiteInfo",
+    "UnknownTaskError",
     "add_recurrent_primer",
     "builtin_specs",
     "load_spec",
     "make_env",
     "mist_set",
+    "suite_tasks",
 ]

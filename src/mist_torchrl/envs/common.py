@@ -262,7 +262,7 @@ class SimulatorGuard:
     def sim_errors(self) -> int:
         return self.__dict__.get("_sim_errors", 0)
 
-    def _make_specs(self, env) -> None:  # noqa: D401 - TorchRL hook
+    def _make_specs(self, env) -> None:
         super()._make_specs(env)
         # One dtype across suites (dm_control and some gym envs declare float64): the world model is float32.
         self.action_spec = self.action_spec.to(torch.float32)

@@ -171,6 +171,9 @@ def make_env(
         env.append_transform(StepCounter(max_steps=length))
     for transform in transforms:
         env.append_transform(transform)
+        extra = getattr(transform, "factor_names", None)  # e.g. DistractorTransform's processes
+        if extra:
+            info = SuiteInfo(**{**info.__dict__, "factor_names": info.factor_names + tuple(extra)})
     env.append_transform(InitTracker())
     env.suite_info = info
     env.set_seed(seed)
