@@ -54,7 +54,8 @@ from torchrl.trainers.algorithms.dreamer_v3 import (
     DreamerV3UpdateRatio,
 )
 
-from mist_torchrl.evaluation import OraclePolicy, average_return
+from mist_torchrl import keys
+from mist_torchrl.evaluation import OraclePolicy, average_return, evaluate_episodes
 from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2
 
 EVAL_SEED_OFFSET = 10_000
@@ -93,15 +94,20 @@ def plot_curve(path: Path, history: dict, references: dict) -> None:
 
 
 def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims) -> str:
+    """``mist`` is the true MIST set, or ``None`` where it is unknown (simulator suites)."""
     if not full:
         return ""
-    lines = ["  probe R^2 by factor (held-out 60%):", f"    {'factor':<12} {'full':>7} {'masked':>7}  in MIST  kept"]
+    width = max(12, *(len(n) for n in full))
+    lines = ["  probe R^2 by factor (held-out 60%):", f"    {'factor':<{width}} {'full':>7} {'masked':>7}  in MIST  kept"]
     for name, r2 in full.items():
         m = f"{masked[name]:7.3f}" if masked else "      -"
         k = ("yes" if name in kept else "no") if kept is not None else "-"
-        lines.append(f"    {name:<12} {r2:7.3f} {m}  {'yes' if name in mist else 'no':<7}  {k}")
+        in_mist = "-" if mist is None else ("yes" if name in mist else "no")
+        lines.append(f"    {name:<{width}} {r2:7.3f} {m}  {in_mist:<7}  {k}")
     if f1 is not None:
         lines.append(f"  mask F1 {f1:.2f}, open gates {active_dims}/{latent_dims}")
+    elif active_dims is not None:
+        lines.append(f"  open gates {active_dims}/{latent_dims} (mask F1 needs the true MIST set)")
     return "\n".join(lines) + "\n"
 
 
@@ -163,8 +169,8 @@ def train(cfg: DictConfig) -> dict:
     parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=cfg.seed), device)
     train_env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=cfg.seed, parts=parts)
     eval_env = build_env(cfg, num_envs=cfg.eval.episodes, seed=cfg.seed + EVAL_SEED_OFFSET, parts=parts)
-    base = train_env.base_env
-    episode_length = base.spec_.episode_length
+    info = train_env.suite_info
+    episode_length = info.episode_length
     eval_seed = cfg.seed + EVAL_SEED_OFFSET
     obs_key = parts.obs_key
     B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
@@ -189,7 +195,7 @@ def train(cfg: DictConfig) -> dict:
     )
     schedule = DreamerV3UpdateRatio(cfg.optim.train_ratio / (B * T))
     replay_buffer = build_replay_buffer(cfg)
-    counters = {"frames": 0, "updates": 0, "wall_time_s": 0.0}
+    counters = {"frames": 0, "updates": 0, "wall_time_s": 0.0, "sim_errors": 0}
     history: dict = {"frames": [], "eval_return": []}
     logger_state = None
     last_checkpoint = None
@@ -201,14 +207,17 @@ def train(cfg: DictConfig) -> dict:
         stepper.load_state_dict(state["stepper"])
         schedule.load_state_dict(state["schedule"])
         counters, history, logger_state = state["counters"], state["history"], state.get("logger")
-        set_rng_state(state["rng"], train_env)
+        set_rng_state(state["rng"], train_env, reseed=cfg.seed + counters["frames"])
         print(f"resumed from {last_checkpoint} at {counters['frames']} frames, {counters['updates']} updates")
     logger = build_logger(cfg, run_dir, state_dict=logger_state)
 
     if "random_return" not in history:
-        history["random_return"] = average_return(eval_env, None, max_steps=episode_length, seed=eval_seed)
-        history["oracle_return"] = average_return(
-            eval_env, OraclePolicy(eval_env.base_env), max_steps=episode_length, seed=eval_seed
+        random_eval = evaluate_episodes(eval_env, None, max_steps=episode_length, seed=eval_seed)
+        history["random_return"], history["random_success_rate"] = random_eval["return"], random_eval["success_rate"]
+        # The oracle is the factored POMDP's scripted policy; simulator suites have none.
+        history["oracle_return"] = (
+            average_return(eval_env, OraclePolicy(eval_env.base_env), max_steps=episode_length, seed=eval_seed)
+            if info.suite == "factored" else None
         )
     warmup_frames = max(cfg.collector.init_random_frames, B * T)
     eval_every = cfg.eval.every or cfg.collector.total_frames
@@ -218,11 +227,17 @@ def train(cfg: DictConfig) -> dict:
     next_ckpt = (counters["frames"] // ckpt_every + 1) * ckpt_every if ckpt_every else None
 
     def evaluate() -> float:
-        value = average_return(eval_env, parts.policy, max_steps=episode_length, seed=eval_seed)
+        result = evaluate_episodes(eval_env, parts.policy, max_steps=episode_length, seed=eval_seed)
+        value = result["return"]
         history["frames"].append(counters["frames"])
         history["eval_return"].append(value)
+        if result["success_rate"] is not None:
+            history.setdefault("eval_success_rate", []).append(result["success_rate"])
+            history["eval_subtask_success"] = result["subtask_success"]
         if logger is not None:
             logger.log_scalar("eval/return", value, step=counters["frames"])
+            if result["success_rate"] is not None:
+                logger.log_scalar("eval/success_rate", result["success_rate"], step=counters["frames"])
         return value
 
     def checkpoint() -> Path:
@@ -253,6 +268,11 @@ def train(cfg: DictConfig) -> dict:
         for data in collector if counters["frames"] < total else []:
             replay_buffer.extend(data.select(*replay_keys(obs_key)).reshape(-1))
             counters["frames"] += data.numel()
+            if ("next", keys.SIM_ERROR) in data.keys(True):
+                errors = int(data["next", keys.SIM_ERROR].sum())
+                counters["sim_errors"] = counters.get("sim_errors", 0) + errors
+                if errors and logger is not None:
+                    logger.log_scalar("train/sim_errors", counters["sim_errors"], step=counters["frames"])
             if counters["frames"] >= warmup_frames:
                 for _ in range(schedule(counters["frames"])):
                     if parts.structure is not None:
@@ -305,7 +325,7 @@ def train(cfg: DictConfig) -> dict:
         latents, factors = collect_latents(probe_env, parts.policy, steps=episode_length)
         state, belief = latents.get("state"), latents.get("belief")
         full = torch.cat([state, belief], -1)
-        names = base.factor_names
+        names = list(probe_env.suite_info.factor_names)
         factor_r2_full = probe_r2(full, factors, names=names, seed=cfg.seed)
         r2_rows["full latent"] = factor_r2_full
         if parts.structure is not None:
@@ -315,20 +335,22 @@ def train(cfg: DictConfig) -> dict:
             active_dims = int(open_dims.sum())
             factor_r2_masked = probe_r2(masked.cpu(), factors, names=names, seed=cfg.seed)
             kept = kept_factors(factor_r2_masked)
-            mask_f1 = f1_score(kept, base.mist_factors)
+            mask_f1 = f1_score(kept, info.mist_factors) if info.mist_factors is not None else None
             r2_rows["masked latent"] = factor_r2_masked
             r2_rows["open coordinates"] = probe_r2(full[:, open_dims], factors, names=names, seed=cfg.seed)
             r2_rows["closed coordinates"] = probe_r2(full[:, ~open_dims], factors, names=names, seed=cfg.seed)
         r2_rows["state (z)"] = probe_r2(state, factors, names=names, seed=cfg.seed)
         r2_rows["belief (h)"] = probe_r2(belief, factors, names=names, seed=cfg.seed)
-        plot_r2_matrix(run_dir / "r2_matrix.png", r2_rows, base.mist_factors)
+        plot_r2_matrix(run_dir / "r2_matrix.png", r2_rows, info.mist_factors or ())
     if history.get("active_fraction"):
         plot_active_fraction(run_dir / "active_gates.png", history)
 
     eval_return, random_return, oracle_return = (
         history["eval_return"][-1], history["random_return"], history["oracle_return"]
     )
-    span = oracle_return - random_return
+    span = oracle_return - random_return if oracle_return is not None else None
+    success_rate = history["eval_success_rate"][-1] if history.get("eval_success_rate") else None
+    subtask = history.get("eval_subtask_success")
     result = {
         "env": cfg.env.name,
         "task": cfg.env.task if cfg.env.spec is None else str(cfg.env.spec),
@@ -339,8 +361,16 @@ def train(cfg: DictConfig) -> dict:
         "random_return": random_return,
         "oracle_return": oracle_return,
         "normalized_return": (eval_return - random_return) / span if span else None,
+        "oracle_note": None if oracle_return is not None else f"no oracle policy for suite {info.suite!r}",
+        "success_rate": success_rate,
+        "random_success_rate": history.get("random_success_rate"),
+        "subtask_success": dict(zip(info.subtasks, subtask)) if subtask is not None and info.subtasks else None,
+        "sim_errors": counters.get("sim_errors", 0),
         "wall_time_s": round(counters["wall_time_s"], 2),
-        "mist_factors": list(base.mist_factors),
+        "mist_factors": list(info.mist_factors) if info.mist_factors is not None else None,
+        "mist_factors_note": None if info.mist_factors is not None else "the true MIST set is known for the "
+                             "factored POMDP only; mask_f1 is null",
+        "instruction": info.instruction or None,
         "kept_factors": kept,
         "mask_f1": mask_f1,
         "factor_r2_masked": factor_r2_masked,
@@ -354,15 +384,23 @@ def train(cfg: DictConfig) -> dict:
     plot_curve(run_dir / "eval_return.png", history, {"random": random_return, "oracle": oracle_return})
     if cfg.eval.out:
         write_json(cfg.eval.out, result)
+    def fmt(value) -> str:
+        return f"{value:9.2f}" if value is not None else "      n/a"
+
     print(
         f"\n{cfg.env.name}/{result['task']}  seed {cfg.seed}  {counters['frames']} frames  "
         f"{counters['updates']} updates  {result['wall_time_s']:.0f} s\n"
-        f"  eval return    {eval_return:9.2f}\n"
-        f"  random policy  {random_return:9.2f}\n"
-        f"  oracle policy  {oracle_return:9.2f}\n"
-        f"  normalized     {result['normalized_return']:9.2f}   (0 = random, 1 = oracle)\n"
-        f"  true MIST set  {', '.join(base.mist_factors)}\n"
-        + r2_table(factor_r2_full, factor_r2_masked, base.mist_factors, kept, mask_f1, active_dims,
+        f"  eval return    {fmt(eval_return)}\n"
+        f"  random policy  {fmt(random_return)}\n"
+        f"  oracle policy  {fmt(oracle_return)}{'' if oracle_return is not None else '   (' + result['oracle_note'] + ')'}\n"
+        f"  normalized     {fmt(result['normalized_return'])}   (0 = random, 1 = oracle)\n"
+        + (f"  success rate   {fmt(success_rate)}   (random {fmt(result['random_success_rate']).strip()})\n"
+           if success_rate is not None else "")
+        + (f"  subtasks       {result['subtask_success']}\n" if result["subtask_success"] else "")
+        + (f"  sim errors     {result['sim_errors']:9d}   (episodes reset after a simulator failure)\n"
+           if result["sim_errors"] else "")
+        + f"  true MIST set  {', '.join(info.mist_factors) if info.mist_factors is not None else 'unknown'}\n"
+        + r2_table(factor_r2_full, factor_r2_masked, info.mist_factors, kept, mask_f1, active_dims,
                    parts.state_dim + parts.belief_dim)
         + f"  run folder     {run_dir}  (eval_return.png{', ' + str(Path(cfg.eval.out)) if cfg.eval.out else ''})"
     )

@@ -19,7 +19,17 @@ from torchrl.data.replay_buffers.samplers import SliceSampler
 from torchrl.envs.utils import ExplorationType
 
 from mist_torchrl import keys
-from mist_torchrl.envs import SUITES, SpecError, add_recurrent_primer, builtin_specs, load_spec, make_env
+from mist_torchrl.envs import (
+    SUITES,
+    DistractorTransform,
+    MissingDependencyError,
+    SpecError,
+    add_recurrent_primer,
+    builtin_specs,
+    load_spec,
+    make_env,
+    suite_tasks,
+)
 from mist_torchrl.structure import MistStructure, MistStructureLoss
 from mist_torchrl.world_model import make_dreamer_v3
 
@@ -108,6 +118,32 @@ def validate_config(cfg: DictConfig) -> None:
                 load_spec(str(cfg.env.spec))
             except SpecError as err:
                 raise ConfigError(f"env.spec={cfg.env.spec!r}: {err}") from None
+    else:
+        try:
+            tasks = suite_tasks(cfg.env.name)
+        except MissingDependencyError as err:
+            raise ConfigError(str(err)) from None
+        _need(cfg.env.task in tasks, "env.task", cfg.env.task, f"valid {cfg.env.name} tasks: {', '.join(tasks)}")
+        _need(isinstance(cfg.env.from_pixels, bool), "env.from_pixels", cfg.env.from_pixels, "valid choices: true, false")
+        _need(isinstance(cfg.env.parallel, bool), "env.parallel", cfg.env.parallel, "valid choices: true, false")
+        _positive_int(cfg, "env.action_repeat")
+        if cfg.env.max_episode_steps is not None:
+            _positive_int(cfg, "env.max_episode_steps")
+        for key in ("env.render.width", "env.render.height"):
+            _positive_int(cfg, key)
+        _need(isinstance(cfg.env.render.fast, bool), "env.render.fast", cfg.env.render.fast, "valid choices: true, false")
+        _need(cfg.env.task_descriptor in ("none", "minilm", "roberta"), "env.task_descriptor",
+              cfg.env.task_descriptor, "valid choices: none, minilm, roberta")
+        if cfg.env.name == "robosuite":
+            _positive_int(cfg, "env.horizon")
+            if cfg.env.probe_variant is not None:
+                _need(cfg.env.task == "probe", "env.probe_variant", cfg.env.probe_variant, "applies to env.task=probe only")
+                ok = isinstance(cfg.env.probe_variant, int) and 0 <= cfg.env.probe_variant <= 9
+                _need(ok, "env.probe_variant", cfg.env.probe_variant, "must be an integer in [0, 9] or null")
+    for key in ("env.distractors.random_walks", "env.distractors.oscillators", "env.distractors.controllable"):
+        _positive_int(cfg, key, minimum=0)
+    _need(cfg.env.distractors.mode in ("append", "mix"), "env.distractors.mode", cfg.env.distractors.mode,
+          "valid choices: append, mix")
     _need(cfg.device in ("auto", "cpu", "cuda"), "device", cfg.device, "valid choices: auto, cpu, cuda")
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device='cuda' but no CUDA device is available; valid choices here: auto, cpu")
@@ -184,8 +220,41 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+_COMMON_ENV_KEYS = {"name", "task", "spec", "from_pixels", "action_repeat", "max_episode_steps", "parallel", "render",
+                    "distractors", "task_descriptor"}
+_TEXT_ENCODERS: dict = {}
+
+
+def _distractors(cfg: DictConfig, seed: int) -> list:
+    d = cfg.env.distractors
+    if d.random_walks + d.oscillators + d.controllable == 0:
+        return []
+    obs_key = keys.PIXELS if cfg.env.get("from_pixels") or (cfg.env.name == "factored" and cfg.env.spec is None
+                                                              and cfg.env.task == "pixels") else keys.OBSERVATION
+    return [DistractorTransform(random_walks=d.random_walks, oscillators=d.oscillators, controllable=d.controllable,
+                                mode=d.mode, obs_key=obs_key, seed=seed)]
+
+
 def build_env(cfg: DictConfig, *, num_envs: int, seed: int, parts=None):
-    env = make_env(cfg.env.name, task=cfg.env.task, spec=cfg.env.spec, num_envs=num_envs, seed=seed)
+    """The suite's batched env (``make_env``) with the configured distractors, descriptor and primer."""
+    transforms = _distractors(cfg, seed)
+    if cfg.env.name == "factored":
+        env = make_env("factored", task=cfg.env.task, spec=cfg.env.spec, num_envs=num_envs, seed=seed,
+                       transforms=transforms)
+    else:
+        e = cfg.env
+        render = OmegaConf.to_container(e.render)
+        suite_kwargs = {k: v for k, v in OmegaConf.to_container(e).items() if k not in _COMMON_ENV_KEYS}
+        env = make_env(e.name, task=e.task, num_envs=num_envs, seed=seed, from_pixels=e.from_pixels,
+                       action_repeat=e.action_repeat, render=render, max_episode_steps=e.max_episode_steps,
+                       parallel=e.parallel, suite_kwargs=suite_kwargs, transforms=transforms)
+        if e.task_descriptor != "none":
+            from mist_torchrl.text import TaskDescriptor, make_text_encoder
+
+            if e.task_descriptor not in _TEXT_ENCODERS:
+                _TEXT_ENCODERS[e.task_descriptor] = make_text_encoder(e.task_descriptor)
+            descriptor = _TEXT_ENCODERS[e.task_descriptor].encode([env.suite_info.instruction])[0]
+            env.append_transform(TaskDescriptor(descriptor))
     if parts is not None:
         add_recurrent_primer(env, state_dim=parts.state_dim, belief_dim=parts.belief_dim)
     return env
@@ -216,7 +285,7 @@ def build_structure_loss(cfg: DictConfig, env):
 
 
 def build_agent(cfg: DictConfig, env, device: torch.device):
-    obs_key = env.base_env.obs_key
+    obs_key = env.suite_info.obs_key
     obs_shape = tuple(env.observation_spec[obs_key].shape[1:])
     n = cfg.networks
     return make_dreamer_v3(
@@ -331,13 +400,21 @@ def load_checkpoint(path: Path, replay_buffer: ReplayBuffer) -> dict:
 
 
 def rng_state(env) -> dict:
-    """Global torch RNG (sampling, exploration noise) and the training env's own generator."""
-    return {"torch": torch.get_rng_state(), "env": env.base_env.generator.get_state()}
+    """Global torch RNG (sampling, exploration noise) and the training env's own generator.
+
+    Simulator suites keep their randomness inside the simulators: only the torch RNG is saved,
+    and a resumed run re-seeds the env (:func:`set_rng_state`), so it continues from fresh episodes.
+    """
+    generator = getattr(env.base_env, "generator", None) if env.suite_info.suite == "factored" else None
+    return {"torch": torch.get_rng_state(), "env": generator.get_state() if generator is not None else None}
 
 
-def set_rng_state(state: dict, env) -> None:
+def set_rng_state(state: dict, env, *, reseed: int = 0) -> None:
     torch.set_rng_state(state["torch"])
-    env.base_env.generator.set_state(state["env"])
+    if state["env"] is not None:
+        env.base_env.generator.set_state(state["env"])
+    else:
+        env.set_seed(reseed)
 
 
 def write_json(path: str | Path, payload: dict) -> None:

@@ -11,7 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from mist_torchrl import keys
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
 
-__all__ = ["OraclePolicy", "average_return"]
+__all__ = ["OraclePolicy", "average_return", "evaluate_episodes"]
 
 
 class OraclePolicy(TensorDictModuleBase):
@@ -31,6 +31,44 @@ class OraclePolicy(TensorDictModuleBase):
         return tensordict
 
 
+def _first_episode(values: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+    """Zero ``[N, T, .]`` values after each env's first done (keeps the done step itself)."""
+    after_done = (done.cumsum(-2) - done.long()) > 0
+    return values.masked_fill(after_done, 0)
+
+
+@torch.no_grad()
+def evaluate_episodes(env: EnvBase, policy=None, *, max_steps: int, seed: int | None = None) -> dict:
+    """One episode per batched env with a deterministic policy: return and, where defined, success.
+
+    Args:
+        env: batched env; every sub-env runs one episode of at most ``max_steps``.
+        policy: tensordict policy, or ``None`` for uniformly random actions.
+        max_steps: episode length cap.
+        seed: re-seed the env first, so that different policies face the same episodes.
+
+    Returns:
+        ``{"return": mean return, "success_rate": fraction of episodes with ``"success"`` at any
+        step (``None`` if the env has no ``"success"``), "subtask_success": per-subtask fraction
+        (``None`` without ``"subtask_success"``)}``.
+    """
+    if seed is not None:
+        env.set_seed(seed)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(max_steps=max_steps, policy=policy, break_when_any_done=False, auto_cast_to_device=True)
+    nxt = rollout.get("next")
+    done = nxt.get("done")
+    out = {"return": _first_episode(nxt.get(keys.REWARD), done).sum(-2).mean().item(),
+           "success_rate": None, "subtask_success": None}
+    if keys.SUCCESS in nxt.keys():
+        hit = _first_episode(nxt.get(keys.SUCCESS), done).any(-2)
+        out["success_rate"] = hit.float().mean().item()
+    if keys.SUBTASK_SUCCESS in nxt.keys():
+        hit = _first_episode(nxt.get(keys.SUBTASK_SUCCESS), done).any(-2)  # [N, K]
+        out["subtask_success"] = hit.float().mean(0).tolist()
+    return out
+
+
 @torch.no_grad()
 def average_return(env: EnvBase, policy=None, *, max_steps: int, seed: int | None = None) -> float:
     """Mean undiscounted return of one episode per batched env (deterministic policy).
@@ -41,12 +79,4 @@ def average_return(env: EnvBase, policy=None, *, max_steps: int, seed: int | Non
         max_steps: episode length cap.
         seed: re-seed the env first, so that different policies face the same episodes.
     """
-    if seed is not None:
-        env.set_seed(seed)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(max_steps=max_steps, policy=policy, break_when_any_done=False, auto_cast_to_device=True)
-    reward = rollout.get(("next", keys.REWARD))
-    done = rollout.get(("next", "done"))
-    # Count rewards up to and including each env's first done.
-    after_done = (done.cumsum(-2) - done.long()) > 0
-    return reward.masked_fill(after_done, 0.0).sum(-2).mean().item()
+    return evaluate_episodes(env, policy, max_steps=max_steps, seed=seed)["return"]

@@ -1,0 +1,19 @@
+# DeepMind Control Suite (extra: dmc): tasks <domain>-<task>, e.g. cheetah-run, walker-walk, reacher-hard.
+name: dmc
+task: cheetah-run
+spec: null              # factored only
+from_pixels: false      # true: 64x64 "pixels" (EGL; export MUJOCO_GL=egl headless) instead of "observation"
+action_repeat: 2        # simulator steps per agent step (rewards summed)
+max_episode_steps: null # cap episodes below the suite's own length (null: the suite's)
+parallel: false         # true: one process per env (ParallelEnv) instead of SerialEnv
+render:
+  width: 64
+  height: 64
+  camera: 0
+  fast: true            # shadows and multisampling off: ~5x faster on software EGL
+distractors:            # irrelevant processes added to the observation and to state_factors (0: none)
+  random_walks: 0
+  oscillators: 0
+  controllable: 0
+  mode: append          # append | mix (state observations; pixels draw markers)
+task_descriptor: none   # none | minilm | roberta: encode the task instruction into "task" (extra: text)
