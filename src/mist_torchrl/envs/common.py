@@ -58,7 +58,7 @@ class UnknownTaskError(ValueError):
 
 
 class SimulatorInstabilityError(RuntimeError):
-    """Raised by the adapters when MuJoCo reports an unstable simulation (``mjWARN_BADQACC``)."""
+    """Raised by the adapters when MuJoCo reports an unstable simulation (``mjWARN_BADQPOS/QVEL/QACC``)."""
 
 
 def require(module: str, *, suite: str, extra: str):
@@ -107,9 +107,11 @@ class SuiteInfo:
 
 
 def _mujoco_bad_acc_count(data) -> int:
+    """How many times MuJoCo found a NaN / huge ``qpos``, ``qvel`` or ``qacc`` (it then resets ``data``)."""
     import mujoco
 
-    return int(data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+    w = mujoco.mjtWarning
+    return sum(int(data.warning[k].number) for k in (w.mjWARN_BADQPOS, w.mjWARN_BADQVEL, w.mjWARN_BADQACC))
 
 
 def joint_coordinate_names(model) -> tuple[list[str], list[str]]:
@@ -232,7 +234,7 @@ class SuiteObservation:
             count = _mujoco_bad_acc_count(self._data_fn())
             if count > self._bad_acc:
                 self._bad_acc = count
-                raise SimulatorInstabilityError("MuJoCo reported an unstable simulation (mjWARN_BADQACC)")
+                raise SimulatorInstabilityError("MuJoCo reported an unstable simulation (bad qpos/qvel/qacc)")
         return self._observe(raw), float(reward), bool(terminated), bool(truncated), self._info(info)
 
     def close(self):
@@ -306,7 +308,7 @@ def gym_wrapper_class():
         class GymSuiteEnv(SimulatorGuard, GymWrapper):
             """``GymWrapper`` over a :class:`SuiteObservation` adapter, guarded against simulator errors.
 
-            Guards :class:`SimulatorInstabilityError` (MuJoCo's ``mjWARN_BADQACC``) and
+            Guards :class:`SimulatorInstabilityError` (MuJoCo's bad qpos / qvel / qacc warnings) and
             ``mujoco.FatalError``.
             """
 

@@ -70,8 +70,8 @@ def make_kitchen_worker(
         fast_render: no shadows, no multisampling.
         seed: the env's seed.
     """
-    check_task(SUITE, task, list(KITCHEN_TASKS))
     gym_robotics = require("gymnasium_robotics", suite=SUITE, extra="kitchen")
+    check_task(SUITE, task, list(KITCHEN_TASKS))
     import gymnasium as gym
 
     gym.register_envs(gym_robotics)

@@ -10,7 +10,7 @@ from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, TensorDictPrimer, TransformedEnv
 
 from mist_torchrl import keys
-from mist_torchrl.envs.common import SuiteInfo
+from mist_torchrl.envs.common import SuiteInfo, require
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
 from mist_torchrl.envs.spec import builtin_specs
 
@@ -57,9 +57,11 @@ def suite_tasks(suite: str) -> list[str]:
     if suite == "robosuite":
         from mist_torchrl.envs.robosuite import ROBOSUITE_TASKS
 
+        require("robosuite", suite=suite, extra="robosuite")
         return list(ROBOSUITE_TASKS)
     from mist_torchrl.envs.kitchen import KITCHEN_TASKS
 
+    require("gymnasium_robotics", suite=suite, extra="kitchen")
     return list(KITCHEN_TASKS)
 
 

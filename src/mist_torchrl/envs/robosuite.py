@@ -245,8 +245,8 @@ def make_robosuite_worker(
         probe_variant: ``probe`` only: fix the variant (index into :data:`PROBE_VARIANTS`).
         seed: the env's random generator.
     """
-    check_task(SUITE, task, list(ROBOSUITE_TASKS))
     suite = require("robosuite", suite=SUITE, extra="robosuite")
+    check_task(SUITE, task, list(ROBOSUITE_TASKS))
     import logging
 
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
