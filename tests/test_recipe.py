@@ -111,7 +111,7 @@ def test_resume_loads_exact_weights(tmp_path):
 @pytest.mark.parametrize(
     "override, expected",
     [
-        ("env=atari", "valid choices for env: factored"),
+        ("env=atari", "valid choices for env: dmc, factored, kitchen, metaworld, robosuite"),
         ("preset=huge", "valid choices for preset: debug, default"),
         ("env.task=maze", "valid factored tasks: default"),
         ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, lr"),

@@ -23,7 +23,9 @@ Tensordict layout of one step of every suite (``N`` envs)::
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import io
 import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -61,9 +63,17 @@ class SimulatorInstabilityError(RuntimeError):
     """Raised by the adapters when MuJoCo reports an unstable simulation (``mjWARN_BADQPOS/QVEL/QACC``)."""
 
 
-def require(module: str, *, suite: str, extra: str):
-    """Import ``module`` or raise :class:`MissingDependencyError` in one line naming the extra."""
+def require(module: str, *, suite: str, extra: str, quiet: bool = False):
+    """Import ``module`` or raise :class:`MissingDependencyError` in one line naming the extra.
+
+    ``quiet`` drops what the import prints to stderr: gymnasium-robotics prints a notice about
+    its Adroit envs (unrelated to Franka Kitchen) and robosuite logs setup warnings on every
+    import; robosuite's console log handler, created during the import, stays silenced.
+    """
     try:
+        if quiet:
+            with contextlib.redirect_stderr(io.StringIO()):
+                return importlib.import_module(module)
         return importlib.import_module(module)
     except ImportError as err:
         raise MissingDependencyError(

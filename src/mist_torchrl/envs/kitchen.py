@@ -70,7 +70,7 @@ def make_kitchen_worker(
         fast_render: no shadows, no multisampling.
         seed: the env's seed.
     """
-    gym_robotics = require("gymnasium_robotics", suite=SUITE, extra="kitchen")
+    gym_robotics = require("gymnasium_robotics", suite=SUITE, extra="kitchen", quiet=True)
     check_task(SUITE, task, list(KITCHEN_TASKS))
     import gymnasium as gym
 

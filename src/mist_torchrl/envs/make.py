@@ -57,11 +57,11 @@ def suite_tasks(suite: str) -> list[str]:
     if suite == "robosuite":
         from mist_torchrl.envs.robosuite import ROBOSUITE_TASKS
 
-        require("robosuite", suite=suite, extra="robosuite")
+        require("robosuite", suite=suite, extra="robosuite", quiet=True)
         return list(ROBOSUITE_TASKS)
     from mist_torchrl.envs.kitchen import KITCHEN_TASKS
 
-    require("gymnasium_robotics", suite=suite, extra="kitchen")
+    require("gymnasium_robotics", suite=suite, extra="kitchen", quiet=True)
     return list(KITCHEN_TASKS)
 
 

@@ -245,7 +245,7 @@ def make_robosuite_worker(
         probe_variant: ``probe`` only: fix the variant (index into :data:`PROBE_VARIANTS`).
         seed: the env's random generator.
     """
-    suite = require("robosuite", suite=SUITE, extra="robosuite")
+    suite = require("robosuite", suite=SUITE, extra="robosuite", quiet=True)
     check_task(SUITE, task, list(ROBOSUITE_TASKS))
     import logging
 

@@ -1,0 +1,112 @@
+"""The recipe on every simulator suite, as a user runs it (debug preset, CPU, subprocess)."""
+
+import json
+
+import pytest
+from test_recipe import run_recipe
+
+SHORT = ("preset=debug", "env.max_episode_steps=50", "collector.num_envs=2", "eval.episodes=2",
+         "eval.probe_episodes=4", "logger.backend=none", "logger.progress=false")
+
+RUNS = [
+    pytest.param("dmc", "cheetah-run", (), marks=pytest.mark.dmc, id="dmc"),
+    pytest.param("metaworld", "drawer-open", (), marks=pytest.mark.metaworld, id="metaworld"),
+    pytest.param("kitchen", "mt1", ("mist.enabled=true",), marks=pytest.mark.kitchen, id="kitchen-mt1-mist"),
+    pytest.param("robosuite", "lift", (), marks=[pytest.mark.robosuite, pytest.mark.slow], id="robosuite"),
+]
+
+
+def _check(result, suite, task, names_prefix=None):
+    assert result["env"] == suite and result["task"] == task
+    assert result["frames"] == 1200 and result["updates"] > 0
+    assert result["oracle_return"] is None and "no oracle policy" in result["oracle_note"]
+    assert result["mist_factors"] is None and result["mask_f1"] is None
+    assert result["instruction"] and result["sim_errors"] == 0
+    r2 = result["factor_r2_full"]
+    assert r2 and all(v <= 1.0 for v in r2.values())
+    if names_prefix:
+        assert all(name.startswith(names_prefix) for name in r2)
+
+
+@pytest.mark.parametrize("suite, task, extra", RUNS)
+def test_debug_run_per_suite(tmp_path, suite, task, extra):
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, f"env={suite}", f"env.task={task}", *SHORT, *extra, f"eval.out={out}", timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    _check(result, suite, task)
+    if suite == "dmc":
+        assert result["success_rate"] is None
+    else:
+        assert 0.0 <= result["success_rate"] <= 1.0
+    if task == "mt1":
+        assert list(result["subtask_success"]) == ["microwave", "kettle", "bottom burner", "light switch"]
+        assert result["mist"]["enabled"] is True and 0 <= result["mask_active_dims"] <= result["latent_dims"]
+    assert (tmp_path / "run" / "eval_return.png").stat().st_size > 0
+
+
+@pytest.mark.dmc
+def test_dmc_with_distractors_and_descriptor(tmp_path):
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "env=dmc", "env.task=reacher-hard", *SHORT, "env.distractors.random_walks=1",
+                      "env.distractors.controllable=1", "env.distractors.mode=mix", "env.task_descriptor=minilm",
+                      f"eval.out={out}", timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r2 = json.loads(out.read_text())["factor_r2_full"]
+    assert "distractor/walk0" in r2 and "distractor/ctrl0" in r2
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("suite, task", [
+    pytest.param("dmc", "walker-walk", marks=pytest.mark.dmc, id="dmc"),
+    pytest.param("metaworld", "door-open", marks=pytest.mark.metaworld, id="metaworld"),
+    pytest.param("kitchen", "microwave", marks=pytest.mark.kitchen, id="kitchen"),
+    pytest.param("robosuite", "probe", marks=pytest.mark.robosuite, id="robosuite-probe"),
+])
+def test_debug_run_per_suite_pixels(tmp_path, suite, task):
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, f"env={suite}", f"env.task={task}", "env.from_pixels=true", *SHORT,
+                      f"eval.out={out}", timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _check(json.loads(out.read_text()), suite, task)
+
+
+@pytest.mark.parametrize("override, expected", [
+    pytest.param(("env=dmc", "env.task=cheetah-fly"), "env.task='cheetah-fly' is out of range: valid dmc tasks: ",
+                 marks=pytest.mark.dmc),
+    pytest.param(("env=metaworld", "env.task=door-opn"), "valid metaworld tasks: assembly, basketball",
+                 marks=pytest.mark.metaworld),
+    pytest.param(("env=kitchen", "env.task=oven"), "valid kitchen tasks: microwave, kettle, stove, light, cabinet, "
+                 "mt1, mt2", marks=pytest.mark.kitchen),
+    pytest.param(("env=robosuite", "env.task=lift", "env.probe_variant=3"), "applies to env.task=probe only",
+                 marks=pytest.mark.robosuite),
+    pytest.param(("env=dmc", "env.render.fast=maybe"), "env.render.fast", marks=pytest.mark.dmc),
+    pytest.param(("env=dmc", "env.from_pixel=true"), "unknown config key 'env.from_pixel'", marks=pytest.mark.dmc),
+    pytest.param(("env.from_pixels=true",), "unknown config key 'env.from_pixels'; valid keys at 'env': distractors"),
+    pytest.param(("env.distractors.mode=blend",), "valid choices: append, mix"),
+])
+def test_suite_bad_input_one_line_before_compute(tmp_path, override, expected):
+    proc = run_recipe(tmp_path, *override, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and expected in lines[0], lines[0]
+    assert not (tmp_path / "run").exists()
+
+
+def test_missing_extra_is_one_line_config_error(tmp_path):
+    """The recipe names the extra when the suite's simulator cannot be imported (a fresh interpreter)."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    code = ("import sys, runpy; sys.modules['dm_control'] = None; "
+            f"sys.argv = ['mist_dreamer.py', 'env=dmc', 'hydra.run.dir={tmp_path / 'run'}']; "
+            f"runpy.run_path({str(ROOT / 'recipes' / 'mist_dreamer.py')!r}, run_name='__main__')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                          env=dict(os.environ))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "pip install 'mist-torchrl[dmc]'" in lines[0], proc.stderr
