@@ -105,7 +105,7 @@ def test_missing_extra_is_one_line_config_error(tmp_path):
     code = ("import sys, runpy; sys.modules['dm_control'] = None; "
             f"sys.argv = ['mist_dreamer.py', 'env=dmc', 'hydra.run.dir={tmp_path / 'run'}']; "
             f"runpy.run_path({str(ROOT / 'recipes' / 'mist_dreamer.py')!r}, run_name='__main__')")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=tmp_path, check=False,
                           env=dict(os.environ))
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()

@@ -33,12 +33,12 @@ def _layout_ok(env, td, from_pixels):
     assert nxt[keys.REWARD].dtype == torch.float32 and td[keys.ACTION].dtype == torch.float32
     assert not nxt[keys.SIM_ERROR].any()
     if from_pixels:
-        assert info.obs_key == keys.PIXELS and keys.OBSERVATION not in nxt.keys()
+        assert info.obs_key == keys.PIXELS and keys.OBSERVATION not in nxt.keys()  # noqa: SIM118 (tensordict membership goes through keys())
         pixels = nxt[keys.PIXELS]
         assert pixels.dtype == torch.uint8 and pixels.shape[-3:] == (3, 64, 64)
         assert pixels.float().std() > 1.0  # a rendered scene, not a blank frame
     else:
-        assert info.obs_key == keys.OBSERVATION and keys.PIXELS not in nxt.keys()
+        assert info.obs_key == keys.OBSERVATION and keys.PIXELS not in nxt.keys()  # noqa: SIM118 (tensordict membership goes through keys())
         assert torch.isfinite(nxt[keys.OBSERVATION]).all()
     for key in info.success_keys:
         assert nxt[key].dtype == torch.bool
@@ -83,7 +83,7 @@ def test_missing_simulator_is_one_line_naming_extra(suite, module, extra):
         "from mist_torchrl.envs import make_env\n"
         f"make_env({suite!r}, task='x')\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode != 0
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith("mist_torchrl.envs.common.MissingDependencyError: ")
@@ -183,7 +183,7 @@ def test_kitchen_sequences_and_subtasks():
     td = env.rollout(3)
     assert td["next", keys.SUBTASK_SUCCESS].shape == (1, 3, 4)
     single = make_env("kitchen", task="light", num_envs=1, seed=0)
-    assert keys.SUBTASK_SUCCESS not in single.rollout(2)["next"].keys()
+    assert keys.SUBTASK_SUCCESS not in single.rollout(2)["next"].keys()  # noqa: SIM118 (tensordict membership goes through keys())
 
 
 @pytest.mark.robosuite
@@ -203,7 +203,7 @@ def test_robosuite_probe_scene_varies_one_factor_on_two_cubes():
         heavy = [m for m in mass if not math.isclose(m, base, rel_tol=1e-4)]
         assert len(heavy) == 2 and all(math.isclose(m, 4.0 * base, rel_tol=1e-4) for m in heavy)  # variant 1: 4x mass
         friction = [f[names.index(f"cube{i}_friction")].item() for i in range(3)]
-        assert len(set(round(x, 6) for x in friction)) == 1  # the other factors stay at the baseline
+        assert len({round(x, 6) for x in friction}) == 1  # the other factors stay at the baseline
         masses.add(tuple(round(m, 6) for m in mass))
     assert len(masses) > 1  # the two differing cubes are drawn per episode
     rotated = make_env("robosuite", task="probe", num_envs=1, seed=0, suite_kwargs={"horizon": 20, "probe_variant": 7})

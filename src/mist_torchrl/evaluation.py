@@ -60,10 +60,10 @@ def evaluate_episodes(env: EnvBase, policy=None, *, max_steps: int, seed: int | 
     done = nxt.get("done")
     out = {"return": _first_episode(nxt.get(keys.REWARD), done).sum(-2).mean().item(),
            "success_rate": None, "subtask_success": None}
-    if keys.SUCCESS in nxt.keys():
+    if keys.SUCCESS in nxt.keys():  # noqa: SIM118 (tensordict membership goes through keys())
         hit = _first_episode(nxt.get(keys.SUCCESS), done).any(-2)
         out["success_rate"] = hit.float().mean().item()
-    if keys.SUBTASK_SUCCESS in nxt.keys():
+    if keys.SUBTASK_SUCCESS in nxt.keys():  # noqa: SIM118 (tensordict membership goes through keys())
         hit = _first_episode(nxt.get(keys.SUBTASK_SUCCESS), done).any(-2)  # [N, K]
         out["subtask_success"] = hit.float().mean(0).tolist()
     return out
