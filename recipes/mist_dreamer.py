@@ -17,6 +17,7 @@ random and (factored env) an oracle policy.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -321,8 +322,16 @@ def train(cfg: DictConfig) -> dict:
     factor_r2_full = factor_r2_masked = kept = mask_f1 = active_dims = None
     r2_rows = {}
     if cfg.eval.probe_episodes:
-        probe_env = build_env(cfg, num_envs=cfg.eval.probe_episodes, seed=eval_seed + 1, parts=parts)
-        latents, factors = collect_latents(probe_env, parts.policy, steps=episode_length)
+        # The factored POMDP batches all probe episodes at once; a simulator suite runs them in rounds of
+        # collector.num_envs envs (each simulator env costs memory and start-up time).
+        per_round = cfg.eval.probe_episodes if info.suite == "factored" else min(cfg.eval.probe_episodes,
+                                                                                 cfg.collector.num_envs)
+        probe_env = build_env(cfg, num_envs=per_round, seed=eval_seed + 1, parts=parts)
+        rounds = [collect_latents(probe_env, parts.policy, steps=episode_length)
+                  for _ in range(math.ceil(cfg.eval.probe_episodes / per_round))]
+        latents = torch.cat([r[0] for r in rounds]) if len(rounds) > 1 else rounds[0][0]
+        factors = torch.cat([r[1] for r in rounds])
+        probe_env.close()
         state, belief = latents.get("state"), latents.get("belief")
         full = torch.cat([state, belief], -1)
         names = list(probe_env.suite_info.factor_names)
