@@ -23,8 +23,9 @@ simulator rate (``fraction_of_raw`` = simulator steps/s through the collector / 
     MUJOCO_GL=egl python benchmarks/suite_throughput.py [--suites dmc,metaworld,kitchen,robosuite]
         [--seconds 3] [--no-collector] [--profile]
 
-``--profile`` adds ``profile``: the cProfile breakdown of ``make_env("dmc")`` stepping on states
-(share of time in the simulator, in TorchRL's wrapper, in the batched env and in transforms).
+``--profile`` adds ``profile``: where a TorchRL step on DMControl states goes (cProfile of TorchRL's
+``DMControlEnv``, the project's worker and ``make_env``: microseconds per step by call site, own
+time by package), next to the raw dm_control step.
 """
 
 from __future__ import annotations
@@ -232,12 +233,28 @@ def measure_collector(suite: str, batches: int, raw_states: float) -> dict:
     return result
 
 
-def profile_dmc(steps: int = 3000) -> dict:
-    """Where a ``make_env("dmc")`` step spends its time (cProfile, states, one env, action repeat 1)."""
-    env = make_env("dmc", task="cheetah-run", action_repeat=1)
+_CALL_SITES = (  # (label, file suffix, function): cumulative time per step
+    ("EnvBase.step (whole step, outer env)", "envs/common.py", "step"),
+    ("step_mdp (next -> root tensordict)", "envs/common.py", "step_mdp"),
+    ("SerialEnv._step (batched env)", "envs/batched_envs.py", "_step"),
+    ("GymLikeEnv._step (wrapper: numpy <-> tensordict)", "envs/gym_like.py", "_step"),
+    ("  read_action (tensor -> numpy)", "envs/gym_like.py", "read_action"),
+    ("  read_obs (numpy -> tensors, spec.encode per key)", "envs/gym_like.py", "read_obs"),
+    ("  read_reward", "envs/gym_like.py", "read_reward"),
+    ("  read_done", "envs/gym_like.py", "read_done"),
+    ("  dm_control Environment.step (the simulator)", "rl/control.py", "step"),
+    ("EnvBase._step_proc_data (done keys, checks)", "envs/common.py", "_step_proc_data"),
+)
+
+
+def _profile(env, steps: int) -> dict:
     step = _torchrl_step(env)
     for _ in range(50):
         step()
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    unprofiled_us = (time.perf_counter() - start) / steps * 1e6
     profiler = cProfile.Profile()
     profiler.enable()
     for _ in range(steps):
@@ -245,33 +262,46 @@ def profile_dmc(steps: int = 3000) -> dict:
     profiler.disable()
     stats = pstats.Stats(profiler).stats  # (file, line, name) -> (cc, nc, tottime, cumtime, callers)
     total = sum(v[2] for v in stats.values())
-
-    def share(pred) -> float:
-        return round(sum(v[2] for k, v in stats.items() if pred(k)) / total, 3)
-
-    def under(*parts):
-        return lambda k: any(p in k[0] for p in parts)
-
-    groups = {
-        "simulator (mujoco, dm_control, dm_env)": under(f"{os.sep}dm_control{os.sep}", f"{os.sep}mujoco{os.sep}",
-                                                         f"{os.sep}dm_env{os.sep}", "<built-in method mujoco"),
-        "torchrl gym_like / dm_control wrapper": under(f"torchrl{os.sep}envs{os.sep}gym_like",
-                                                       f"torchrl{os.sep}envs{os.sep}libs"),
-        "torchrl batched env (SerialEnv)": under(f"torchrl{os.sep}envs{os.sep}batched_envs"),
-        "torchrl transforms": under(f"torchrl{os.sep}envs{os.sep}transforms"),
-        "torchrl env common (step, step_mdp, specs)": under(f"torchrl{os.sep}envs{os.sep}common",
-                                                            f"torchrl{os.sep}envs{os.sep}utils",
-                                                            f"torchrl{os.sep}data"),
-        "tensordict": under(f"{os.sep}tensordict{os.sep}"),
-        "project (mist_torchrl)": under(f"mist_torchrl{os.sep}"),
+    sites = {}
+    for label, suffix, name in _CALL_SITES:
+        cum = sum(v[3] for k, v in stats.items() if k[0].endswith(suffix.replace("/", os.sep)) and k[2] == name)
+        if cum:
+            sites[label] = round(cum / steps * 1e6, 1)
+    own = {}
+    for label, parts in (("simulator (mujoco, dm_control, dm_env, numpy)", ("dm_control", "mujoco", "dm_env", "numpy")),
+                         ("tensordict", ("tensordict",)), ("torchrl", ("torchrl",)), ("mist_torchrl", ("mist_torchrl",))):
+        own[label] = round(sum(v[2] for k, v in stats.items() if any(f"{os.sep}{p}{os.sep}" in k[0] for p in parts))
+                           / total, 3)
+    own["other (builtins, torch C calls)"] = round(1 - sum(own.values()), 3)
+    top = sorted(stats.items(), key=lambda kv: kv[1][2], reverse=True)[:8]
+    return {
+        "us_per_step": round(unprofiled_us, 1),
+        "profiled_us_per_step_by_call_site": sites,
+        "own_time_share_by_package": own,
+        "top_functions_by_own_time": [f"{Path(k[0]).name}:{k[2]} {v[2] / total:.1%} ({v[1] / steps:.0f}/step)"
+                                      for k, v in top],
     }
-    out = {name: share(pred) for name, pred in groups.items()}
-    out["steps"] = steps
-    top = sorted(stats.items(), key=lambda kv: kv[1][2], reverse=True)[:12]
-    out["top_functions_by_own_time"] = [
-        {"function": f"{Path(k[0]).name}:{k[1]}:{k[2]}", "own_share": round(v[2] / total, 3),
-         "calls_per_step": round(v[1] / steps, 1)} for k, v in top
-    ]
+
+
+def profile_dmc(steps: int = 3000) -> dict:
+    """Where a TorchRL step on DMControl states goes (cheetah-run, one env, action repeat 1).
+
+    Three envs: TorchRL's own ``DMControlEnv``, the project's worker, and ``make_env`` (the worker in
+    ``SerialEnv`` with ``StepCounter`` and ``InitTracker``). Timings under cProfile are inflated for
+    Python-heavy code; ``us_per_step`` is measured without the profiler.
+    """
+    from torchrl.envs import DMControlEnv
+
+    raw = _raw_dmc(False, True)
+    for _ in range(50):
+        raw()
+    start = time.perf_counter()
+    for _ in range(steps):
+        raw()
+    out = {"raw_dm_control_us_per_step": round((time.perf_counter() - start) / steps * 1e6, 1), "steps": steps}
+    out["torchrl_DMControlEnv"] = _profile(DMControlEnv("cheetah", "run"), steps)
+    out["project_worker"] = _profile(_worker("dmc", False), steps)
+    out["make_env"] = _profile(make_env("dmc", task="cheetah-run", action_repeat=1), steps)
     return out
 
 
