@@ -10,7 +10,7 @@ render:
   width: 64
   height: 64
   camera: 0
-  fast: true            # shadows and multisampling off: ~5x faster on software EGL
+  fast: true            # shadows and multisampling off (3-6x faster dm_control pixels on software EGL)
 distractors:            # irrelevant processes added to the observation and to state_factors (0: none)
   random_walks: 0
   oscillators: 0

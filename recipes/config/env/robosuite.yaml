@@ -10,7 +10,7 @@ render:
   width: 64
   height: 64
   camera: agentview
-  fast: true            # shadows and multisampling off: ~5x faster on software EGL
+  fast: true            # no effect on robosuite (its GL context exists before the model can be changed)
 horizon: 500            # control steps (20 Hz) per episode
 probe_variant: null     # probe only: index into PROBE_VARIANTS (0-9); null draws one per episode
 distractors:            # irrelevant processes added to the observation and to state_factors (0: none)

@@ -114,7 +114,7 @@ def make_env(
         from_pixels: simulator suites: ``"pixels"`` (uint8 ``[3, H, W]``) instead of ``"observation"``.
         action_repeat: simulator suites: simulator steps per agent step (default: the suite's, dmc 2).
         render: simulator suites: ``{"width", "height", "camera", "fast"}`` (64, 64, suite default, True);
-            ``fast`` turns shadows and multisampling off (about 5x faster on software EGL).
+            ``fast`` turns shadows and multisampling off (3-6x faster dm_control pixels on software EGL).
         max_episode_steps: cap episodes (``StepCounter`` truncation) below the suite's own length.
         parallel: simulator suites: one process per env (``ParallelEnv``) instead of ``SerialEnv``.
         suite_kwargs: extra keyword arguments of the suite's worker factory (e.g. robosuite's
