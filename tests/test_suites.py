@@ -211,3 +211,30 @@ def test_robosuite_probe_scene_varies_one_factor_on_two_cubes():
     qw = sorted(abs(f[names.index(f"cube{i}_qw")].item()) for i in range(3))
     assert math.isclose(qw[0], math.cos(math.radians(30)), abs_tol=1e-3) and math.isclose(qw[1], qw[0], abs_tol=1e-3)
     assert math.isclose(qw[2], 1.0, abs_tol=1e-3)  # yaw 60 on two cubes, the third unrotated
+
+
+@pytest.mark.dmc
+def test_collector_goes_on_after_a_simulator_failure():
+    """A TorchRL Collector over a DMControl env whose physics is poisoned mid-collection keeps collecting."""
+    from torchrl.collectors import Collector
+
+    env = make_env("dmc", task="cheetah-run", num_envs=2, seed=0)
+    physics = env.base_env._envs[1]._env.physics
+    calls = {"n": 0}
+
+    def policy(tensordict):
+        calls["n"] += 1
+        if calls["n"] == 10:
+            physics.data.qvel[:] = np.nan  # env 1 becomes invalid before its next step
+        return tensordict.set("action", torch.zeros(*tensordict.batch_size, 6))
+
+    collector = Collector(env, policy, frames_per_batch=40, total_frames=80)
+    batches = list(collector)
+    collector.shutdown()
+    data = torch.cat(batches, -1)
+    errors = data["next", keys.SIM_ERROR]
+    assert errors.sum() == 1 and errors[1].any() and not errors[0].any()
+    after = errors[1].squeeze(-1).nonzero()[0, 0].item()
+    assert data["next", "done"][1, after].all()
+    assert data["is_init"][1, after + 1].all()  # the next step starts a fresh episode
+    assert torch.isfinite(data["next", keys.OBSERVATION]).all() and data.shape == (2, 40)
