@@ -110,3 +110,19 @@ def test_missing_extra_is_one_line_config_error(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "pip install 'mist-torchrl[dmc]'" in lines[0], proc.stderr
+
+
+@pytest.mark.dmc
+@pytest.mark.slow
+def test_dmc_resume_continues(tmp_path):
+    """Resuming a simulator-suite run restores models and counters and re-seeds the env."""
+    ckpts = tmp_path / "ckpt"
+    proc = run_recipe(tmp_path, "env=dmc", *SHORT, "checkpoint.every=600", f"checkpoint.dir={ckpts}", timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = tmp_path / "resumed.json"
+    proc = run_recipe(tmp_path, "env=dmc", *SHORT, f"resume={ckpts / 'frames_000000600'}", f"eval.out={out}",
+                      timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "resumed from" in proc.stdout and "at 600 frames" in proc.stdout
+    result = json.loads(out.read_text())
+    assert result["frames"] == 1200 and result["eval_curve"]["frames"][-1] == 1200

@@ -238,3 +238,16 @@ def test_collector_goes_on_after_a_simulator_failure():
     assert data["next", "done"][1, after].all()
     assert data["is_init"][1, after + 1].all()  # the next step starts a fresh episode
     assert torch.isfinite(data["next", keys.OBSERVATION]).all() and data.shape == (2, 40)
+
+
+@pytest.mark.dmc
+def test_parallel_workers_same_layout():
+    """``parallel=True``: one process per env (TorchRL ParallelEnv), same specs and layout."""
+    env = make_env("dmc", task="cheetah-run", num_envs=2, seed=0, parallel=True)
+    try:
+        check_env_specs(env)
+        td = env.rollout(3)
+        _layout_ok(env, td, from_pixels=False)
+        assert not torch.equal(td["next", keys.STATE_FACTORS][0], td["next", keys.STATE_FACTORS][1])  # own seeds
+    finally:
+        env.close()
