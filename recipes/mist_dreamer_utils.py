@@ -31,7 +31,8 @@ from mist_torchrl.envs import (
     suite_tasks,
 )
 from mist_torchrl.structure import MistStructure, MistStructureLoss
-from mist_torchrl.world_model import make_dreamer_v3
+from mist_torchrl.structure.mask import GATES
+from mist_torchrl.world_model import latent_blocks, make_dreamer_v3
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 GROUPS = ("env", "preset")
@@ -154,9 +155,17 @@ def validate_config(cfg: DictConfig) -> None:
         _need(isinstance(OmegaConf.select(cfg, key), bool), key, OmegaConf.select(cfg, key), "valid choices: true, false")
     _need(cfg.mist.cover in ("both", "belief", "state"), "mist.cover", cfg.mist.cover,
           "valid choices: both, belief, state")
-    _need(cfg.mist.gate in ("paper", "coordinate"), "mist.gate", cfg.mist.gate, "valid choices: paper, coordinate")
+    _need(cfg.mist.gate in GATES, "mist.gate", cfg.mist.gate, f"valid choices: {', '.join(GATES)}")
+    if cfg.mist.gate == "block" and cfg.networks.independent_blocks is not True:
+        raise ConfigError("mist.gate=block gates whole latent blocks; it needs networks.independent_blocks=true")
     for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
         _number(cfg, key, 0.0)
+    _need(cfg.mist.imagination_reward in ("masked", "world_model"), "mist.imagination_reward",
+          cfg.mist.imagination_reward, "valid choices: masked, world_model")
+    _positive_int(cfg, "mist.sufficiency_horizon")
+    if isinstance(cfg.replay_buffer.seq_len, int) and cfg.mist.sufficiency_horizon > cfg.replay_buffer.seq_len:
+        raise ConfigError(f"mist.sufficiency_horizon={cfg.mist.sufficiency_horizon} is longer than the replayed "
+                          f"sequences (replay_buffer.seq_len={cfg.replay_buffer.seq_len}); valid: 1..{cfg.replay_buffer.seq_len}")
     _number(cfg, "mist.schedule_start", 0.0, 0.99)
     _number(cfg, "mist.lr", 0.0, 1.0, open_low=True)
     for key in ("collector.total_frames", "collector.num_envs", "collector.frames_per_batch",
@@ -174,6 +183,12 @@ def validate_config(cfg: DictConfig) -> None:
           cfg.collector.frames_per_batch, f"must be a multiple of collector.num_envs={cfg.collector.num_envs}")
     _need(cfg.networks.rnn_hidden_dim % cfg.networks.num_blocks == 0, "networks.rnn_hidden_dim",
           cfg.networks.rnn_hidden_dim, f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks}")
+    _need(isinstance(cfg.networks.independent_blocks, bool), "networks.independent_blocks",
+          cfg.networks.independent_blocks, "valid choices: true, false")
+    if cfg.networks.independent_blocks:
+        for key in ("networks.hidden_dim", "networks.num_categoricals"):
+            _need(OmegaConf.select(cfg, key) % cfg.networks.num_blocks == 0, key, OmegaConf.select(cfg, key),
+                  f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks} with independent blocks")
     _need(cfg.replay_buffer.size >= cfg.replay_buffer.batch_size * cfg.replay_buffer.seq_len,
           "replay_buffer.size", cfg.replay_buffer.size, "must hold at least batch_size * seq_len transitions")
     _number(cfg, "optim.lr", 0.0, 1.0, open_low=True)
@@ -274,6 +289,9 @@ def build_structure_loss(cfg: DictConfig, env):
         hidden_dim=n.hidden_dim,
         mine_hidden=m.mine_hidden,
         gate=m.gate,
+        masked_dynamics=m.sufficiency_horizon > 1,
+        groups=latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
+                             num_blocks=n.num_blocks) if m.gate == "block" else None,
     )
     return MistStructureLoss(
         structure,
@@ -281,6 +299,7 @@ def build_structure_loss(cfg: DictConfig, env):
         mi_weight_end=m.mi_weight,
         sparsity_end=m.sparsity,
         schedule_start=m.schedule_start,
+        sufficiency_horizon=m.sufficiency_horizon,
     )
 
 
@@ -290,6 +309,7 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
     n = cfg.networks
     return make_dreamer_v3(
         structure_loss=build_structure_loss(cfg, env),
+        imagination_reward=cfg.mist.imagination_reward,
         obs_key=obs_key,
         obs_shape=obs_shape,
         action_spec=env.action_spec,
@@ -300,6 +320,7 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
         obs_embed_dim=n.obs_embed_dim,
         mlp_layers=n.mlp_layers,
         num_blocks=n.num_blocks,
+        independent_blocks=n.independent_blocks,
         cnn_depth=n.cnn_depth,
         policy_min_std=n.policy_min_std,
         policy_max_std=n.policy_max_std,

@@ -50,6 +50,8 @@ def test_check_env_specs_custom_and_transformed():
         ("default", ("agent_x", "agent_y", "goal_x", "goal_y")),
         ("pair_reach", ("agent_x", "agent_y", "goal_x", "goal_y")),
         ("pair_lamp", ("lamp", "heat")),
+        ("distractors", ("agent_x", "agent_y", "goal_x", "goal_y")),
+        ("chain", ("heater", "temp")),
         (CHAIN_SPEC, ("agent", "velocity", "goal")),
     ],
 )
@@ -258,11 +260,11 @@ def test_malformed_spec_names_field(spec, field):
 
 
 def test_unknown_builtin_or_path_lists_choices():
-    with pytest.raises(SpecError, match="built-in specs: default"):
+    with pytest.raises(SpecError, match="built-in specs: .*default"):
         load_spec("no_such_spec")
     with pytest.raises(ValueError, match="valid suites: factored"):
         make_env("atari")
-    with pytest.raises(ValueError, match="valid tasks: default"):
+    with pytest.raises(ValueError, match="valid tasks: .*default"):
         make_env("factored", task="nope")
 
 

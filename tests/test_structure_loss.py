@@ -93,6 +93,63 @@ def test_mask_keeps_reward_coordinates_and_drops_distractors():
     assert (open_fraction[2:] < 0.15).all(), open_fraction
 
 
+def test_block_gate_opens_or_closes_whole_blocks():
+    torch.manual_seed(0)
+    groups = torch.tensor([0, 0, 1, 1, 2, 2])  # the reward reads coordinates 0 and 1: block 0
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, hidden_dim=64, mine_hidden=16, gate="block",
+                              groups=groups)
+    loss = MistStructureLoss(structure, mi_weight_end=0.0, sparsity_end=0.3, schedule_start=0.0)
+    opt = torch.optim.Adam(structure.parameters(), lr=3e-3)
+    for step in range(300):
+        loss.set_progress(step / 300)
+        terms = loss(_synthetic(256))
+        opt.zero_grad()
+        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
+        opt.step()
+    _, gate = structure.masked(torch.randn(5, 3), torch.randn(5, 3))
+    assert gate[0].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0], gate[0]
+    assert (gate == gate[0]).all()  # input-independent
+    with pytest.raises(ValueError, match="needs groups"):
+        MistStructure(state_dim=3, belief_dim=3, action_dim=1, gate="block")
+
+
+def _drifting(n=256, t=6):
+    """Reward r_t sits in coordinate 0; coordinate 1 is its per-sequence drift (r_{t+1} = r_t + v)."""
+    v = torch.rand(n, 1, 1) * 2 - 1
+    r0 = torch.randn(n, 1, 1)
+    reward = r0 + v * torch.arange(t).view(1, t, 1)
+    latent = torch.cat([reward, v.expand(n, t, 1), torch.randn(n, t, 4)], -1)
+    return TensorDict({("next", "state"): latent[..., :3], ("next", "belief"): latent[..., 3:],
+                       "action": torch.zeros(n, t, 1), ("next", "reward"): reward}, [n, t])
+
+
+def _open_after_training(horizon: int) -> torch.Tensor:
+    torch.manual_seed(0)
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, hidden_dim=64, mine_hidden=16,
+                              gate="coordinate", masked_dynamics=horizon > 1)
+    loss = MistStructureLoss(structure, mi_weight_end=0.0, sparsity_end=0.3, schedule_start=0.0,
+                             sufficiency_horizon=horizon)
+    opt = torch.optim.Adam(structure.parameters(), lr=3e-3)
+    for step in range(300):
+        loss.set_progress(step / 300)
+        terms = loss(_drifting(128))
+        opt.zero_grad()
+        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
+        opt.step()
+    return structure.mask.b_gate.detach() > 0
+
+
+def test_multi_step_sufficiency_keeps_what_moves_the_reward():
+    """One-step sufficiency is met by the coordinate holding the reward; rewards ahead need its drift."""
+    one_step, multi_step = _open_after_training(1), _open_after_training(3)
+    assert one_step[0] and not one_step[1:].any(), one_step
+    assert multi_step[:2].all() and not multi_step[2:].any(), multi_step
+    with pytest.raises(ValueError, match="masked_dynamics"):
+        MistStructureLoss(MistStructure(state_dim=3, belief_dim=3, action_dim=1), sufficiency_horizon=2)
+    with pytest.raises(ValueError, match="sufficiency_horizon"):
+        MistStructureLoss(MistStructure(state_dim=3, belief_dim=3, action_dim=1), sufficiency_horizon=0)
+
+
 def test_ablation_switches():
     structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, use_mask=False)
     batch = _synthetic(32)
@@ -139,3 +196,38 @@ def test_imagination_reward_is_read_only_for_the_actor():
     actor_terms["loss_actor"].backward()
     assert all(p.grad is None for p in structure.reward_head.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in parts.actor.parameters())
+
+
+def test_frozen_mask_is_reused_only_for_the_same_unchanged_latent():
+    import copy
+
+    torch.manual_seed(0)
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1)
+    z, h = torch.randn(4, 3, requires_grad=True), torch.randn(4, 3)
+    first, _ = structure.masked(z, h, frozen=True)
+    again, _ = structure.masked(z, h, frozen=True)
+    assert again is first  # imagination: the reward at t and the actor at t + 1 share one mask pass
+    (first.sum() + 2 * again.sum()).backward()
+    reference = torch.autograd.grad(3 * structure.mask(torch.cat([z, h], -1))[0].sum(), z)[0]
+    assert torch.allclose(z.grad, reference)
+    assert structure.mask.b_gate.grad is None  # frozen: the mask's weights never learn here
+    with torch.no_grad():
+        structure.mask.b_mag.add_(1.0)  # an optimizer step
+    assert not torch.equal(structure.masked(z, h, frozen=True)[0], first)
+    assert structure.masked(z.detach().clone(), h, frozen=True)[0] is not first  # another tensor
+    copy.deepcopy(structure)  # the cached graph is never copied
+
+
+@pytest.mark.parametrize("source", ["masked", "world_model"])
+def test_imagination_reward_source(source):
+    from mist_torchrl.structure.loss import MaskedReward
+
+    env = make_env("factored", task="default", num_envs=1)
+    structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16)
+    parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, hidden_dim=16,
+                            rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
+                            structure_loss=MistStructureLoss(structure), imagination_reward=source)
+    uses_masked = any(isinstance(m, MaskedReward) for m in parts.imagination_env.modules())
+    assert uses_masked == (source == "masked")
+    with pytest.raises(ValueError, match="imagination_reward"):
+        make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, imagination_reward="x")
