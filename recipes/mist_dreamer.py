@@ -44,6 +44,7 @@ from mist_dreamer_utils import (
     rng_state,
     run_cli,
     save_checkpoint,
+    task_descriptor_in_use,
     seed_everything,
     set_rng_state,
     validate_config,
@@ -174,6 +175,7 @@ def train(cfg: DictConfig) -> dict:
     episode_length = info.episode_length
     eval_seed = cfg.seed + EVAL_SEED_OFFSET
     obs_key = parts.obs_key
+    uses_task = cfg.mist.enabled and task_descriptor_in_use(cfg)  # MINE reads the encoded instruction
     B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
 
     model_params = list(parts.loss.model_loss.parameters())
@@ -267,7 +269,7 @@ def train(cfg: DictConfig) -> dict:
     collector = build_collector(cfg, train_env, parts.policy, device, frames_done=counters["frames"])
     try:
         for data in collector if counters["frames"] < total else []:
-            replay_buffer.extend(data.select(*replay_keys(obs_key)).reshape(-1))
+            replay_buffer.extend(data.select(*replay_keys(obs_key, task=uses_task)).reshape(-1))
             counters["frames"] += data.numel()
             if ("next", keys.SIM_ERROR) in data.keys(True):
                 errors = int(data["next", keys.SIM_ERROR].sum())
@@ -392,6 +394,7 @@ def train(cfg: DictConfig) -> dict:
         "mist": OmegaConf.to_container(cfg.mist) if cfg.mist.enabled else None,
         "latent_dims": parts.state_dim + parts.belief_dim,
         "independent_blocks": cfg.networks.independent_blocks,
+        "mist_descriptor": (("task" if task_descriptor_in_use(cfg) else "reward") if cfg.mist.enabled else None),
         "r2_rows": r2_rows,
         "eval_curve": {"frames": history["frames"], "eval_return": history["eval_return"]},
         "checkpoint": str(last_checkpoint) if last_checkpoint else None,

@@ -163,6 +163,11 @@ def validate_config(cfg: DictConfig) -> None:
     _need(cfg.mist.imagination_reward in ("masked", "world_model"), "mist.imagination_reward",
           cfg.mist.imagination_reward, "valid choices: masked, world_model")
     _positive_int(cfg, "mist.sufficiency_horizon")
+    _need(cfg.mist.descriptor in ("auto", "reward", "task"), "mist.descriptor", cfg.mist.descriptor,
+          "valid choices: auto, reward, task")
+    if cfg.mist.descriptor == "task" and OmegaConf.select(cfg, "env.task_descriptor", default="none") in (None, "none"):
+        raise ConfigError("mist.descriptor=task needs an encoded instruction: set env.task_descriptor=minilm|roberta "
+                          "(suites with instructions), or use mist.descriptor=reward")
     if isinstance(cfg.replay_buffer.seq_len, int) and cfg.mist.sufficiency_horizon > cfg.replay_buffer.seq_len:
         raise ConfigError(f"mist.sufficiency_horizon={cfg.mist.sufficiency_horizon} is longer than the replayed "
                           f"sequences (replay_buffer.seq_len={cfg.replay_buffer.seq_len}); valid: 1..{cfg.replay_buffer.seq_len}")
@@ -275,12 +280,20 @@ def build_env(cfg: DictConfig, *, num_envs: int, seed: int, parts=None):
     return env
 
 
+def task_descriptor_in_use(cfg: DictConfig) -> bool:
+    """Whether MINE's task descriptor g is the env's encoded instruction (else: the reward, the paper's fallback)."""
+    has_task = OmegaConf.select(cfg, "env.task_descriptor", default="none") not in (None, "none")
+    return cfg.mist.descriptor == "task" or (cfg.mist.descriptor == "auto" and has_task)
+
+
 def build_structure_loss(cfg: DictConfig, env):
     """The MIST structure loss when ``mist.enabled``, else ``None`` (plain DreamerV3)."""
     if not cfg.mist.enabled:
         return None
     n, m = cfg.networks, cfg.mist
+    use_task = task_descriptor_in_use(cfg)
     structure = MistStructure(
+        task_dim=int(env.observation_spec[keys.TASK].shape[-1]) if use_task else 1,
         state_dim=n.num_categoricals * n.num_classes,
         belief_dim=n.rnn_hidden_dim,
         action_dim=int(env.action_spec.shape[-1]),
@@ -295,6 +308,7 @@ def build_structure_loss(cfg: DictConfig, env):
     )
     return MistStructureLoss(
         structure,
+        use_task=use_task,
         lambda_sufficiency=m.sufficiency,
         mi_weight_end=m.mi_weight,
         sparsity_end=m.sparsity,
@@ -345,8 +359,9 @@ def build_replay_buffer(cfg: DictConfig) -> ReplayBuffer:
     )
 
 
-def replay_keys(obs_key: str) -> list:
-    return [
+def replay_keys(obs_key: str, *, task: bool = False) -> list:
+    """Keys a transition keeps in the replay buffer (``task``: the task descriptor g too)."""
+    return [*([keys.TASK] if task else []),
         obs_key,
         keys.ACTION,
         keys.IS_INIT,

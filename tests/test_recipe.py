@@ -116,6 +116,7 @@ def test_resume_loads_exact_weights(tmp_path):
         ("env.task=maze", "valid factored tasks: chain, default, distractors"),
         ("mist.sufficiency_horizon=0", "mist.sufficiency_horizon=0"),
         ("mist.gate=block", "needs networks.independent_blocks=true"),
+        ("mist.descriptor=task", "mist.descriptor=task needs an encoded instruction"),
         ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, lr"),
         ("colector.total_frames=10", "unknown config key 'colector.total_frames'"),
         ("collector.total_frames=-5", "collector.total_frames=-5 is out of range"),

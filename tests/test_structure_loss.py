@@ -231,3 +231,21 @@ def test_imagination_reward_source(source):
     assert uses_masked == (source == "masked")
     with pytest.raises(ValueError, match="imagination_reward"):
         make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, imagination_reward="x")
+
+
+def test_task_descriptor_reaches_mine_and_the_replay_keys():
+    env = make_env("factored", task="default", num_envs=2)
+    structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16, task_dim=5)
+    parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, hidden_dim=16,
+                            rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
+                            imagination_horizon=2, structure_loss=MistStructureLoss(structure, use_task=True))
+    assert "task" in parts.loss.in_keys  # the stepper keeps only in_keys of a replay sample
+    sample = env.rollout(6)
+    sample.update(parts.sample_template(2, 6))
+    sample.set("task", torch.randn(5).expand(2, 6, 5).clone())
+    terms = parts.loss(sample)
+    terms["loss_mist_mi"].backward()
+    first = structure.mine.statistics.net[0].weight
+    assert first.shape[1] == 32 + 5 and first.grad[:, 32:].abs().sum() > 0  # MINE read the 5-dim descriptor
+    with pytest.raises(KeyError, match="task descriptor"):
+        parts.loss(sample.exclude("task"))

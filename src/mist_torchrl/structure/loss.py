@@ -338,6 +338,16 @@ class MistDreamerV3Loss(DreamerV3Loss):
         super().__init__(model_loss, actor_loss, value_loss, **kwargs)
         self.structure_loss = structure_loss
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """DreamerV3's inputs, plus the structure loss's action and (with ``use_task``) task keys.
+
+        ``DreamerV3OptimizationStepper`` keeps only these keys of a replay sample.
+        """
+        keys_ = self.structure_loss.tensor_keys
+        extra = [keys_.action] + ([keys_.task] if self.structure_loss.use_task else [])
+        return list(dict.fromkeys([*super().in_keys, *extra]))
+
     def forward(self, sample: TensorDictBase) -> TensorDictBase:
         result = super().forward(sample)
         context = result.get(self.tensor_keys.replay_context)
@@ -352,7 +362,11 @@ class MistDreamerV3Loss(DreamerV3Loss):
             sample.batch_size,
         )
         if self.structure_loss.use_task:
-            inputs.set(keys_.task, sample.get(keys_.task))
+            task = sample.get(keys_.task, None)
+            if task is None:
+                raise KeyError(f"the structure loss reads the task descriptor from {keys_.task!r} (use_task=True), "
+                               f"but the sample has no such key")
+            inputs.set(keys_.task, task)
         result.update(self.structure_loss(inputs))
         return result
 
