@@ -44,9 +44,9 @@ from mist_dreamer_utils import (
     rng_state,
     run_cli,
     save_checkpoint,
-    task_descriptor_in_use,
     seed_everything,
     set_rng_state,
+    task_descriptor_in_use,
     validate_config,
     write_json,
 )
