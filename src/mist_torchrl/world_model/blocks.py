@@ -4,7 +4,7 @@ Why: a coordinate mask can only drop a distractor if some coordinates hold the
 task's factors and no others. In TorchRL's stock ``RSSMPriorV3`` every latent
 coordinate is a function of the whole previous latent (the block GRU's input
 projections, the prior head and the posterior head are dense), and on the
-built-in POMDP every belief block encodes every factor (probe R^2 0.4-0.9 for
+built-in POMDP every belief block encodes every factor (probe R^2 0.3-0.9 for
 all six factors in each of the 8 blocks). Cutting the latent into ``K`` blocks
 that evolve independently makes the prior reward a latent in which each
 independent process of the world sits in its own block(s): the prior of block
