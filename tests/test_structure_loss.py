@@ -74,18 +74,22 @@ def _synthetic(n=2048):
                        "action": torch.zeros(n, 1, 1), ("next", "reward"): reward}, [n, 1])
 
 
+def _train(loss, batch, *, steps: int, lr: float = 3e-3) -> None:
+    """Adam on every structure parameter, the schedules running over ``steps`` updates."""
+    opt = torch.optim.Adam(loss.structure.parameters(), lr=lr)
+    for step in range(steps):
+        loss.set_progress(step / steps)
+        terms = loss(batch())
+        opt.zero_grad()
+        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
+        opt.step()
+
+
 def test_mask_keeps_reward_coordinates_and_drops_distractors():
     torch.manual_seed(0)
     structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, hidden_dim=64, mine_hidden=32)
     loss = MistStructureLoss(structure, mi_weight_end=0.0, sparsity_end=0.5, schedule_start=0.0)
-    opt = torch.optim.Adam(structure.parameters(), lr=3e-3)
-    for step in range(600):
-        loss.set_progress(step / 600)
-        batch = _synthetic(256)
-        terms = loss(batch)
-        opt.zero_grad()
-        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
-        opt.step()
+    _train(loss, lambda: _synthetic(256), steps=600)
     batch = _synthetic(4096)
     _, gate = structure.masked(batch["next", "state"], batch["next", "belief"])
     open_fraction = gate.reshape(-1, 6).mean(0)
@@ -99,13 +103,7 @@ def test_block_gate_opens_or_closes_whole_blocks():
     structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, hidden_dim=64, mine_hidden=16, gate="block",
                               groups=groups)
     loss = MistStructureLoss(structure, mi_weight_end=0.0, sparsity_end=0.3, schedule_start=0.0)
-    opt = torch.optim.Adam(structure.parameters(), lr=3e-3)
-    for step in range(300):
-        loss.set_progress(step / 300)
-        terms = loss(_synthetic(256))
-        opt.zero_grad()
-        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
-        opt.step()
+    _train(loss, lambda: _synthetic(256), steps=300)
     _, gate = structure.masked(torch.randn(5, 3), torch.randn(5, 3))
     assert gate[0].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0], gate[0]
     assert (gate == gate[0]).all()  # input-independent
@@ -129,13 +127,7 @@ def _open_after_training(horizon: int) -> torch.Tensor:
                               gate="coordinate", masked_dynamics=horizon > 1)
     loss = MistStructureLoss(structure, mi_weight_end=0.0, sparsity_end=0.3, schedule_start=0.0,
                              sufficiency_horizon=horizon)
-    opt = torch.optim.Adam(structure.parameters(), lr=3e-3)
-    for step in range(300):
-        loss.set_progress(step / 300)
-        terms = loss(_drifting(128))
-        opt.zero_grad()
-        sum(v for k, v in terms.items() if k.startswith("loss_")).backward()
-        opt.step()
+    _train(loss, lambda: _drifting(128), steps=300)
     return structure.mask.b_gate.detach() > 0
 
 
