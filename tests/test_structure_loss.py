@@ -200,8 +200,10 @@ def test_frozen_mask_is_reused_only_for_the_same_unchanged_latent():
     again, _ = structure.masked(z, h, frozen=True)
     assert again is first  # imagination: the reward at t and the actor at t + 1 share one mask pass
     (first.sum() + 2 * again.sum()).backward()
-    reference = torch.autograd.grad(3 * structure.mask(torch.cat([z, h], -1))[0].sum(), z)[0]
-    assert torch.allclose(z.grad, reference)
+    masked, gate = structure.mask(torch.cat([z, h], -1))
+    assert torch.equal(first, masked)  # frozen calls give the trained mask's values
+    # ... and the exact derivative gate * exp(r_mag) (no straight-through term: b_gate is not trained here)
+    assert torch.allclose(z.grad, 3 * (gate * structure.mask.r_mag.exp())[:, :3])
     assert structure.mask.b_gate.grad is None  # frozen: the mask's weights never learn here
     with torch.no_grad():
         structure.mask.b_mag.add_(1.0)  # an optimizer step

@@ -85,6 +85,26 @@ def test_gated_mask_forward_and_straight_through_gradient():
     assert 0 < sparsity.item() < 3
 
 
+@pytest.mark.parametrize("gate", ["paper", "coordinate", "block"])
+def test_frozen_mask_matches_forward_and_follows_weight_updates(gate):
+    torch.manual_seed(0)
+    groups = torch.arange(6) // 2 if gate == "block" else None
+    mask = GatedMask(6, gate=gate, groups=groups, active=torch.tensor([1, 1, 1, 1, 0, 1]).bool())
+    latent = torch.randn(32, 6, requires_grad=True)
+    for sign in (1.0, -1.0):  # before and after an in-place "optimizer step": the coefficient cache must follow
+        with torch.no_grad():
+            mask.b_gate.copy_(sign * torch.tensor([1.0, 1.0, -1.0, -1.0, 0.5, -0.5]))
+            mask.r_mag.copy_(0.3 * torch.randn(6))
+            mask.b_mag.copy_(0.3 * torch.randn(6))
+        masked, gate_ = mask(latent)
+        frozen, frozen_gate = mask.frozen(latent)
+        assert torch.allclose(frozen, masked) and torch.equal(frozen_gate, gate_)
+        assert 0 < gate_[:, :4].mean() < 1  # some coordinates open, some closed
+    frozen.sum().backward()
+    assert all(p.grad is None for p in mask.parameters())
+    assert torch.allclose(latent.grad, frozen_gate * torch.where(mask.active, mask.r_mag.exp(), 1.0))
+
+
 def test_sparsity_alone_closes_gates():
     mask = GatedMask(4)
     opt = torch.optim.Adam(mask.parameters(), lr=0.05)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import DreamerV3MLP, SymExpTwoHot
@@ -127,15 +127,13 @@ class MistStructure(nn.Module):
         if not frozen:
             return self.mask(torch.cat([state, belief], -1))
         if state.is_inference() or belief.is_inference():  # no version counter to check
-            with _read_only(self.mask):
-                return self.mask(torch.cat([state, belief], -1))
+            return self.mask.frozen(torch.cat([state, belief], -1))
         stamp = (state._version, belief._version, torch.is_grad_enabled(),
                  *(p._version for p in self.mask.parameters()))
         cached = self.__dict__.get("_frozen_cache")
         if cached is not None and cached[0] is state and cached[1] is belief and cached[2] == stamp:
             return cached[3]
-        with _read_only(self.mask):
-            out = self.mask(torch.cat([state, belief], -1))
+        out = self.mask.frozen(torch.cat([state, belief], -1))
         self.__dict__["_frozen_cache"] = (state, belief, stamp, out)
         return out
 
@@ -371,7 +369,27 @@ class MistDreamerV3Loss(DreamerV3Loss):
         return result
 
 
-def masked_features_module(structure: MistStructure) -> TensorDictModule:
-    """``TensorDictModule`` writing ``mist_state`` / ``mist_belief`` from ``state`` / ``belief``."""
-    return TensorDictModule(MaskedFeatures(structure), in_keys=[keys.STATE, keys.BELIEF],
-                            out_keys=[MASKED_STATE, MASKED_BELIEF])
+class MaskedFeaturesModule(TensorDictModuleBase):
+    """Reads ``state`` / ``belief``, writes ``mist_state`` / ``mist_belief`` (:class:`MaskedFeatures`).
+
+    A direct read/write module rather than a ``TensorDictModule``: it runs at every imagination
+    step, in front of the actor and the value, where ``TensorDictModule``'s generic output
+    handling (``TensorDict.from_any`` per output) costs more than the mask itself.
+    """
+
+    def __init__(self, structure: MistStructure):
+        super().__init__()
+        self.module = MaskedFeatures(structure)
+        self.in_keys = [keys.STATE, keys.BELIEF]
+        self.out_keys = [MASKED_STATE, MASKED_BELIEF]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        masked_state, masked_belief = self.module(tensordict.get(keys.STATE), tensordict.get(keys.BELIEF))
+        tensordict.set(MASKED_STATE, masked_state)
+        tensordict.set(MASKED_BELIEF, masked_belief)
+        return tensordict
+
+
+def masked_features_module(structure: MistStructure) -> MaskedFeaturesModule:
+    """Module writing ``mist_state`` / ``mist_belief`` from ``state`` / ``belief``, for a TorchRL sequence."""
+    return MaskedFeaturesModule(structure)

@@ -131,6 +131,49 @@ class GatedMask(nn.Module):
         gate = _StraightThroughStep.apply(pre, self.temperature)
         return gate * torch.addcmul(shift, latent, scale), gate
 
+    def _frozen_coefficients(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Detached ``(scale, shift, threshold)`` of the current weights, recomputed only when they change.
+
+        ``threshold`` is ``-bias`` for the paper gate (open where ``|s| > threshold``); for the
+        input-independent gates it is ``None`` and the gate is folded into ``scale`` and ``shift``.
+        """
+        stamp = tuple((p._version, p.data_ptr()) for p in (self.b_gate, self.r_mag, self.b_mag))
+        cached = self.__dict__.get("_coefficients")
+        if cached is not None and cached[0] == stamp:
+            return cached[1]
+        with torch.no_grad():
+            bias = torch.where(self.active, self._bias(), torch.full_like(self.b_gate, float("inf")))
+            scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
+            shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
+            if self.gate == "paper":
+                coefficients = (scale, shift, -bias)
+            else:
+                open_ = (bias > 0).to(scale.dtype)
+                coefficients = (scale * open_, shift * open_, None)
+        self.__dict__["_coefficients"] = (stamp, coefficients)
+        return coefficients
+
+    def frozen(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`forward` with the weights held fixed: the actor's, value's and imagination's path.
+
+        Same values as :meth:`forward`. No gradient reaches the weights, and the gradient to
+        ``latent`` is the exact (almost-everywhere) derivative of the gated map, ``gate * scale``:
+        the straight-through surrogate exists to train ``b_gate``, which these calls do not.
+        The coefficients are computed once per weight update, so a call costs a handful of ops.
+        """
+        scale, shift, threshold = self._frozen_coefficients()
+        if threshold is None:
+            gate = (scale != 0).to(latent.dtype).expand_as(latent)
+            return torch.addcmul(shift, latent, scale), gate
+        open_ = latent.abs() > threshold
+        masked = torch.where(open_, torch.addcmul(shift, latent, scale), latent.new_zeros(()))
+        return masked, open_.to(latent.dtype)
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state.pop("_coefficients", None)  # derived from the weights; recomputed on demand
+        return state
+
     def sparsity(self, latent: torch.Tensor) -> torch.Tensor:
         """Relaxed L1 of the gate: mean over the batch of ``sum sigmoid(pi / T)`` on active coordinates."""
         relaxed = torch.sigmoid(self.pre_gate(latent) / self.temperature) * self.active

@@ -95,16 +95,15 @@ class MINE(nn.Module):
         self.num_shuffles = num_shuffles
         self.register_buffer("log_ema", torch.tensor(float("nan")))
 
-    def _marginal_scores(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        n = x.shape[0]
-        perms = torch.stack([torch.randperm(n, device=x.device) for _ in range(self.num_shuffles)])
-        return self.statistics(x.repeat(self.num_shuffles, 1), y[perms.reshape(-1)])
-
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if x.shape[0] != y.shape[0] or x.shape[0] < 2:
             raise ValueError(f"x and y need the same batch size >= 2, got {x.shape[0]} and {y.shape[0]}")
-        joint = self.statistics(x, y).mean()
-        log_marginal = _logmeanexp(self._marginal_scores(x, y))
+        n = x.shape[0]
+        perms = torch.stack([torch.randperm(n, device=x.device) for _ in range(self.num_shuffles)]).reshape(-1)
+        # Joint and shuffled pairs through the statistics network in one batch.
+        scores = self.statistics(x.repeat(self.num_shuffles + 1, 1), torch.cat([y, y[perms]]))
+        joint = scores[:n].mean()
+        log_marginal = _logmeanexp(scores[n:])
         if self.training:
             with torch.no_grad():
                 current = log_marginal.detach()
