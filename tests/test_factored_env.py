@@ -187,6 +187,21 @@ def test_oracle_clearly_beats_random():
     assert oracle_return > random_return + 0.5 * abs(random_return)
 
 
+def test_seeded_random_baseline_ignores_the_global_rng():
+    env = make_env("factored", task="default", num_envs=8)
+    returns = []
+    for global_seed in (0, 123):  # e.g. two configs that built different networks before evaluating
+        torch.manual_seed(global_seed)
+        returns.append(average_return(env, None, max_steps=50, seed=7))
+    assert returns[0] == returns[1]
+    assert average_return(env, None, max_steps=50, seed=8) != returns[0]  # the seed still matters
+    torch.manual_seed(5)
+    before = torch.rand(1)
+    torch.manual_seed(5)
+    average_return(env, None, max_steps=5, seed=7)
+    assert torch.equal(torch.rand(1), before)  # and the global stream is left where it was
+
+
 def test_pixels_variant():
     env = FactoredPOMDPEnv("pixels", num_envs=2)
     td = env.rollout(2)

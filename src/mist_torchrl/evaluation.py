@@ -45,7 +45,8 @@ def evaluate_episodes(env: EnvBase, policy=None, *, max_steps: int, seed: int | 
         env: batched env; every sub-env runs one episode of at most ``max_steps``.
         policy: tensordict policy, or ``None`` for uniformly random actions.
         max_steps: episode length cap.
-        seed: re-seed the env first, so that different policies face the same episodes.
+        seed: re-seed the env first, so that different policies face the same episodes (and, with
+            ``policy=None``, the same random actions, whatever the global RNG state).
 
     Returns:
         ``{"return": mean return, "success_rate": fraction of episodes with ``"success"`` at any
@@ -54,8 +55,14 @@ def evaluate_episodes(env: EnvBase, policy=None, *, max_steps: int, seed: int | 
     """
     if seed is not None:
         env.set_seed(seed)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(max_steps=max_steps, policy=policy, break_when_any_done=False, auto_cast_to_device=True)
+    # Random actions come from torch's global generator: with a seed, draw them from a fork seeded
+    # with it, so the random baseline (and the normalized return) does not depend on what ran before.
+    with torch.random.fork_rng(devices=[], enabled=policy is None and seed is not None):
+        if policy is None and seed is not None:
+            torch.manual_seed(seed)
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(max_steps=max_steps, policy=policy, break_when_any_done=False,
+                                  auto_cast_to_device=True)
     nxt = rollout.get("next")
     done = nxt.get("done")
     out = {"return": _first_episode(nxt.get(keys.REWARD), done).sum(-2).mean().item(),
