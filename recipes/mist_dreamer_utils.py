@@ -172,6 +172,9 @@ def validate_config(cfg: DictConfig) -> None:
         raise ConfigError(f"mist.sufficiency_horizon={cfg.mist.sufficiency_horizon} is longer than the replayed "
                           f"sequences (replay_buffer.seq_len={cfg.replay_buffer.seq_len}); valid: 1..{cfg.replay_buffer.seq_len}")
     _number(cfg, "mist.schedule_start", 0.0, 0.99)
+    _number(cfg, "mist.schedule_end", 0.0, 1.0, open_low=True)
+    _need(cfg.mist.schedule_end > cfg.mist.schedule_start, "mist.schedule_end", cfg.mist.schedule_end,
+          f"it must be above mist.schedule_start={cfg.mist.schedule_start}")
     _number(cfg, "mist.lr", 0.0, 1.0, open_low=True)
     for key in ("collector.total_frames", "collector.num_envs", "collector.frames_per_batch",
                 "replay_buffer.size", "replay_buffer.batch_size", "replay_buffer.seq_len", "eval.episodes",
@@ -313,6 +316,7 @@ def build_structure_loss(cfg: DictConfig, env):
         mi_weight_end=m.mi_weight,
         sparsity_end=m.sparsity,
         schedule_start=m.schedule_start,
+        schedule_end=m.schedule_end,
         sufficiency_horizon=m.sufficiency_horizon,
     )
 

@@ -115,6 +115,7 @@ def test_resume_loads_exact_weights(tmp_path):
         ("preset=huge", "valid choices for preset: debug, default"),
         ("env.task=maze", "valid factored tasks: chain, default, distractors"),
         ("mist.sufficiency_horizon=0", "mist.sufficiency_horizon=0"),
+        ("mist.schedule_end=0.05", "mist.schedule_end=0.05 is out of range: it must be above mist.schedule_start=0.1"),
         ("mist.gate=block", "needs networks.independent_blocks=true"),
         ("mist.descriptor=task", "mist.descriptor=task needs an encoded instruction"),
         ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, lr"),

@@ -16,6 +16,8 @@ def test_cosine_schedule_matches_paper():
     assert cosine_schedule(1.0, 0.0, 1.0, delay=0.1) == pytest.approx(1.0)
     assert cosine_schedule(0.55, 0.0, 1.0, delay=0.1) == pytest.approx(0.5)
     assert cosine_schedule(0.5, 1.0, 0.2) == pytest.approx(0.6)  # decreasing branch
+    assert cosine_schedule(0.35, 0.0, 1.0, delay=0.1, until=0.6) == pytest.approx(0.5)  # a shorter window
+    assert cosine_schedule(0.8, 0.0, 1.0, delay=0.1, until=0.6) == 1.0  # held at the end value after it
     values = [cosine_schedule(p / 20, 0.0, 2.0, delay=0.1) for p in range(21)]
     assert values == sorted(values)
 
@@ -152,6 +154,8 @@ def test_ablation_switches():
     assert terms["loss_mist_sufficiency"] == 0 and terms["loss_mist_sparsity"] == 0
     with pytest.raises(ValueError, match="lambda_sufficiency"):
         MistStructureLoss(structure, lambda_sufficiency=-1.0)
+    with pytest.raises(ValueError, match="schedule_end must be in"):
+        MistStructureLoss(structure, schedule_start=0.5, schedule_end=0.5)
     with pytest.raises(ValueError, match="cover must be one of"):
         MistStructure(state_dim=3, belief_dim=3, action_dim=1, cover="z")
 

@@ -23,6 +23,7 @@ mist:
   mi_weight: 0.1        # final weight of -MI(masked latent, task descriptor) on the mask (0: "w/o MI")
   sparsity: 1.0         # final weight of the gate L1 (as a fraction of masked coordinates)
   schedule_start: 0.1   # fraction of training before the cosine schedules start
+  schedule_end: 1.0     # fraction of training at which they reach their final values (paper: 1.0)
   lr: 1.0e-3            # mask, masked reward head, MINE
   mine_hidden: 128
 

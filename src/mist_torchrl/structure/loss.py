@@ -8,7 +8,7 @@ Paper symbols -> code:
 ``MI(m (.) s_{1:T}, g)``        :class:`~mist_torchrl.structure.mine.MINE`; ``g`` = task
                               descriptor, or the reward when the task has none (paper's fallback)
 ``lambda_M ||m||_1``           relaxed gate L1, as a fraction of the masked coordinates
-``alpha_MI(t)``               cosine schedule, starting after ``schedule_start`` of training
+``alpha_MI(t)``               cosine schedule from ``schedule_start`` to ``schedule_end`` of training
 ============================  ===========================================================
 
 Gradient flow (paper Table "gradient flow"): the structure losses read the
@@ -41,12 +41,12 @@ from mist_torchrl.structure.mine import MINE
 __all__ = ["MaskedFeatures", "MistDreamerV3Loss", "MistStructure", "MistStructureLoss", "cosine_schedule"]
 
 
-def cosine_schedule(progress: float, start: float, end: float, *, delay: float = 0.0) -> float:
+def cosine_schedule(progress: float, start: float, end: float, *, delay: float = 0.0, until: float = 1.0) -> float:
     """Paper Eq. (mi-schedule): cosine from ``start`` to ``end`` over ``progress in [0, 1]``,
-    held at ``start`` for the first ``delay`` of training."""
-    if delay >= 1.0:
-        return start
-    t = min(max((progress - delay) / (1.0 - delay), 0.0), 1.0)
+    held at ``start`` for the first ``delay`` of training and at ``end`` after ``until``."""
+    if delay >= until:
+        return start if progress < delay else end
+    t = min(max((progress - delay) / (until - delay), 0.0), 1.0)
     if end > start:
         return start + 0.5 * (end - start) * (1.0 - math.cos(math.pi * t))
     return end + 0.5 * (start - end) * (1.0 + math.cos(math.pi * t))
@@ -208,6 +208,8 @@ class MistStructureLoss(LossModule):
         mi_weight_start, mi_weight_end: cosine-scheduled weight of ``-MI`` on the mask (0: "w/o MI").
         sparsity_start, sparsity_end: cosine-scheduled weight of the gate L1 (fraction of coordinates).
         schedule_start: fraction of training before the schedules move (paper: 0.1).
+        schedule_end: fraction of training at which they reach their final values (paper: 1.0, the
+            whole run); earlier leaves the actor and value time on a mask that has stopped moving.
         use_task: read the task descriptor ``g`` from the ``task`` key (rename it with ``set_keys``);
             ``False`` uses the symlog reward, the paper's fallback when a task has no instruction.
 
@@ -241,7 +243,7 @@ class MistStructureLoss(LossModule):
     def __init__(
         self, structure: MistStructure, *, lambda_sufficiency: float = 1.0, mi_weight_start: float = 0.0,
         mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
-        schedule_start: float = 0.1, use_task: bool = False, sufficiency_horizon: int = 1,
+        schedule_start: float = 0.1, schedule_end: float = 1.0, use_task: bool = False, sufficiency_horizon: int = 1,
     ):
         super().__init__()
         for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
@@ -255,11 +257,13 @@ class MistStructureLoss(LossModule):
             raise ValueError(f"sufficiency_horizon={sufficiency_horizon} needs MistStructure(masked_dynamics=True)")
         if not 0.0 <= schedule_start < 1.0:
             raise ValueError(f"schedule_start must be in [0, 1), got {schedule_start!r}")
+        if not schedule_start < schedule_end <= 1.0:
+            raise ValueError(f"schedule_end must be in (schedule_start={schedule_start}, 1], got {schedule_end!r}")
         self.structure = structure
         self.lambda_sufficiency = lambda_sufficiency
         self.mi_weights = (mi_weight_start, mi_weight_end)
         self.sparsity_weights = (sparsity_start, sparsity_end)
-        self.schedule_start = schedule_start
+        self.schedule_start, self.schedule_end = schedule_start, schedule_end
         self.use_task = use_task
         self.sufficiency_horizon = sufficiency_horizon
         self.register_buffer("progress", torch.zeros(()))
@@ -272,8 +276,8 @@ class MistStructureLoss(LossModule):
 
     def weights(self) -> tuple[float, float]:
         p = float(self.progress)
-        return (cosine_schedule(p, *self.mi_weights, delay=self.schedule_start),
-                cosine_schedule(p, *self.sparsity_weights, delay=self.schedule_start))
+        window = dict(delay=self.schedule_start, until=self.schedule_end)
+        return cosine_schedule(p, *self.mi_weights, **window), cosine_schedule(p, *self.sparsity_weights, **window)
 
     def _sufficiency(self, masked: torch.Tensor, action: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
         """Masked reward NLL; ``[B, T, .]`` inputs, leads ``0 .. H - 1`` within each sequence."""
