@@ -14,6 +14,9 @@ straight-through path needs nothing beyond the mask and lets the sufficiency
 loss open exactly the coordinates it uses. The sparsity term of Eq. (l1mask),
 ``||ReLU(Gate)||_1``, is taken on the relaxed gate ``sigmoid(pi / temperature)``
 (see :meth:`GatedMask.sparsity`), whose gradient pushes ``b_gate`` down.
+Readers that must not train the mask (actor, value, imagination reward) call
+:meth:`GatedMask.frozen`: same values, no straight-through term, and the exact
+derivative ``gate * exp(r_mag)`` to the latent.
 
 Which part of the latent: the paper masks "the latent state s" and leaves "the
 stochastic component unchanged"; in DreamerV3 terms we read that as the mask
@@ -131,11 +134,12 @@ class GatedMask(nn.Module):
         gate = _StraightThroughStep.apply(pre, self.temperature)
         return gate * torch.addcmul(shift, latent, scale), gate
 
-    def _frozen_coefficients(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """Detached ``(scale, shift, threshold)`` of the current weights, recomputed only when they change.
+    def _frozen_coefficients(self):
+        """Detached ``(scale, shift, threshold, gate)`` of the current weights, recomputed only when they change.
 
-        ``threshold`` is ``-bias`` for the paper gate (open where ``|s| > threshold``); for the
-        input-independent gates it is ``None`` and the gate is folded into ``scale`` and ``shift``.
+        Paper gate: ``threshold = -bias`` (open where ``|s| > threshold``) and ``gate`` is ``None``.
+        Input-independent gates: ``threshold`` is ``None``, ``gate`` is the fixed 0/1 gate, folded
+        into ``scale`` and ``shift``.
         """
         stamp = tuple((p._version, p.data_ptr()) for p in (self.b_gate, self.r_mag, self.b_mag))
         cached = self.__dict__.get("_coefficients")
@@ -146,10 +150,10 @@ class GatedMask(nn.Module):
             scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
             shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
             if self.gate == "paper":
-                coefficients = (scale, shift, -bias)
+                coefficients = (scale, shift, -bias, None)
             else:
                 open_ = (bias > 0).to(scale.dtype)
-                coefficients = (scale * open_, shift * open_, None)
+                coefficients = (scale * open_, shift * open_, None, open_)
         self.__dict__["_coefficients"] = (stamp, coefficients)
         return coefficients
 
@@ -161,10 +165,9 @@ class GatedMask(nn.Module):
         the straight-through surrogate exists to train ``b_gate``, which these calls do not.
         The coefficients are computed once per weight update, so a call costs a handful of ops.
         """
-        scale, shift, threshold = self._frozen_coefficients()
+        scale, shift, threshold, fixed_gate = self._frozen_coefficients()
         if threshold is None:
-            gate = (scale != 0).to(latent.dtype).expand_as(latent)
-            return torch.addcmul(shift, latent, scale), gate
+            return torch.addcmul(shift, latent, scale), fixed_gate.to(latent.dtype).expand_as(latent)
         open_ = latent.abs() > threshold
         masked = torch.where(open_, torch.addcmul(shift, latent, scale), latent.new_zeros(()))
         return masked, open_.to(latent.dtype)
