@@ -187,7 +187,8 @@ def test_imagination_reward_is_read_only_for_the_actor():
             p.normal_(0, 0.1)
     parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, hidden_dim=16,
                             rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
-                            imagination_horizon=3, structure_loss=MistStructureLoss(structure))
+                            imagination_horizon=3, structure_loss=MistStructureLoss(structure),
+                            imagination_reward="masked")
     actor_terms, _ = parts.loss.actor_loss(TensorDict({"state": torch.randn(4, 16), "belief": torch.randn(4, 16)}, [4]))
     actor_terms["loss_actor"].backward()
     assert all(p.grad is None for p in structure.reward_head.parameters())

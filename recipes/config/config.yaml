@@ -18,7 +18,7 @@ mist:
                         # block: one input-independent gate per latent block (needs networks.independent_blocks)
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
   descriptor: auto      # MINE's task descriptor g: auto (the encoded instruction when env.task_descriptor is set, else reward) | reward | task
-  imagination_reward: masked  # reward head of imagined steps: masked (the MIST reward head) | world_model
+  imagination_reward: world_model  # reward head of imagined steps: world_model (its own) | masked (the MIST reward head)
   sufficiency_horizon: 1  # 1: Eq. 2 (same-step reward); H > 1: also the next H-1 rewards through masked dynamics
   mi_weight: 0.1        # final weight of -MI(masked latent, task descriptor) on the mask (0: "w/o MI")
   sparsity: 1.0         # final weight of the gate L1 (as a fraction of masked coordinates)
