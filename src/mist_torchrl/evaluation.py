@@ -57,8 +57,9 @@ def evaluate_episodes(env: EnvBase, policy=None, *, max_steps: int, seed: int | 
         env.set_seed(seed)
     # Random actions come from torch's global generator: with a seed, draw them from a fork seeded
     # with it, so the random baseline (and the normalized return) does not depend on what ran before.
-    with torch.random.fork_rng(devices=[], enabled=policy is None and seed is not None):
-        if policy is None and seed is not None:
+    seeded_random = policy is None and seed is not None
+    with torch.random.fork_rng(devices=[], enabled=seeded_random):
+        if seeded_random:
             torch.manual_seed(seed)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             rollout = env.rollout(max_steps=max_steps, policy=policy, break_when_any_done=False,
