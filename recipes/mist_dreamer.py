@@ -329,33 +329,50 @@ def train(cfg: DictConfig) -> dict:
         per_round = cfg.eval.probe_episodes if info.suite == "factored" else min(cfg.eval.probe_episodes,
                                                                                  cfg.collector.num_envs)
         probe_env = build_env(cfg, num_envs=per_round, seed=eval_seed + 1, parts=parts)
-        rounds = [collect_latents(probe_env, parts.policy, steps=episode_length)
+        rounds = [collect_latents(probe_env, parts.policy, steps=episode_length, latent_keys=(keys.STATE, keys.BELIEF,
+                                                                                            obs_key))
                   for _ in range(math.ceil(cfg.eval.probe_episodes / per_round))]
+        for i, r in enumerate(rounds):  # episode ids distinct across rounds
+            r[0].set("episode", r[0].get("episode") + i * per_round)
         latents = torch.cat([r[0] for r in rounds]) if len(rounds) > 1 else rounds[0][0]
         factors = torch.cat([r[1] for r in rounds])
         probe_env.close()
-        state, belief = latents.get("state"), latents.get("belief")
-        full = torch.cat([state, belief], -1)
+        state, belief, episodes = latents.get(keys.STATE), latents.get(keys.BELIEF), latents.get("episode")
+        # z is probed through its posterior class probabilities: a one-hot sample carries the same
+        # information plus sampling noise that a probe fitted on few episodes overfits to.
+        with torch.no_grad():
+            probs = torch.cat([parts.posterior_probs(chunk_obs.to(device), chunk_belief.to(device)).cpu()
+                               for chunk_obs, chunk_belief in zip(latents.get(obs_key).split(4096),
+                                                                  belief.split(4096))])
+        full = torch.cat([probs, belief], -1)
         names = list(probe_env.suite_info.factor_names)
-        factor_r2_full = probe_r2(full, factors, names=names, seed=cfg.seed)
+
+        def probe(features):
+            return probe_r2(features, factors, names=names, seed=cfg.seed, groups=episodes)
+
+        factor_r2_full = probe(full)
         r2_rows["full latent"] = factor_r2_full
         if parts.structure is not None:
             with torch.no_grad():
-                masked, gate = parts.structure.masked(state.to(device), belief.to(device))
-            open_dims = gate.float().mean(0).cpu() > 0.5
+                _, gate = parts.structure.masked(state.to(device), belief.to(device))
+            gate = gate.cpu()
+            open_dims = gate.float().mean(0) > 0.5
             active_dims = int(open_dims.sum())
-            factor_r2_masked = probe_r2(masked.cpu(), factors, names=names, seed=cfg.seed)
+            factor_r2_masked = probe(gate * full)
             kept = kept_factors(factor_r2_masked)
             mask_f1 = f1_score(kept, info.mist_factors) if info.mist_factors is not None else None
             r2_rows["masked latent"] = factor_r2_masked
-            r2_rows["open coordinates"] = probe_r2(full[:, open_dims], factors, names=names, seed=cfg.seed)
-            r2_rows["closed coordinates"] = probe_r2(full[:, ~open_dims], factors, names=names, seed=cfg.seed)
-        r2_rows["state (z)"] = probe_r2(state, factors, names=names, seed=cfg.seed)
-        r2_rows["belief (h)"] = probe_r2(belief, factors, names=names, seed=cfg.seed)
-        if parts.latent_blocks is not None:  # the paper's latent groups: one row per independent block
+            r2_rows["open coordinates"] = probe(full[:, open_dims])
+            r2_rows["closed coordinates"] = probe(full[:, ~open_dims])
+        task = parts.task_coordinates()
+        if task is not None:
+            r2_rows["task part"] = probe(full[:, task])
+            r2_rows["rest part"] = probe(full[:, ~task])
+        r2_rows["state (z)"] = probe(probs)
+        r2_rows["belief (h)"] = probe(belief)
+        if parts.latent_blocks is not None and task is None:  # the paper's latent groups: one row per block
             for block in range(int(parts.latent_blocks.max()) + 1):
-                r2_rows[f"block {block}"] = probe_r2(full[:, parts.latent_blocks == block], factors, names=names,
-                                                     seed=cfg.seed)
+                r2_rows[f"block {block}"] = probe(full[:, parts.latent_blocks == block])
         plot_r2_matrix(run_dir / "r2_matrix.png", r2_rows, info.mist_factors or ())
     if history.get("active_fraction"):
         plot_active_fraction(run_dir / "active_gates.png", history)
@@ -394,6 +411,7 @@ def train(cfg: DictConfig) -> dict:
         "mist": OmegaConf.to_container(cfg.mist) if cfg.mist.enabled else None,
         "latent_dims": parts.state_dim + parts.belief_dim,
         "independent_blocks": cfg.networks.independent_blocks,
+        "task_dims": list(parts.task_dims) if parts.task_dims else None,
         "mist_descriptor": (("task" if task_descriptor_in_use(cfg) else "reward") if cfg.mist.enabled else None),
         "r2_rows": r2_rows,
         "eval_curve": {"frames": history["frames"], "eval_return": history["eval_return"]},

@@ -158,6 +158,22 @@ def validate_config(cfg: DictConfig) -> None:
     _need(cfg.mist.gate in GATES, "mist.gate", cfg.mist.gate, f"valid choices: {', '.join(GATES)}")
     if cfg.mist.gate == "block" and cfg.networks.independent_blocks is not True:
         raise ConfigError("mist.gate=block gates whole latent blocks; it needs networks.independent_blocks=true")
+    _need(cfg.mist.latent in LATENTS, "mist.latent", cfg.mist.latent, f"valid choices: {', '.join(LATENTS)}")
+    _need(isinstance(cfg.mist.decoder_task_grad, bool), "mist.decoder_task_grad", cfg.mist.decoder_task_grad,
+          "valid choices: true, false")
+    _number(cfg, "mist.task_fraction", 0.0, 1.0, open_low=True)
+    if cfg.mist.enabled and cfg.mist.latent == "split":
+        if cfg.networks.independent_blocks:
+            raise ConfigError("networks.independent_blocks=true and mist.latent=split are two latent structures; "
+                              "set mist.latent=stock to use independent blocks")
+        k = cfg.networks.num_blocks
+        _need(k >= 2, "networks.num_blocks", k, "mist.latent=split needs at least 2 blocks (task part and rest)")
+        task = split_task_blocks(cfg)
+        _need(0 < task < k, "mist.task_fraction", cfg.mist.task_fraction,
+              f"with networks.num_blocks={k} it must leave at least one block to each part (got {task} task blocks)")
+        for key in ("networks.hidden_dim", "networks.num_categoricals"):
+            _need(OmegaConf.select(cfg, key) % k == 0, key, OmegaConf.select(cfg, key),
+                  f"must be a multiple of networks.num_blocks={k} with mist.latent=split")
     for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
         _number(cfg, key, 0.0)
     _need(cfg.mist.imagination_reward in ("masked", "world_model"), "mist.imagination_reward",
@@ -283,6 +299,16 @@ def build_env(cfg: DictConfig, *, num_envs: int, seed: int, parts=None):
     return env
 
 
+LATENTS = ("split", "stock")
+
+
+def split_task_blocks(cfg: DictConfig) -> int:
+    """Blocks of the task part with ``mist.latent=split`` (0: TorchRL's RSSM as is)."""
+    if not cfg.mist.enabled or cfg.mist.latent != "split":
+        return 0
+    return int(round(cfg.mist.task_fraction * cfg.networks.num_blocks))
+
+
 def task_descriptor_in_use(cfg: DictConfig) -> bool:
     """Whether MINE's task descriptor g is the env's encoded instruction (else: the reward, the paper's fallback)."""
     has_task = OmegaConf.select(cfg, "env.task_descriptor", default="none") not in (None, "none")
@@ -339,6 +365,8 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
         mlp_layers=n.mlp_layers,
         num_blocks=n.num_blocks,
         independent_blocks=n.independent_blocks,
+        task_blocks=split_task_blocks(cfg),
+        decoder_task_grad=cfg.mist.decoder_task_grad,
         cnn_depth=n.cnn_depth,
         policy_min_std=n.policy_min_std,
         policy_max_std=n.policy_max_std,

@@ -13,6 +13,12 @@ resume: null            # path of a checkpoint (or of a checkpoint folder: its l
 mist:
   enabled: false        # the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
   mask: true            # false: "w/o mask" ablation (gate fixed open, policy sees the full latent)
+  latent: split         # split: a task part (first task_fraction of the blocks: its dynamics read only itself and
+                        # the action; the world model's reward and continuation heads read only it) and a rest
+                        # that reads everything; stock: TorchRL's RSSM as is (the paper's path)
+  task_fraction: 0.5    # share of networks.num_blocks in the task part (mist.latent=split)
+  decoder_task_grad: false  # split: false = the decoder reads the task part detached (only reward, continuation and
+                        # its own dynamics shape it); true = reconstruction trains it too
   cover: both           # latent part the mask covers: both | belief | state
   gate: paper           # paper: 1(|s| + b_gate > 0) (Appendix D.1); coordinate: 1(b_gate > 0), input-independent;
                         # block: one input-independent gate per latent block (needs networks.independent_blocks)

@@ -29,6 +29,8 @@ def probe_r2(
     steps: int = 1500,
     lr: float = 3e-3,
     seed: int = 0,
+    groups: torch.Tensor | None = None,
+    weight_decay: float = 1e-4,
 ) -> dict[str, float]:
     """Held-out R^2 of each factor predicted from ``latent`` by a 2-layer MLP.
 
@@ -38,6 +40,13 @@ def probe_r2(
             are dropped; standardised inputs are clipped to ``[-10, 10]``.
         factors: ``[N, F]`` ground truth.
         names: factor names (default ``"0"``, ``"1"``, ...).
+        groups: ``[N]`` integer group of each sample (the episode it comes from). When given, the
+            split is by group: every sample of an episode is either fitted or held out. Without it,
+            steps of one episode land on both sides, and a flexible probe can read a factor that is
+            constant within an episode (a goal, a size) as an episode *label* and look up any other
+            factor of that episode from it, which scores a distractor as encoded when it is not.
+        weight_decay: Adam weight decay of the probe (a little regularisation against many weakly
+            informative coordinates).
 
     Returns:
         ``{name: R^2}`` on the held-out ``1 - train_fraction`` of the samples.
@@ -57,36 +66,84 @@ def probe_r2(
     if len(names) != num_factors:
         raise ValueError(f"{len(names)} names for {num_factors} factors")
     g = torch.Generator().manual_seed(seed)
-    order = torch.randperm(n, generator=g)
-    cut = int(train_fraction * n)
-    train, test = order[:cut], order[cut:]
+    if groups is None:
+        order = torch.randperm(n, generator=g)
+        cut = int(train_fraction * n)
+        train, test = order[:cut], order[cut:]
+    else:
+        groups = torch.as_tensor(groups).reshape(-1)
+        if groups.numel() != n:
+            raise ValueError(f"groups has {groups.numel()} entries for {n} samples")
+        labels = groups.unique()
+        if labels.numel() < 2:
+            raise ValueError(f"groups must name at least 2 groups (episodes) to split by, got {labels.numel()}")
+        shuffled = labels[torch.randperm(labels.numel(), generator=g)]
+        n_fit = min(max(int(round(train_fraction * labels.numel())), 1), labels.numel() - 1)
+        fit = torch.isin(groups, shuffled[:n_fit])
+        train, test = fit.nonzero().squeeze(-1), (~fit).nonzero().squeeze(-1)
+        cut = train.numel()
     latent, factors = latent.detach().float().cpu(), factors.detach().float().cpu()
+    if latent.shape[1] == 0 or cut < 2:
+        return {name: 0.0 for name in names}
+    # A quarter of the fitting split (whole episodes when grouped) is kept aside to stop the fit at its
+    # best validation loss: coordinates that carry only noise (one-hot samples, closed gates) then cost
+    # the probe nothing, where a fixed number of steps lets it overfit them.
+    if groups is None:
+        n_val = max(cut // 4, 1)
+        val, fit_idx = train[:n_val], train[n_val:]
+    else:
+        fit_groups = groups[train].unique()
+        fit_groups = fit_groups[torch.randperm(fit_groups.numel(), generator=g)]
+        n_val = max(fit_groups.numel() // 4, 1) if fit_groups.numel() > 1 else 0
+        in_val = torch.isin(groups[train], fit_groups[:n_val])
+        val, fit_idx = train[in_val], train[~in_val]
+    if fit_idx.numel() < 2 or val.numel() == 0:
+        val, fit_idx = train, train
     # A coordinate that is constant on the fitting split teaches the probe nothing, and scaling it
     # by a near-zero std would blow up the held-out predictions wherever it moves (a gated
     # coordinate that is almost always closed): drop such coordinates and clip the rest.
-    x_std = latent[train].std(0) if cut > 1 else torch.zeros(latent.shape[1])
+    x_std = latent[fit_idx].std(0)
     varying = x_std > 1e-4
     if not bool(varying.any()):
         return {name: 0.0 for name in names}
     latent, x_std = latent[:, varying], x_std[varying]
-    x_mean = latent[train].mean(0)
-    y_mean, y_std = factors[train].mean(0), factors[train].std(0).clamp_min(1e-6)
+    x_mean = latent[fit_idx].mean(0)
+    y_mean, y_std = factors[fit_idx].mean(0), factors[fit_idx].std(0).clamp_min(1e-6)
     x = ((latent - x_mean) / x_std).clamp(-10.0, 10.0)
     y = (factors - y_mean) / y_std
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         net = nn.Sequential(nn.Linear(x.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                             nn.Linear(hidden, num_factors))
-        opt = torch.optim.Adam(net.parameters(), lr=lr)
-        batch = min(1024, cut)
-        for _ in range(steps):
-            idx = train[torch.randint(cut, (batch,), generator=g)]
+        opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
+        batch = min(1024, fit_idx.numel())
+        best, best_state = float("inf"), None
+        for step in range(steps + 1):
+            if step % 50 == 0 or step == steps:
+                with torch.no_grad():
+                    val_loss = (net(x[val]) - y[val]).square().mean(0)  # per factor
+                if best_state is None:
+                    best, best_state = val_loss.clone(), [[p.detach().clone() for p in net.parameters()]] * num_factors
+                else:
+                    better = val_loss < best
+                    best = torch.where(better, val_loss, best)
+                    current = [p.detach().clone() for p in net.parameters()]
+                    best_state = [current if b else old for b, old in zip(better.tolist(), best_state)]
+            if step == steps:
+                break
+            idx = fit_idx[torch.randint(fit_idx.numel(), (batch,), generator=g)]
             loss = (net(x[idx]) - y[idx]).square().mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
         with torch.no_grad():
-            pred = net(x[test])
+            # each factor is scored by the weights that were best on its own validation loss
+            columns = []
+            for f, params in enumerate(best_state):
+                for p, value in zip(net.parameters(), params):
+                    p.copy_(value)
+                columns.append(net(x[test])[:, f])
+            pred = torch.stack(columns, -1)
     residual = (pred - y[test]).square().sum(0)
     total = (y[test] - y[test].mean(0)).square().sum(0).clamp_min(1e-12)
     return {name: float(1.0 - r / t) for name, r, t in zip(names, residual, total)}
@@ -99,12 +156,16 @@ def collect_latents(env: EnvBase, policy, *, steps: int, latent_keys=(keys.STATE
 
     Returns:
         ``(latents, factors)``: a ``[N]`` tensordict holding ``latent_keys`` as read by the
-        policy at each step, and the ``[N, F]`` ground-truth factors of the same steps.
+        policy at each step plus ``"episode"`` (the batched env each step comes from: pass it as
+        :func:`probe_r2`'s ``groups``), and the ``[N, F]`` ground-truth factors of the same steps.
     """
     with set_exploration_type(exploration):
-        rollout = env.rollout(max_steps=steps, policy=policy, break_when_any_done=False)
+        rollout = env.rollout(max_steps=steps, policy=policy, break_when_any_done=False, auto_cast_to_device=True)
+    rollout = rollout.cpu()
+    episode = torch.arange(rollout.shape[0]).reshape(-1, *([1] * (rollout.ndim - 1))).expand(rollout.shape)
+    rollout.set("episode", episode.clone())
     flat = rollout.reshape(-1)
-    return flat.select(*latent_keys), flat.get(keys.STATE_FACTORS)
+    return flat.select(*latent_keys, "episode"), flat.get(keys.STATE_FACTORS)
 
 
 def kept_factors(r2_masked: dict[str, float], *, threshold: float = 0.5) -> list[str]:

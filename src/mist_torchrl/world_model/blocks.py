@@ -36,7 +36,8 @@ from torch import nn
 from torch.nn.utils import parametrize
 from torchrl.modules import RSSMPosteriorV3, RSSMPriorV3
 
-__all__ = ["GroupRMSNorm", "WeightMask", "latent_blocks", "make_independent_blocks"]
+__all__ = ["GroupRMSNorm", "WeightMask", "latent_blocks", "make_block_dependencies", "make_independent_blocks",
+           "split_dependencies"]
 
 
 class WeightMask(nn.Module):
@@ -74,6 +75,12 @@ def _block_diagonal(n_out: int, n_in: int, k: int) -> torch.Tensor:
     return (_group_of(n_out, k)[:, None] == _group_of(n_in, k)[None, :]).float()
 
 
+def _block_reads(n_out: int, n_in: int, reads: torch.Tensor) -> torch.Tensor:
+    """0/1 ``[n_out, n_in]``: output group ``i`` reads input group ``j`` where ``reads[i, j]``."""
+    k = reads.shape[0]
+    return reads[_group_of(n_out, k)[:, None], _group_of(n_in, k)[None, :]].float()
+
+
 def _mask_linear(linear: nn.Linear, mask: torch.Tensor) -> None:
     parametrize.register_parametrization(linear, "weight", WeightMask(mask.to(linear.weight.device)))
 
@@ -89,15 +96,44 @@ def latent_blocks(*, state_dim: int, belief_dim: int, num_blocks: int) -> torch.
     return torch.cat([_group_of(state_dim, num_blocks), _group_of(belief_dim, num_blocks)])
 
 
+def split_dependencies(num_blocks: int, task_blocks: int) -> torch.Tensor:
+    """Dependency matrix of a task / rest split: blocks ``0 .. task_blocks - 1`` form the task part.
+
+    A task block reads only task blocks (and the action); a rest block reads every block. Nothing
+    of the rest can reach the task part, so the task part is a world model of its own.
+    """
+    if not 0 < task_blocks < num_blocks:
+        raise ValueError(f"task_blocks must be in [1, num_blocks - 1] = [1, {num_blocks - 1}], got {task_blocks}")
+    reads = torch.ones(num_blocks, num_blocks, dtype=torch.bool)
+    reads[:task_blocks, task_blocks:] = False
+    return reads
+
+
 def make_independent_blocks(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, num_blocks: int) -> None:
     """Factorise a DreamerV3 prior / posterior pair into ``num_blocks`` independent blocks, in place.
 
+    :func:`make_block_dependencies` with the identity matrix: block ``k`` reads only block ``k``.
+
+    Examples:
+        >>> from torchrl.modules import RSSMPosteriorV3, RSSMPriorV3
+        >>> prior = RSSMPriorV3(action_shape=(2,), action_dim=2, hidden_dim=8, rnn_hidden_dim=8,
+        ...                     num_categoricals=4, num_classes=2, recurrent_model="block_gru", num_blocks=4)
+        >>> posterior = RSSMPosteriorV3(hidden_dim=8, num_categoricals=4, num_classes=2, rnn_hidden_dim=8,
+        ...                             obs_embed_dim=3, use_rms_norm=True)
+        >>> make_independent_blocks(prior, posterior, num_blocks=4)
+    """
+    make_block_dependencies(prior, posterior, reads=torch.eye(num_blocks, dtype=torch.bool))
+
+
+def make_block_dependencies(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, reads: torch.Tensor) -> None:
+    """Restrict which latent blocks each block of a DreamerV3 prior / posterior pair reads, in place.
+
     Args:
-        prior: a ``RSSMPriorV3`` built with ``recurrent_model="block_gru"`` and the same
-            ``num_blocks``.
+        prior: a ``RSSMPriorV3`` built with ``recurrent_model="block_gru"`` and ``num_blocks = K``.
         posterior: its ``RSSMPosteriorV3``, built with ``use_rms_norm=True``.
-        num_blocks: number of blocks; must divide the belief size, the prior's hidden size
-            and the number of categoricals.
+        reads: boolean ``[K, K]``; ``reads[i, j]``: the GRU update, prior and posterior of block
+            ``i`` read block ``j`` of the previous latent. The diagonal must be set. Every block reads
+            the action and the whole observation embedding.
 
     Raises:
         ValueError: a size that does not split, or a module built without the parts above.
@@ -108,9 +144,13 @@ def make_independent_blocks(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, n
         ...                     num_categoricals=4, num_classes=2, recurrent_model="block_gru", num_blocks=4)
         >>> posterior = RSSMPosteriorV3(hidden_dim=8, num_categoricals=4, num_classes=2, rnn_hidden_dim=8,
         ...                             obs_embed_dim=3, use_rms_norm=True)
-        >>> make_independent_blocks(prior, posterior, num_blocks=4)
+        >>> make_block_dependencies(prior, posterior, reads=split_dependencies(4, 2))
     """
-    k = num_blocks
+    reads = torch.as_tensor(reads, dtype=torch.bool)
+    k = reads.shape[0]
+    if reads.shape != (k, k) or not bool(reads.diagonal().all()):
+        raise ValueError(f"reads must be a square boolean [num_blocks, num_blocks] matrix with a true diagonal, "
+                         f"got shape {tuple(reads.shape)}")
     if getattr(prior, "recurrent_model", None) != "block_gru" or prior.rnn.num_blocks != k:
         raise ValueError(f"make_independent_blocks needs an RSSMPriorV3 with recurrent_model='block_gru' and "
                          f"num_blocks={k}")
@@ -125,30 +165,31 @@ def make_independent_blocks(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, n
     if not any(type(m).__name__ == "_DreamerV3RMSNorm" for m in post_layers):
         raise ValueError("make_independent_blocks needs an RSSMPosteriorV3 built with use_rms_norm=True")
 
-    # GRU input projections: hidden group k reads belief block k / categorical group k.
+    # GRU input projections: hidden group j is a function of belief block j / categorical group j alone.
     _mask_linear(rnn.belief_projection[0], _block_diagonal(hidden, belief_dim, k))
     _mask_linear(rnn.state_projection[0], _block_diagonal(hidden, state_dim, k))
     _group_norms(rnn.belief_projection, k)
     _group_norms(rnn.state_projection, k)
-    # Block linear of block k reads [h_k, belief_proj, state_proj, action_proj]: keep only group k
-    # of the two latent projections (the action projection is shared by every block).
+    # Block linear of block b reads [h_b, belief_proj, state_proj, action_proj]: keep the groups j of the
+    # two latent projections that block b reads (the action projection is shared by every block).
     first = rnn.hidden_layers[0]
     mask = torch.ones_like(first.weight)
     block_belief = belief_dim // k
     groups = torch.cat([_group_of(hidden, k), _group_of(hidden, k)])
     for b in range(k):
-        mask[b, block_belief:block_belief + 2 * hidden][groups != b] = 0.0
+        mask[b, block_belief:block_belief + 2 * hidden][~reads[b][groups]] = 0.0
     parametrize.register_parametrization(first, "weight", WeightMask(mask))
     _group_norms(rnn.hidden_layers, k)
-    # Prior head h -> z: block-diagonal throughout.
-    for layer in prior.rnn_to_prior_projector:
-        if isinstance(layer, nn.Linear):
-            _mask_linear(layer, _block_diagonal(layer.out_features, layer.in_features, k))
+    # Prior head h -> z: group i reads the belief blocks block i reads, then stays within its group.
+    prior_linears = [layer for layer in prior.rnn_to_prior_projector if isinstance(layer, nn.Linear)]
+    _mask_linear(prior_linears[0], _block_reads(prior_linears[0].out_features, prior_linears[0].in_features, reads))
+    for layer in prior_linears[1:]:
+        _mask_linear(layer, _block_diagonal(layer.out_features, layer.in_features, k))
     _group_norms(prior.rnn_to_prior_projector, k)
-    # Posterior head [h, e] -> z: block k reads h_k and all of the embedding.
+    # Posterior head [h, e] -> z: group i reads the belief blocks block i reads and all of the embedding.
     linears = [layer for layer in post_layers if isinstance(layer, nn.Linear)]
     embed = linears[0].in_features - belief_dim
-    _mask_linear(linears[0], torch.cat([_block_diagonal(linears[0].out_features, belief_dim, k),
+    _mask_linear(linears[0], torch.cat([_block_reads(linears[0].out_features, belief_dim, reads),
                                         torch.ones(linears[0].out_features, embed)], 1))
     for layer in linears[1:]:
         _mask_linear(layer, _block_diagonal(layer.out_features, layer.in_features, k))

@@ -59,9 +59,43 @@ from torchrl.objectives import (
 from torchrl.objectives.utils import SoftUpdate, ValueEstimators
 
 from mist_torchrl import keys
-from mist_torchrl.world_model.blocks import latent_blocks, make_independent_blocks
+from mist_torchrl.world_model.blocks import (
+    latent_blocks,
+    make_block_dependencies,
+    make_independent_blocks,
+    split_dependencies,
+)
 
-__all__ = ["DreamerActorNet", "DreamerV3Parts", "FirstObservationPosterior", "VectorEncoder", "make_dreamer_v3"]
+__all__ = ["DreamerActorNet", "DreamerV3Parts", "FirstObservationPosterior", "LatentPart", "VectorEncoder",
+           "make_dreamer_v3"]
+
+
+class LatentPart(nn.Module):
+    """Run ``net(state, belief)`` on the task part of a split latent, or with the task part detached.
+
+    The task part is the leading ``state_dim`` / ``belief_dim`` coordinates of ``state`` / ``belief``
+    (the first blocks of :func:`~mist_torchrl.world_model.blocks.split_dependencies`).
+
+    Args:
+        net: the head, called as ``net(state, belief)``.
+        state_dim, belief_dim: sizes of the task part.
+        mode: ``"task"``: ``net`` reads only the task part; ``"detach_task"``: ``net`` reads the whole
+            latent, with no gradient into the task part (a decoder that may use the task part's
+            content but never asks it to encode anything).
+    """
+
+    def __init__(self, net: nn.Module, *, state_dim: int, belief_dim: int, mode: str):
+        super().__init__()
+        if mode not in ("task", "detach_task"):
+            raise ValueError(f"mode must be 'task' or 'detach_task', got {mode!r}")
+        self.net, self.state_dim, self.belief_dim, self.mode = net, state_dim, belief_dim, mode
+
+    def forward(self, state: torch.Tensor, belief: torch.Tensor):
+        s, b = self.state_dim, self.belief_dim
+        if self.mode == "task":
+            return self.net(state[..., :s], belief[..., :b])
+        return self.net(torch.cat([state[..., :s].detach(), state[..., s:]], -1),
+                        torch.cat([belief[..., :b].detach(), belief[..., b:]], -1))
 
 
 class VectorEncoder(nn.Module):
@@ -150,7 +184,23 @@ class DreamerV3Parts:
     belief_dim: int
     obs_key: str
     structure: object = None  # MistStructure when the MIST switches are on
-    latent_blocks: torch.Tensor | None = None  # block index of each [state, belief] coordinate (independent_blocks)
+    latent_blocks: torch.Tensor | None = None  # block index of each [state, belief] coordinate (block latents)
+    task_dims: tuple[int, int] | None = None  # (state, belief) sizes of the task part of a split latent
+    encoder: nn.Module | None = None  # observation -> embedding
+    posterior_net: RSSMPosteriorV3 | None = None
+
+    def task_coordinates(self) -> torch.Tensor | None:
+        """Boolean ``[state_dim + belief_dim]``: the task part of a split latent (``None`` without a split)."""
+        if self.task_dims is None:
+            return None
+        s, b = self.task_dims
+        return torch.cat([torch.arange(self.state_dim) < s, torch.arange(self.belief_dim) < b])
+
+    @torch.no_grad()
+    def posterior_probs(self, observation: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+        """Posterior class probabilities ``[.., state_dim]`` of ``z`` (what the sampled ``state`` is drawn from)."""
+        logits, _ = self.posterior_net(belief, self.encoder(observation))
+        return torch.softmax(logits.float(), -1).flatten(-2)
 
     def sample_template(self, batch: int, time: int, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
         """Zero ``state`` / ``belief`` entries to add to a ``[batch, time]`` replay sample."""
@@ -193,6 +243,8 @@ def make_dreamer_v3(
     replay_value_loss_weight: float = 0.3,
     slow_critic_tau: float = 0.02,
     independent_blocks: bool = False,
+    task_blocks: int = 0,
+    decoder_task_grad: bool = False,
     structure_loss=None,
     imagination_reward: str = "world_model",
     device: torch.device | str = "cpu",
@@ -216,6 +268,16 @@ def make_dreamer_v3(
         independent_blocks: factorise the RSSM into ``num_blocks`` independent blocks
             (:func:`~mist_torchrl.world_model.blocks.make_independent_blocks`), so that
             latent coordinates can align with independent factors of the world.
+        task_blocks: ``> 0`` splits the latent into a task part (the first ``task_blocks`` of the
+            ``num_blocks`` blocks) and a rest (:func:`~mist_torchrl.world_model.blocks.split_dependencies`):
+            the task part's transition, prior and posterior read only the task part, the action and
+            the observation embedding; the rest reads everything. The world model's reward and
+            continuation heads read only the task part, so whatever predicts reward and termination
+            has to live there; the observation decoder reads both parts. ``0``: TorchRL's RSSM as is.
+        decoder_task_grad: with a split latent, let the reconstruction loss train the task part.
+            ``False`` (default): the decoder reads the task part detached, so the task part carries
+            only what the reward, continuation and its own dynamics ask of it, and everything else
+            the observation shows (distractors) is left to the rest.
         The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
         names); ``mlp_layers`` is the depth of every MLP head.
 
@@ -272,13 +334,29 @@ def make_dreamer_v3(
         use_rms_norm=True,
         norm_eps=norm_eps,
     )
+    if independent_blocks and task_blocks:
+        raise ValueError("independent_blocks and task_blocks are two latent structures; choose one")
+    if isinstance(task_blocks, bool) or not isinstance(task_blocks, int) or not 0 <= task_blocks < num_blocks:
+        raise ValueError(f"task_blocks must be an integer in [0, num_blocks - 1] = [0, {num_blocks - 1}], "
+                         f"got {task_blocks!r}")
     if independent_blocks:
         make_independent_blocks(prior_net, posterior_net, num_blocks=num_blocks)
+    task_dims = None
+    if task_blocks:
+        make_block_dependencies(prior_net, posterior_net, reads=split_dependencies(num_blocks, task_blocks))
+        task_dims = (state_dim * task_blocks // num_blocks, rnn_hidden_dim * task_blocks // num_blocks)
     blocks = (latent_blocks(state_dim=state_dim, belief_dim=rnn_hidden_dim, num_blocks=num_blocks)
-              if independent_blocks else None)
-    reward_net = DreamerV3MLP(feat_dim, num_reward_bins, outscale=0.0, **{**mlp, "depth": 1})
+              if independent_blocks or task_blocks else None)
+    head_in = sum(task_dims) if task_dims else feat_dim
+    reward_net = DreamerV3MLP(head_in, num_reward_bins, outscale=0.0, **{**mlp, "depth": 1})
     reward_decoder = SymExpTwoHot(num_reward_bins)
-    continuation_net = DreamerV3MLP(feat_dim, 1, **{**mlp, "depth": 1})
+    continuation_net = DreamerV3MLP(head_in, 1, **{**mlp, "depth": 1})
+    if task_dims:
+        part = dict(state_dim=task_dims[0], belief_dim=task_dims[1])
+        reward_net = LatentPart(reward_net, mode="task", **part)
+        continuation_net = LatentPart(continuation_net, mode="task", **part)
+        if not decoder_task_grad:
+            decoder = LatentPart(decoder, mode="detach_task", **part)
 
     nxt = lambda k: ("next", k)
     rollout = RSSMRolloutV3(
@@ -433,4 +511,7 @@ def make_dreamer_v3(
         obs_key=obs_key,
         structure=structure,
         latent_blocks=blocks,
+        task_dims=task_dims,
+        encoder=encoder,
+        posterior_net=posterior_net,
     )
