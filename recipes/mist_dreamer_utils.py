@@ -162,6 +162,7 @@ def validate_config(cfg: DictConfig) -> None:
     _need(isinstance(cfg.mist.decoder_task_grad, bool), "mist.decoder_task_grad", cfg.mist.decoder_task_grad,
           "valid choices: true, false")
     _number(cfg, "mist.task_fraction", 0.0, 1.0, open_low=True)
+    _number(cfg, "mist.task_kl", 0.0)
     if cfg.mist.enabled and cfg.mist.latent == "split":
         if cfg.networks.independent_blocks:
             raise ConfigError("networks.independent_blocks=true and mist.latent=split are two latent structures; "
@@ -322,7 +323,7 @@ def build_structure_loss(cfg: DictConfig, env):
     n, m = cfg.networks, cfg.mist
     use_task = task_descriptor_in_use(cfg)
     structure = MistStructure(
-        task_dim=int(env.observation_spec[keys.TASK].shape[-1]) if use_task else 1,
+        task_dim=int(env.observation_spec[keys.TASK].shape[-1]) if use_task else 0,
         state_dim=n.num_categoricals * n.num_classes,
         belief_dim=n.rnn_hidden_dim,
         action_dim=int(env.action_spec.shape[-1]),
@@ -367,6 +368,7 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
         independent_blocks=n.independent_blocks,
         task_blocks=split_task_blocks(cfg),
         decoder_task_grad=cfg.mist.decoder_task_grad,
+        task_kl_weight=cfg.mist.task_kl,
         cnn_depth=n.cnn_depth,
         policy_min_std=n.policy_min_std,
         policy_max_std=n.policy_max_std,

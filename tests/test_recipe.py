@@ -24,7 +24,9 @@ def run_recipe(tmp_path, *overrides, timeout=300):
 @pytest.mark.parametrize("backend", ["csv", "tensorboard", "wandb", "none"])
 def test_debug_smoke_writes_result(tmp_path, backend):
     out = tmp_path / "result.json"
-    proc = run_recipe(tmp_path, "preset=debug", f"eval.out={out}", f"logger.backend={backend}")
+    plain = backend == "none"  # MIST-WM is the default; plain DreamerV3 is one switch away
+    proc = run_recipe(tmp_path, "preset=debug", f"eval.out={out}", f"logger.backend={backend}",
+                      *(["mist.enabled=false"] if plain else []))
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out.read_text())
     for key in ("env", "seed", "frames", "eval_return", "random_return", "oracle_return", "wall_time_s",
@@ -32,7 +34,8 @@ def test_debug_smoke_writes_result(tmp_path, backend):
         assert key in result, key
     assert result["frames"] == 1200 and result["updates"] > 0
     assert result["mist_factors"] == ["agent_x", "agent_y", "goal_x", "goal_y"]
-    assert all(result[k] is None for k in MIST_KEYS)
+    assert all((result[k] is None) == plain for k in MIST_KEYS)
+    assert (result["mist"] is None) == plain and (result["task_dims"] is None) == plain  # default: split latent
     r2 = result["factor_r2_full"]
     assert set(r2) == {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
     assert all(v <= 1.0 for v in r2.values())
@@ -113,10 +116,13 @@ def test_resume_loads_exact_weights(tmp_path):
     [
         ("env=atari", "valid choices for env: dmc, factored, kitchen, metaworld, robosuite"),
         ("preset=huge", "valid choices for preset: debug, default"),
-        ("env.task=maze", "valid factored tasks: chain, default, distractors"),
+        ("env.task=maze", "valid factored tasks: chain, crowd, default, dial, distractors"),
         ("mist.sufficiency_horizon=0", "mist.sufficiency_horizon=0"),
         ("mist.schedule_end=0.05", "mist.schedule_end=0.05 is out of range: it must be above mist.schedule_start=0.1"),
         ("mist.gate=block", "needs networks.independent_blocks=true"),
+        ("mist.latent=dense", "mist.latent='dense' is out of range: valid choices: split, stock"),
+        ("mist.task_fraction=1.0", "mist.task_fraction=1.0"),
+        ("networks.independent_blocks=true", "set mist.latent=stock to use independent blocks"),
         ("mist.descriptor=task", "mist.descriptor=task needs an encoded instruction"),
         ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, lr"),
         ("colector.total_frames=10", "unknown config key 'colector.total_frames'"),
@@ -194,7 +200,7 @@ def test_mist_debug_fills_structure_keys_and_plots(tmp_path):
 
 def test_independent_blocks_with_block_gate_and_multi_step_sufficiency(tmp_path):
     out = tmp_path / "result.json"
-    proc = run_recipe(tmp_path, "preset=debug", "mist.enabled=true", "networks.independent_blocks=true",
+    proc = run_recipe(tmp_path, "preset=debug", "mist.latent=stock", "networks.independent_blocks=true",
                       "mist.gate=block", "mist.sufficiency_horizon=3", f"eval.out={out}", "logger.backend=none")
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out.read_text())

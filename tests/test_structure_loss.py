@@ -245,6 +245,6 @@ def test_task_descriptor_reaches_mine_and_the_replay_keys():
     terms = parts.loss(sample)
     terms["loss_mist_mi"].backward()
     first = structure.mine.statistics.net[0].weight
-    assert first.shape[1] == 32 + 5 and first.grad[:, 32:].abs().sum() > 0  # MINE read the 5-dim descriptor
+    assert first.shape[1] == 32 + 5 + 1 and first.grad[:, 32:37].abs().sum() > 0  # MINE read the 5-dim descriptor
     with pytest.raises(KeyError, match="task descriptor"):
         parts.loss(sample.exclude("task"))

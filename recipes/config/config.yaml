@@ -11,14 +11,16 @@ device: auto            # auto | cpu | cuda (auto: cuda when available, else cpu
 resume: null            # path of a checkpoint (or of a checkpoint folder: its latest) to continue from
 
 mist:
-  enabled: false        # the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
+  enabled: true         # MIST-WM: the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
   mask: true            # false: "w/o mask" ablation (gate fixed open, policy sees the full latent)
   latent: split         # split: a task part (first task_fraction of the blocks: its dynamics read only itself and
                         # the action; the world model's reward and continuation heads read only it) and a rest
                         # that reads everything; stock: TorchRL's RSSM as is (the paper's path)
   task_fraction: 0.5    # share of networks.num_blocks in the task part (mist.latent=split)
-  decoder_task_grad: false  # split: false = the decoder reads the task part detached (only reward, continuation and
-                        # its own dynamics shape it); true = reconstruction trains it too
+  decoder_task_grad: true   # split: true = reconstruction trains the task part too; false = the decoder reads it
+                        # detached (only reward, continuation and its own dynamics shape it)
+  task_kl: 0.5          # split: weight of the task part's information bottleneck (extra KL, no free nats, first
+                        # step included), so a bit costs more there than in the rest; 0: none
   cover: both           # latent part the mask covers: both | belief | state
   gate: paper           # paper: 1(|s| + b_gate > 0) (Appendix D.1); coordinate: 1(b_gate > 0), input-independent;
                         # block: one input-independent gate per latent block (needs networks.independent_blocks)

@@ -2,10 +2,12 @@
 
 from mist_torchrl.structure.loss import (
     MaskedFeatures,
+    MaskedFeaturesModule,
     MistDreamerV3Loss,
     MistStructure,
     MistStructureLoss,
     cosine_schedule,
+    masked_features_module,
 )
 from mist_torchrl.structure.mask import MASK_GATE, MASKED_BELIEF, MASKED_STATE, GatedMask, GatedMaskModule
 from mist_torchrl.structure.mine import MINE, MINEStatistics, gaussian_mi
@@ -19,9 +21,11 @@ __all__ = [
     "GatedMaskModule",
     "MINEStatistics",
     "MaskedFeatures",
+    "MaskedFeaturesModule",
     "MistDreamerV3Loss",
     "MistStructure",
     "MistStructureLoss",
     "cosine_schedule",
     "gaussian_mi",
+    "masked_features_module",
 ]

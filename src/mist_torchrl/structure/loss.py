@@ -23,6 +23,7 @@ the masked latent).
 from __future__ import annotations
 
 import math
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -38,7 +39,8 @@ from mist_torchrl import keys
 from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE, GatedMask, cover_mask
 from mist_torchrl.structure.mine import MINE
 
-__all__ = ["MaskedFeatures", "MistDreamerV3Loss", "MistStructure", "MistStructureLoss", "cosine_schedule"]
+__all__ = ["MaskedFeatures", "MaskedFeaturesModule", "MistDreamerV3Loss", "MistStructure", "MistStructureLoss",
+           "cosine_schedule", "masked_features_module"]
 
 
 def cosine_schedule(progress: float, start: float, end: float, *, delay: float = 0.0, until: float = 1.0) -> float:
@@ -82,7 +84,8 @@ class MistStructure(nn.Module):
     Args (keyword-only):
         state_dim, belief_dim: sizes of DreamerV3's ``state`` (z) and ``belief`` (h).
         action_dim: action size (the masked reward head reads ``[m (.) s, a]``).
-        task_dim: size of the task descriptor (1 for the reward fallback).
+        task_dim: size of the task descriptor; MINE's ``g`` is ``[task, symlog reward]``. 0 (default):
+            no descriptor, ``g`` is the reward alone (the paper's fallback).
         cover: which part of the latent the mask covers: ``"both"``, ``"belief"`` or ``"state"``.
         use_mask: ``False`` gives the "w/o mask" ablation: the gate is fixed open.
         hidden_dim, mlp_layers, num_reward_bins: masked reward head sizes.
@@ -96,7 +99,7 @@ class MistStructure(nn.Module):
     """
 
     def __init__(
-        self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 1, cover: str = "both",
+        self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 0, cover: str = "both",
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
         masked_dynamics: bool = False, groups: torch.Tensor | None = None,
@@ -111,7 +114,9 @@ class MistStructure(nn.Module):
         self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,
                                         outscale=0.0)
         self.two_hot = SymExpTwoHot(num_reward_bins)
-        self.mine = MINE(dim, task_dim, hidden=mine_hidden, num_shuffles=mine_shuffles)
+        # With a task descriptor, g = [task, symlog reward]: a descriptor that is constant over the data
+        # (one instruction per run) then still leaves MINE the reward to measure, instead of an MI of 0.
+        self.mine = MINE(dim, task_dim + 1, hidden=mine_hidden, num_shuffles=mine_shuffles)
         # Multi-step sufficiency: a residual one-step model that lives in the masked space, so
         # rewards several steps ahead can only use what the mask lets through.
         self.dynamics = (DreamerV3MLP(dim + action_dim, dim, depth=mlp_layers, num_cells=hidden_dim, outscale=0.0)
@@ -161,17 +166,31 @@ class MaskedFeatures(nn.Module):
     """``(state, belief) -> (mist_state, mist_belief)`` with the mask's weights detached.
 
     Put it in front of the actor and value so that they read only the MIST states while
-    RL gradients never reach the mask. The structure is held by reference, not as a
-    submodule: the actor / value (and the value loss's slow copy) do not own its weights.
+    RL gradients never reach the mask (the mask is applied through :meth:`GatedMask.frozen`).
+
+    Args:
+        structure: the :class:`MistStructure` whose mask is applied.
+        register: hold the mask as a registered submodule (``mask``), so that ``state_dict()``,
+            ``.to()``, ``TensorDict.from_module`` and every TorchRL weight sync of a module holding
+            this one (the collection policy, a policy copied to a worker or another device) carry
+            the mask's weights. ``False`` holds the structure by reference only: the value network
+            uses that, so its slow target copy does not get a slow copy of the mask of its own.
     """
 
-    def __init__(self, structure: MistStructure):
+    def __init__(self, structure: MistStructure, *, register: bool = True):
         super().__init__()
         self.__dict__["structure"] = structure
+        if register:
+            self.mask = structure.mask
 
     def forward(self, state: torch.Tensor, belief: torch.Tensor):
-        masked, _ = self.structure.masked(state, belief, frozen=True)
-        return masked[..., : self.structure.state_dim], masked[..., self.structure.state_dim:]
+        structure = self.structure
+        mask = self._modules.get("mask")
+        if mask is not None and mask is not structure.mask:  # a copy whose weights were synced, not its structure
+            masked, _ = mask.frozen(torch.cat([state, belief], -1))
+        else:
+            masked, _ = structure.masked(state, belief, frozen=True)
+        return masked[..., : structure.state_dim], masked[..., structure.state_dim:]
 
 
 class MaskedReward(nn.Module):
@@ -259,6 +278,11 @@ class MistStructureLoss(LossModule):
             raise ValueError(f"schedule_start must be in [0, 1), got {schedule_start!r}")
         if not schedule_start < schedule_end <= 1.0:
             raise ValueError(f"schedule_end must be in (schedule_start={schedule_start}, 1], got {schedule_end!r}")
+        if use_task and structure.task_dim < 1:
+            raise ValueError("use_task=True needs a MistStructure built with task_dim >= 1 (the descriptor's size)")
+        if not use_task and structure.task_dim:
+            raise ValueError(f"the structure was built for a task descriptor (task_dim={structure.task_dim}); "
+                             f"pass use_task=True, or build it with task_dim=0")
         self.structure = structure
         self.lambda_sufficiency = lambda_sufficiency
         self.mi_weights = (mi_weight_start, mi_weight_end)
@@ -267,6 +291,7 @@ class MistStructureLoss(LossModule):
         self.use_task = use_task
         self.sufficiency_horizon = sufficiency_horizon
         self.register_buffer("progress", torch.zeros(()))
+        self._warned_constant = False
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -305,9 +330,21 @@ class MistStructureLoss(LossModule):
         out = {}
         sufficiency = self._sufficiency(masked, action, reward)
         out["loss_mist_sufficiency"] = self.lambda_sufficiency * sufficiency
-        task = tensordict.get(self.tensor_keys.task).detach() if self.use_task else symlog(reward)
         x = masked.reshape(-1, masked.shape[-1])
-        y = task.reshape(x.shape[0], -1).to(x.dtype)
+        y = symlog(reward).reshape(x.shape[0], -1).to(x.dtype)
+        if self.use_task:
+            task = tensordict.get(self.tensor_keys.task, None)
+            if task is None:
+                raise KeyError(f"use_task=True: the structure loss reads the task descriptor from "
+                               f"{self.tensor_keys.task!r}, which the input does not have (keys: "
+                               f"{sorted(map(str, tensordict.keys(True, True)))})")
+            task = task.detach().reshape(x.shape[0], -1).to(x.dtype)
+            if not self._warned_constant and bool((task == task[:1]).all()):
+                self._warned_constant = True
+                warnings.warn("the task descriptor is the same in every sample of this batch (one task per run): "
+                              "I(m.s; task) is 0 by construction, so the MI term measures what the masked latent "
+                              "carries about the reward, the part of g = [task, reward] that varies", stacklevel=2)
+            y = torch.cat([task, y], -1)
         # One MINE pass: the statistics network gets the full gradient of the DV surrogate (its
         # max over T), the mask gets it scaled by alpha_MI(t) (zero: no MI gradient on the mask).
         mask_scale = mi_weight if s.use_mask else 0.0
@@ -381,9 +418,9 @@ class MaskedFeaturesModule(TensorDictModuleBase):
     handling (``TensorDict.from_any`` per output) costs more than the mask itself.
     """
 
-    def __init__(self, structure: MistStructure):
+    def __init__(self, structure: MistStructure, *, register: bool = True):
         super().__init__()
-        self.module = MaskedFeatures(structure)
+        self.module = MaskedFeatures(structure, register=register)
         self.in_keys = [keys.STATE, keys.BELIEF]
         self.out_keys = [MASKED_STATE, MASKED_BELIEF]
 
@@ -394,6 +431,10 @@ class MaskedFeaturesModule(TensorDictModuleBase):
         return tensordict
 
 
-def masked_features_module(structure: MistStructure) -> MaskedFeaturesModule:
-    """Module writing ``mist_state`` / ``mist_belief`` from ``state`` / ``belief``, for a TorchRL sequence."""
-    return MaskedFeaturesModule(structure)
+def masked_features_module(structure: MistStructure, *, register: bool = True) -> MaskedFeaturesModule:
+    """Module writing ``mist_state`` / ``mist_belief`` from ``state`` / ``belief``, for a TorchRL sequence.
+
+    Put it first in an actor (``register=True``: the mask's weights become part of the actor's, and
+    of any policy holding it) or a value network (``register=False``, see :class:`MaskedFeatures`).
+    """
+    return MaskedFeaturesModule(structure, register=register)

@@ -49,6 +49,7 @@ from torchrl.modules import (
 )
 from torchrl.modules.distributions.continuous import TanhNormal
 from torchrl.objectives import (
+    categorical_kl_terms,
     DreamerV3ActorLoss,
     DreamerV3Loss,
     DreamerV3ModelLoss,
@@ -66,8 +67,8 @@ from mist_torchrl.world_model.blocks import (
     split_dependencies,
 )
 
-__all__ = ["DreamerActorNet", "DreamerV3Parts", "FirstObservationPosterior", "LatentPart", "VectorEncoder",
-           "make_dreamer_v3"]
+__all__ = ["DreamerActorNet", "DreamerV3Parts", "FirstObservationPosterior", "LatentPart", "SplitModelLoss",
+           "VectorEncoder", "make_dreamer_v3"]
 
 
 class LatentPart(nn.Module):
@@ -138,6 +139,9 @@ class DreamerActorNet(nn.Module):
         return loc, (self.max_std - self.min_std) * torch.sigmoid(scale + 2.0) + self.min_std
 
 
+FIRST_POSTERIOR_LOGITS = "first_posterior_logits"
+
+
 class FirstObservationPosterior(TensorDictModuleBase):
     """Start each ``[*B, T]`` slice as the policy starts an episode.
 
@@ -157,16 +161,69 @@ class FirstObservationPosterior(TensorDictModuleBase):
         self.encoder, self.posterior = encoder, posterior
         self.obs_key = obs_key
         self.in_keys = [obs_key, keys.STATE, keys.BELIEF]
-        self.out_keys = [keys.STATE, keys.BELIEF]
+        self.out_keys = [keys.STATE, keys.BELIEF, FIRST_POSTERIOR_LOGITS]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs0 = tensordict.get(self.obs_key)[(slice(None),) * (tensordict.ndim - 1) + (0,)]
         state, belief = tensordict.get(keys.STATE), tensordict.get(keys.BELIEF)
         belief0 = belief.new_zeros(belief[..., 0, :].shape)
-        _, state0 = self.posterior(belief0, self.encoder(obs0))
+        logits0, state0 = self.posterior(belief0, self.encoder(obs0))
+        # The first step's posterior logits (no KL term of DreamerV3's covers that step), as a
+        # [*B, T, categoricals, classes] view repeated along time.
+        tensordict.set(FIRST_POSTERIOR_LOGITS, logits0.unsqueeze(-3).expand(*state.shape[:-1], *logits0.shape[-2:]))
         tensordict.set(keys.STATE, torch.cat([state0.unsqueeze(-2), state[..., 1:, :]], -2))
         tensordict.set(keys.BELIEF, torch.zeros_like(belief))
         return tensordict
+
+
+class SplitModelLoss(DreamerV3ModelLoss):
+    """``DreamerV3ModelLoss`` plus an information bottleneck on the task part of a split latent.
+
+    Adds ``loss_model_task_bottleneck = weight * KL(q(z_task) || sg(p(z_task)))``, summed over the
+    task part's categoricals, with no free nats, over every step of the slice, the first one
+    included (its prior is the prior head at ``belief = 0``; DreamerV3's own KL terms start at
+    the second step). The term trains only the posterior (and the first-step prior head): a bit
+    about the observation costs ``weight`` more nats in the task part than in the rest, so the
+    task part keeps what its readers (reward, continuation) pay for and leaves the rest of the
+    observation (controllable or not, static or not) to the rest part. A Denoised-MDP-style
+    split (Wang et al. 2022), where the rest's KL is the cheaper one.
+
+    Args:
+        world_model, **kwargs: as ``DreamerV3ModelLoss``.
+        prior_net: the RSSM prior (its ``rnn_to_prior_projector`` gives the first-step prior).
+        task_categoricals: leading categoricals of ``z`` that form the task part.
+        task_kl_weight: the bottleneck's weight (0: no bottleneck).
+    """
+
+    def __init__(self, world_model, *, prior_net: RSSMPriorV3, task_categoricals: int, task_kl_weight: float,
+                 **kwargs):
+        super().__init__(world_model, **kwargs)
+        if not (task_kl_weight >= 0 and task_kl_weight < float("inf")):
+            raise ValueError(f"task_kl_weight must be a finite number >= 0, got {task_kl_weight!r}")
+        self.__dict__["prior_net"] = prior_net  # owned by the world model
+        self.task_categoricals, self.task_kl_weight = task_categoricals, task_kl_weight
+
+    def forward(self, tensordict: TensorDict) -> tuple[TensorDict, TensorDict]:
+        detach, self.detach_output = self.detach_output, False
+        try:
+            td_out, out = super().forward(tensordict)
+        finally:
+            self.detach_output = detach
+        c = self.task_categoricals
+        posterior = out.get(("next", self.tensor_keys.posterior_logits))[..., :c, :]
+        prior = out.get(("next", self.tensor_keys.prior_logits))[..., :c, :]
+        first = out.get(FIRST_POSTERIOR_LOGITS)[..., :1, :c, :]
+        belief = out.get(("next", keys.BELIEF))
+        first_prior = self.prior_net.rnn_to_prior_projector(belief.new_zeros(belief[..., :1, :].shape))
+        first_prior = first_prior.view(*first.shape[:-2], -1, first.shape[-1])[..., :c, :]
+        _, later = categorical_kl_terms(posterior, prior, free_nats=0.0, unimix=self.unimix)
+        first_dynamic, first_rep = categorical_kl_terms(first, first_prior, free_nats=0.0, unimix=self.unimix)
+        steps = posterior.shape[-3]
+        bottleneck = (later * steps + first_rep) / (steps + 1)
+        td_out.set("loss_model_task_bottleneck", (self.task_kl_weight * bottleneck).reshape(1))
+        td_out.set("loss_model_first_prior", first_dynamic.reshape(1) * self.lambda_dynamic)
+        td_out.set("task_kl", bottleneck.detach().reshape(1))
+        return td_out, out.data if detach else out
 
 
 @dataclass
@@ -245,6 +302,7 @@ def make_dreamer_v3(
     independent_blocks: bool = False,
     task_blocks: int = 0,
     decoder_task_grad: bool = False,
+    task_kl_weight: float = 0.0,
     structure_loss=None,
     imagination_reward: str = "world_model",
     device: torch.device | str = "cpu",
@@ -278,6 +336,8 @@ def make_dreamer_v3(
             ``False`` (default): the decoder reads the task part detached, so the task part carries
             only what the reward, continuation and its own dynamics ask of it, and everything else
             the observation shows (distractors) is left to the rest.
+        task_kl_weight: with a split latent, the weight of the task part's information bottleneck
+            (:class:`SplitModelLoss`); 0: none.
         The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
         names); ``mlp_layers`` is the depth of every MLP head.
 
@@ -393,11 +453,14 @@ def make_dreamer_v3(
                 f"{structure.action_dim}) do not match the model ({state_dim}, {rnn_hidden_dim}, {action_dim})"
             )
         head_keys = [MASKED_STATE, MASKED_BELIEF]
-        prefix = [masked_features_module(structure)]
+        # The actor (hence the collection policy) registers the mask, so weight syncs carry it; the
+        # value reads it by reference (its slow target copy must not hold a mask of its own).
+        actor_prefix = [masked_features_module(structure, register=True)]
+        value_prefix = [masked_features_module(structure, register=False)]
     else:
-        head_keys, prefix = [keys.STATE, keys.BELIEF], []
+        head_keys, actor_prefix, value_prefix = [keys.STATE, keys.BELIEF], [], []
     actor = ProbabilisticTensorDictSequential(
-        *prefix,
+        *actor_prefix,
         TensorDictModule(
             DreamerActorNet(feat_dim, action_dim, min_std=policy_min_std, max_std=policy_max_std, **mlp),
             in_keys=head_keys,
@@ -414,7 +477,7 @@ def make_dreamer_v3(
         ),
     )
     value = TensorDictSequential(
-        *prefix,
+        *value_prefix,
         TensorDictModule(
             DreamerV3MLP(feat_dim, num_value_bins, outscale=0.0, **mlp),
             in_keys=head_keys,
@@ -461,8 +524,15 @@ def make_dreamer_v3(
         actor(probe.clone())
         value(probe.clone())
 
-    model_loss = DreamerV3ModelLoss(
+    model_loss_kwargs = {}
+    model_loss_class = DreamerV3ModelLoss
+    if task_dims and task_kl_weight:
+        model_loss_class = SplitModelLoss
+        model_loss_kwargs = dict(prior_net=prior_net, task_categoricals=num_categoricals * task_blocks // num_blocks,
+                                 task_kl_weight=task_kl_weight)
+    model_loss = model_loss_class(
         world_model,
+        **model_loss_kwargs,
         num_reward_bins=num_reward_bins,
         free_bits=free_bits,
         kl_mode="separate",
