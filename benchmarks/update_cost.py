@@ -1,10 +1,13 @@
 """Cost of one full training update with the MIST terms against the same update without them.
 
 Same sizes (the recipe's default preset unless overridden), one process, the two
-variants interleaved; prints one JSON line with the medians ``mist_s``,
-``baseline_s`` and their ``ratio``.
+variants interleaved; prints one JSON line with the medians ``mist_s`` (the recipe's
+MIST-WM default, ``mist.enabled=true`` with whatever overrides are given),
+``baseline_s`` (plain DreamerV3, ``mist.enabled=false``), their ``ratio`` and the
+sizes measured (batch, sequence length, latent and network sizes, parameter counts).
 
-    python benchmarks/update_cost.py [--repeats 30] [--batch 16] [--seq-len 16] [overrides ...]
+    python benchmarks/update_cost.py [--repeats 30] [overrides ...]
+    python benchmarks/update_cost.py replay_buffer.batch_size=32 mist.latent=stock
 """
 
 import argparse
@@ -40,7 +43,7 @@ def main() -> None:
     parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. networks.hidden_dim=128")
     args = parser.parse_args()
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        base = compose("config", overrides=args.overrides)
+        base = compose("config", overrides=[*args.overrides, "mist.enabled=false"])
         mist = compose("config", overrides=[*args.overrides, "mist.enabled=true"])
     B, T = base.replay_buffer.batch_size, base.replay_buffer.seq_len
     env = build_env(base, num_envs=B, seed=0)
@@ -55,7 +58,14 @@ def main() -> None:
             if i >= 3:  # warm-up
                 times[name].append(time.perf_counter() - start)
     mist_s, baseline_s = statistics.median(times["mist"]), statistics.median(times["baseline"])
-    print(json.dumps({"benchmark": "update_cost", "batch": B, "seq_len": T, "repeats": args.repeats,
+    n = mist.networks
+    sizes = {"batch": B, "seq_len": T, "imagination_horizon": mist.loss.imagination_horizon,
+             "hidden_dim": n.hidden_dim, "rnn_hidden_dim": n.rnn_hidden_dim,
+             "state_dim": n.num_categoricals * n.num_classes, "num_blocks": n.num_blocks,
+             "mist_latent": mist.mist.latent, "mist_gate": mist.mist.gate,
+             "params_mist": sum(p.numel() for p in steppers["mist"][0].loss_module.parameters()),
+             "params_baseline": sum(p.numel() for p in steppers["baseline"][0].loss_module.parameters())}
+    print(json.dumps({"benchmark": "update_cost", **sizes, "repeats": args.repeats,
                       "mist_s": round(mist_s, 4), "baseline_s": round(baseline_s, 4),
                       "ratio": round(mist_s / baseline_s, 3), "torch_threads": torch.get_num_threads()}))
 

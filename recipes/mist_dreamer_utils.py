@@ -163,6 +163,11 @@ def validate_config(cfg: DictConfig) -> None:
           "valid choices: true, false")
     _number(cfg, "mist.task_fraction", 0.0, 1.0, open_low=True)
     _number(cfg, "mist.task_kl", 0.0)
+    _need(cfg.mist.world_model_heads in ("task", "latent"), "mist.world_model_heads", cfg.mist.world_model_heads,
+          "valid choices: task, latent")
+    _need(cfg.mist.reads in ("task", "latent"), "mist.reads", cfg.mist.reads, "valid choices: task, latent")
+    if cfg.mist.enabled and cfg.mist.reads == "task" and cfg.mist.latent != "split":
+        raise ConfigError("mist.reads=task needs a task part: mist.latent=split (or use mist.reads=latent)")
     if cfg.mist.enabled and cfg.mist.latent == "split":
         if cfg.networks.independent_blocks:
             raise ConfigError("networks.independent_blocks=true and mist.latent=split are two latent structures; "
@@ -310,6 +315,14 @@ def split_task_blocks(cfg: DictConfig) -> int:
     return int(round(cfg.mist.task_fraction * cfg.networks.num_blocks))
 
 
+def task_coordinates(cfg: DictConfig) -> torch.Tensor:
+    """Boolean ``[state_dim + belief_dim]``: the task part of the split latent (its leading blocks)."""
+    n, task = cfg.networks, split_task_blocks(cfg)
+    state_dim = n.num_categoricals * n.num_classes
+    return torch.cat([torch.arange(state_dim) < state_dim * task // n.num_blocks,
+                      torch.arange(n.rnn_hidden_dim) < n.rnn_hidden_dim * task // n.num_blocks])
+
+
 def task_descriptor_in_use(cfg: DictConfig) -> bool:
     """Whether MINE's task descriptor g is the env's encoded instruction (else: the reward, the paper's fallback)."""
     has_task = OmegaConf.select(cfg, "env.task_descriptor", default="none") not in (None, "none")
@@ -335,6 +348,7 @@ def build_structure_loss(cfg: DictConfig, env):
         masked_dynamics=m.sufficiency_horizon > 1,
         groups=latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
                              num_blocks=n.num_blocks) if m.gate == "block" else None,
+        closed=~task_coordinates(cfg) if m.reads == "task" else None,
     )
     return MistStructureLoss(
         structure,
@@ -369,6 +383,7 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
         task_blocks=split_task_blocks(cfg),
         decoder_task_grad=cfg.mist.decoder_task_grad,
         task_kl_weight=cfg.mist.task_kl,
+        world_model_heads=cfg.mist.world_model_heads,
         cnn_depth=n.cnn_depth,
         policy_min_std=n.policy_min_std,
         policy_max_std=n.policy_max_std,

@@ -19,6 +19,10 @@ mist:
   task_fraction: 0.5    # share of networks.num_blocks in the task part (mist.latent=split)
   decoder_task_grad: true   # split: true = reconstruction trains the task part too; false = the decoder reads it
                         # detached (only reward, continuation and its own dynamics shape it)
+  reads: latent         # what the MIST states (actor, value, masked reward) may read: latent (the mask over the whole
+                        # latent) | task (the mask over the task part of a split latent; the rest is closed)
+  world_model_heads: task  # split: the world model's reward / continuation heads read the task part (task) or the
+                        # whole latent (latent; an auxiliary reward head on the task part then trains it)
   task_kl: 0.5          # split: weight of the task part's information bottleneck (extra KL, no free nats, first
                         # step included), so a bit costs more there than in the rest; 0: none
   cover: both           # latent part the mask covers: both | belief | state

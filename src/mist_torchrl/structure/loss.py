@@ -96,19 +96,22 @@ class MistStructure(nn.Module):
         groups: block of each ``[state, belief]`` coordinate, for ``gate="block"``.
         masked_dynamics: add a residual one-step model in the masked space (``dynamics``), needed by
             :class:`MistStructureLoss` with ``sufficiency_horizon > 1``.
+        closed: boolean ``[state_dim + belief_dim]``, coordinates the MIST states never read (gate fixed
+            to 0, also with ``use_mask=False``): the rest part of a split latent
+            (:meth:`~mist_torchrl.world_model.DreamerV3Parts.task_coordinates` gives the task part).
     """
 
     def __init__(
         self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 0, cover: str = "both",
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
-        masked_dynamics: bool = False, groups: torch.Tensor | None = None,
+        masked_dynamics: bool = False, groups: torch.Tensor | None = None, closed: torch.Tensor | None = None,
     ):
         super().__init__()
         dim = state_dim + belief_dim
         active = cover_mask(state_dim, belief_dim, cover)
         self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate,
-                              groups=groups)
+                              groups=groups, closed=closed)
         self.use_mask = use_mask
         self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
         self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,

@@ -82,6 +82,9 @@ class GatedMask(nn.Module):
             independent blocks (:func:`~mist_torchrl.world_model.make_independent_blocks`); the
             group's gate bias is the mean of its coordinates' ``b_gate``. Default: ``"paper"``.
         groups (Tensor, optional): long ``[dim]``, the group of each coordinate (``gate="block"`` only).
+        closed (Tensor, optional): boolean ``[dim]``; coordinates that are always closed (gate fixed
+            to 0) and never counted: the part of a latent that the MIST states must never read (the
+            rest part of a split latent). Default: none.
 
     Examples:
         >>> mask = GatedMask(4)
@@ -91,7 +94,8 @@ class GatedMask(nn.Module):
     """
 
     def __init__(self, dim: int, *, temperature: float = 0.1, init_open: float = 1.0,
-                 active: torch.Tensor | None = None, gate: str = "paper", groups: torch.Tensor | None = None):
+                 active: torch.Tensor | None = None, gate: str = "paper", groups: torch.Tensor | None = None,
+                 closed: torch.Tensor | None = None):
         super().__init__()
         if gate not in GATES:
             raise ValueError(f"gate must be one of {', '.join(GATES)}, got {gate!r}")
@@ -107,7 +111,9 @@ class GatedMask(nn.Module):
         self.b_mag = nn.Parameter(torch.zeros(dim))
         self.temperature = temperature
         active = torch.ones(dim, dtype=torch.bool) if active is None else active.to(torch.bool).reshape(dim)
-        self.register_buffer("active", active)
+        closed = torch.zeros(dim, dtype=torch.bool) if closed is None else closed.to(torch.bool).reshape(dim)
+        self.register_buffer("active", active & ~closed)
+        self.register_buffer("closed", closed)
         if groups is not None:
             groups = torch.as_tensor(groups, dtype=torch.long).reshape(-1)
             if groups.numel() != dim:
@@ -118,6 +124,11 @@ class GatedMask(nn.Module):
     def _bias(self) -> torch.Tensor:
         return self.group_average @ self.b_gate if self.gate == "block" else self.b_gate
 
+    def _folded_bias(self) -> torch.Tensor:
+        """Gate bias with the fixed coordinates folded in: +inf (always open) outside ``active``, -inf if closed."""
+        fixed = torch.where(self.closed, float("-inf"), float("inf")).to(self.b_gate.dtype)
+        return torch.where(self.active, self._bias(), fixed)
+
     def pre_gate(self, latent: torch.Tensor) -> torch.Tensor:
         if self.gate == "paper":
             return latent.abs() + self.b_gate
@@ -127,7 +138,7 @@ class GatedMask(nn.Module):
         """Return ``(masked latent, binary gate)``, both shaped like ``latent``."""
         # Uncovered coordinates: gate bias +inf (always open), magnitude the identity. Folding
         # ``active`` into the per-coordinate parameters keeps the batch-sized work to a few ops.
-        bias = torch.where(self.active, self._bias(), torch.full_like(self.b_gate, float("inf")))
+        bias = self._folded_bias()
         scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
         shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
         pre = latent.abs() + bias if self.gate == "paper" else bias.expand_as(latent)
@@ -141,12 +152,13 @@ class GatedMask(nn.Module):
         Input-independent gates: ``threshold`` is ``None``, ``gate`` is the fixed 0/1 gate, folded
         into ``scale`` and ``shift``.
         """
-        stamp = tuple((p._version, p.data_ptr()) for p in (self.b_gate, self.r_mag, self.b_mag))
+        stamp = tuple((p._version, p.data_ptr()) for p in (self.b_gate, self.r_mag, self.b_mag, self.active,
+                                                           self.closed))
         cached = self.__dict__.get("_coefficients")
         if cached is not None and cached[0] == stamp:
             return cached[1]
         with torch.no_grad():
-            bias = torch.where(self.active, self._bias(), torch.full_like(self.b_gate, float("inf")))
+            bias = self._folded_bias()
             scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
             shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
             if self.gate == "paper":
@@ -207,7 +219,7 @@ class GatedMaskModule(TensorDictModuleBase):
             raise ValueError(f"mask has {mask.b_gate.numel()} coordinates, expected state_dim + belief_dim = "
                              f"{state_dim + belief_dim}")
         with torch.no_grad():
-            mask.active.copy_(active)
+            mask.active.copy_(active & ~mask.closed)
         self.mask, self.state_dim, self.cover = mask, state_dim, cover
         prefix = state_key[:-1] if isinstance(state_key, tuple) else ()
 

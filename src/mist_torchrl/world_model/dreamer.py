@@ -49,13 +49,14 @@ from torchrl.modules import (
 )
 from torchrl.modules.distributions.continuous import TanhNormal
 from torchrl.objectives import (
-    categorical_kl_terms,
     DreamerV3ActorLoss,
     DreamerV3Loss,
     DreamerV3ModelLoss,
     DreamerV3ValueLoss,
+    categorical_kl_terms,
     symexp,
     symlog,
+    two_hot_cross_entropy,
 )
 from torchrl.objectives.utils import SoftUpdate, ValueEstimators
 
@@ -196,12 +197,13 @@ class SplitModelLoss(DreamerV3ModelLoss):
     """
 
     def __init__(self, world_model, *, prior_net: RSSMPriorV3, task_categoricals: int, task_kl_weight: float,
-                 **kwargs):
+                 task_reward_net: nn.Module | None = None, **kwargs):
         super().__init__(world_model, **kwargs)
         if not (task_kl_weight >= 0 and task_kl_weight < float("inf")):
             raise ValueError(f"task_kl_weight must be a finite number >= 0, got {task_kl_weight!r}")
         self.__dict__["prior_net"] = prior_net  # owned by the world model
         self.task_categoricals, self.task_kl_weight = task_categoricals, task_kl_weight
+        self.task_reward_net = task_reward_net
 
     def forward(self, tensordict: TensorDict) -> tuple[TensorDict, TensorDict]:
         detach, self.detach_output = self.detach_output, False
@@ -223,6 +225,11 @@ class SplitModelLoss(DreamerV3ModelLoss):
         td_out.set("loss_model_task_bottleneck", (self.task_kl_weight * bottleneck).reshape(1))
         td_out.set("loss_model_first_prior", first_dynamic.reshape(1) * self.lambda_dynamic)
         td_out.set("task_kl", bottleneck.detach().reshape(1))
+        if self.task_reward_net is not None:
+            logits = self.task_reward_net(out.get(("next", keys.STATE)), out.get(("next", keys.BELIEF)))
+            true_reward = out.get(("next", self.tensor_keys.true_reward))
+            task_reward = two_hot_cross_entropy(logits, true_reward, self.reward_bins).mean()
+            td_out.set("loss_model_task_reward", (self.lambda_reward * task_reward).reshape(1))
         return td_out, out.data if detach else out
 
 
@@ -303,6 +310,7 @@ def make_dreamer_v3(
     task_blocks: int = 0,
     decoder_task_grad: bool = False,
     task_kl_weight: float = 0.0,
+    world_model_heads: str = "task",
     structure_loss=None,
     imagination_reward: str = "world_model",
     device: torch.device | str = "cpu",
@@ -338,6 +346,10 @@ def make_dreamer_v3(
             the observation shows (distractors) is left to the rest.
         task_kl_weight: with a split latent, the weight of the task part's information bottleneck
             (:class:`SplitModelLoss`); 0: none.
+        world_model_heads: with a split latent, what the world model's reward and continuation heads
+            read: ``"task"`` (the task part only) or ``"latent"`` (the whole latent, as in DreamerV3;
+            imagined rewards come from it), in which case an auxiliary reward head on the task part
+            (``loss_model_task_reward``) is what asks the task part to carry the reward.
         The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
         names); ``mlp_layers`` is the depth of every MLP head.
 
@@ -353,6 +365,8 @@ def make_dreamer_v3(
         >>> sorted(k for k in parts.loss.in_keys if isinstance(k, str))[:3]
         ['action', 'belief', 'is_init']
     """
+    if world_model_heads not in ("task", "latent"):
+        raise ValueError(f"world_model_heads must be 'task' or 'latent', got {world_model_heads!r}")
     if imagination_reward not in ("masked", "world_model"):
         raise ValueError(f"imagination_reward must be 'masked' or 'world_model', got {imagination_reward!r}")
     action_dim = int(action_spec.shape[-1])
@@ -407,14 +421,15 @@ def make_dreamer_v3(
         task_dims = (state_dim * task_blocks // num_blocks, rnn_hidden_dim * task_blocks // num_blocks)
     blocks = (latent_blocks(state_dim=state_dim, belief_dim=rnn_hidden_dim, num_blocks=num_blocks)
               if independent_blocks or task_blocks else None)
-    head_in = sum(task_dims) if task_dims else feat_dim
+    head_in = sum(task_dims) if task_dims and world_model_heads == "task" else feat_dim
     reward_net = DreamerV3MLP(head_in, num_reward_bins, outscale=0.0, **{**mlp, "depth": 1})
     reward_decoder = SymExpTwoHot(num_reward_bins)
     continuation_net = DreamerV3MLP(head_in, 1, **{**mlp, "depth": 1})
     if task_dims:
         part = dict(state_dim=task_dims[0], belief_dim=task_dims[1])
-        reward_net = LatentPart(reward_net, mode="task", **part)
-        continuation_net = LatentPart(continuation_net, mode="task", **part)
+        if world_model_heads == "task":
+            reward_net = LatentPart(reward_net, mode="task", **part)
+            continuation_net = LatentPart(continuation_net, mode="task", **part)
         if not decoder_task_grad:
             decoder = LatentPart(decoder, mode="detach_task", **part)
 
@@ -526,10 +541,15 @@ def make_dreamer_v3(
 
     model_loss_kwargs = {}
     model_loss_class = DreamerV3ModelLoss
-    if task_dims and task_kl_weight:
+    if task_dims:
         model_loss_class = SplitModelLoss
+        task_reward_net = None
+        if world_model_heads == "latent":
+            task_reward_net = LatentPart(DreamerV3MLP(sum(task_dims), num_reward_bins, outscale=0.0,
+                                                      **{**mlp, "depth": 1}),
+                                         state_dim=task_dims[0], belief_dim=task_dims[1], mode="task")
         model_loss_kwargs = dict(prior_net=prior_net, task_categoricals=num_categoricals * task_blocks // num_blocks,
-                                 task_kl_weight=task_kl_weight)
+                                 task_kl_weight=task_kl_weight, task_reward_net=task_reward_net)
     model_loss = model_loss_class(
         world_model,
         **model_loss_kwargs,
