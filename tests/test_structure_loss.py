@@ -168,7 +168,10 @@ def test_policy_and_value_read_only_masked_latent_and_never_train_the_mask():
                             imagination_horizon=3, structure_loss=MistStructureLoss(structure))
     assert isinstance(parts.actor[0].module, MaskedFeatures)
     assert parts.actor[1].in_keys == ["mist_state", "mist_belief"]
-    assert not any(p is structure.mask.b_gate for p in parts.actor.parameters())
+    # The actor (hence the policy) owns the mask, so weight syncs carry it; the value only reads it
+    # (its slow target copy must not get a mask of its own). Neither ever trains it (below).
+    assert any(p is structure.mask.b_gate for p in parts.actor.parameters())
+    assert not any(p is structure.mask.b_gate for p in parts.value.parameters())
     with torch.no_grad():
         structure.mask.b_gate.fill_(-10.0)  # close every gate: the actor must then ignore the latent
     td = TensorDict({"state": torch.randn(5, 16), "belief": torch.randn(5, 16)}, [5])

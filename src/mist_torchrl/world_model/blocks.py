@@ -165,9 +165,13 @@ def make_block_dependencies(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, r
     if not any(type(m).__name__ == "_DreamerV3RMSNorm" for m in post_layers):
         raise ValueError("make_independent_blocks needs an RSSMPosteriorV3 built with use_rms_norm=True")
 
-    # GRU input projections: hidden group j is a function of belief block j / categorical group j alone.
-    _mask_linear(rnn.belief_projection[0], _block_diagonal(hidden, belief_dim, k))
-    _mask_linear(rnn.state_projection[0], _block_diagonal(hidden, state_dim, k))
+    # Every layer keeps the dependency structure at the level of blocks and is dense within it:
+    # output group i of a layer reads input group j where reads[i, j]. With the identity, each block
+    # is a model of its own; with a split, each part is a dense model of its own (the task part),
+    # or reads everything (the rest).
+    # GRU input projections: hidden group j is a function of the belief / categorical groups j reads.
+    _mask_linear(rnn.belief_projection[0], _block_reads(hidden, belief_dim, reads))
+    _mask_linear(rnn.state_projection[0], _block_reads(hidden, state_dim, reads))
     _group_norms(rnn.belief_projection, k)
     _group_norms(rnn.state_projection, k)
     # Block linear of block b reads [h_b, belief_proj, state_proj, action_proj]: keep the groups j of the
@@ -180,17 +184,16 @@ def make_block_dependencies(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, r
         mask[b, block_belief:block_belief + 2 * hidden][~reads[b][groups]] = 0.0
     parametrize.register_parametrization(first, "weight", WeightMask(mask))
     _group_norms(rnn.hidden_layers, k)
-    # Prior head h -> z: group i reads the belief blocks block i reads, then stays within its group.
-    prior_linears = [layer for layer in prior.rnn_to_prior_projector if isinstance(layer, nn.Linear)]
-    _mask_linear(prior_linears[0], _block_reads(prior_linears[0].out_features, prior_linears[0].in_features, reads))
-    for layer in prior_linears[1:]:
-        _mask_linear(layer, _block_diagonal(layer.out_features, layer.in_features, k))
+    # Prior head h -> z.
+    for layer in prior.rnn_to_prior_projector:
+        if isinstance(layer, nn.Linear):
+            _mask_linear(layer, _block_reads(layer.out_features, layer.in_features, reads))
     _group_norms(prior.rnn_to_prior_projector, k)
-    # Posterior head [h, e] -> z: group i reads the belief blocks block i reads and all of the embedding.
+    # Posterior head [h, e] -> z: the first layer also reads all of the embedding.
     linears = [layer for layer in post_layers if isinstance(layer, nn.Linear)]
     embed = linears[0].in_features - belief_dim
     _mask_linear(linears[0], torch.cat([_block_reads(linears[0].out_features, belief_dim, reads),
                                         torch.ones(linears[0].out_features, embed)], 1))
     for layer in linears[1:]:
-        _mask_linear(layer, _block_diagonal(layer.out_features, layer.in_features, k))
+        _mask_linear(layer, _block_reads(layer.out_features, layer.in_features, reads))
     _group_norms(post_layers, k)

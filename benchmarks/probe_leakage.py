@@ -1,0 +1,47 @@
+"""How much a probe "finds" distractors in a latent that holds only the task's factors.
+
+The latent here is the ground truth itself: the true MIST factors of the factored POMDP, read
+from rollouts of the oracle and of a random policy. A distractor is independent of them, so an
+honest probe should score it near 0. Splitting steps at random (steps of one episode on both
+sides) lets the probe read the static factors (the goal) as an episode label and look the
+distractor up; splitting by episode does not. Prints one JSON line per spec and policy.
+
+    python benchmarks/probe_leakage.py [--specs default distractors chain] [--episodes 64]
+"""
+
+import argparse
+import json
+
+import torch
+
+from mist_torchrl.envs import FactoredPOMDPEnv
+from mist_torchrl.evaluation import OraclePolicy
+from mist_torchrl.probes import probe_r2
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--specs", nargs="+", default=["default", "distractors", "chain"])
+    parser.add_argument("--episodes", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=800, help="probe fitting steps")
+    args = parser.parse_args()
+    for spec in args.specs:
+        env = FactoredPOMDPEnv(spec, num_envs=args.episodes)
+        names = list(env.factor_names)
+        mist = [names.index(n) for n in env.mist_factors]
+        for policy_name, policy in (("oracle", OraclePolicy(env)), ("random", None)):
+            env.set_seed(1)
+            rollout = env.rollout(env.spec_.episode_length, policy=policy, break_when_any_done=False)
+            factors = rollout.get("state_factors").reshape(-1, len(names))
+            episodes = torch.arange(args.episodes).repeat_interleave(rollout.shape[1])
+            by_step = probe_r2(factors[:, mist], factors, names=names, steps=args.steps)
+            by_episode = probe_r2(factors[:, mist], factors, names=names, steps=args.steps, groups=episodes)
+            distractors = [n for n in names if n not in env.mist_factors]
+            print(json.dumps({"benchmark": "probe_leakage", "spec": spec, "policy": policy_name,
+                              "latent": "true MIST factors", "distractor_r2_split_by_step":
+                              {n: round(by_step[n], 3) for n in distractors},
+                              "distractor_r2_split_by_episode": {n: round(by_episode[n], 3) for n in distractors}}))
+
+
+if __name__ == "__main__":
+    main()
