@@ -13,7 +13,7 @@ resume: null            # path of a checkpoint (or of a checkpoint folder: its l
 mist:
   enabled: true         # MIST-WM: the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
   mask: true            # false: "w/o mask" ablation (gate fixed open, policy sees the full latent)
-  latent: split         # split: a task part (first task_fraction of the blocks: its dynamics read only itself and
+  latent: stock         # split: a task part (first task_fraction of the blocks: its dynamics read only itself and
                         # the action; the world model's reward and continuation heads read only it) and a rest
                         # that reads everything; stock: TorchRL's RSSM as is (the paper's path)
   task_fraction: 0.5    # share of networks.num_blocks in the task part (mist.latent=split)
