@@ -5,6 +5,7 @@ import copy
 import pytest
 import torch
 from tensordict import TensorDict
+from test_structure_loss import _train
 from torchrl.modules import RSSMPosteriorV3, RSSMPriorV3
 
 from mist_torchrl.envs import make_env
@@ -13,8 +14,8 @@ from mist_torchrl.structure import MistStructure, MistStructureLoss
 from mist_torchrl.world_model import make_dreamer_v3
 from mist_torchrl.world_model.blocks import latent_blocks, make_block_dependencies, split_dependencies
 
-SIZES = dict(hidden_dim=16, rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
-             imagination_horizon=2)
+SIZES = {"hidden_dim": 16, "rnn_hidden_dim": 16, "num_categoricals": 4, "num_classes": 4, "obs_embed_dim": 16,
+         "num_blocks": 4, "imagination_horizon": 2}
 
 
 def _parts(env, **kwargs):
@@ -50,7 +51,7 @@ def test_split_heads_read_the_task_part_and_the_decoder_cannot_train_it():
     assert parts.task_dims == (8, 8) and int(parts.task_coordinates().sum()) == 16
     sample = env.rollout(6)
     sample.update(parts.sample_template(2, 6))
-    terms, out = parts.loss.model_loss(sample.clone())
+    _, out = parts.loss.model_loss(sample.clone())
     state, belief = out["next", "state"], out["next", "belief"]
     continuation_net = parts.world_model[6].module  # the reward head reads the same part (zero-init output)
     assert parts.world_model[4].module.mode == "task" and parts.world_model[4].module.state_dim == 8
@@ -161,3 +162,39 @@ def test_grouped_probe_does_not_read_a_static_factor_as_an_episode_label():
     grouped = probe_r2(latent, factors, names=["goal", "size"], steps=600, groups=groups)
     assert leaky["size"] > 0.5  # the episode label gives the distractor away
     assert grouped["size"] < 0.2 and grouped["goal"] > 0.9
+
+
+def test_default_mask_settings_close_a_known_distractor():
+    """The recipe's default structure weights and schedules on a latent whose coordinates 0 and 1 make
+    the reward and whose other coordinates are distractors, with the input-independent gate.
+
+    The default paper gate, ``1(|s| + b > 0)``, fails this: it ends with every distractor coordinate
+    open on about half the samples (0.39-0.52 here), whenever ``|s|`` is large, because the
+    straight-through sparsity gradient vanishes on saturated samples (see RESULTS.md)."""
+    from hydra import compose, initialize_config_dir
+    from mist_dreamer_utils import CONFIG_DIR
+    GATE = "coordinate"
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config")
+    m = cfg.mist
+    assert m.enabled
+    torch.manual_seed(0)
+    structure = MistStructure(state_dim=3, belief_dim=5, action_dim=1, hidden_dim=64, mine_hidden=32, gate=GATE,
+                              cover=m.cover)
+    loss = MistStructureLoss(structure, lambda_sufficiency=m.sufficiency, mi_weight_end=m.mi_weight,
+                             sparsity_end=m.sparsity, schedule_start=m.schedule_start, schedule_end=m.schedule_end)
+
+    def batch(n=256):
+        latent = torch.randn(n, 1, 8)
+        latent[..., 6] = torch.rand(n, 1) * 2 - 1  # an irrelevant "lamp", uniform rather than Gaussian
+        reward = -(latent[..., 0:1] - latent[..., 1:2]).abs()
+        return TensorDict({("next", "state"): latent[..., :3], ("next", "belief"): latent[..., 3:],
+                           "action": torch.zeros(n, 1, 1), ("next", "reward"): reward}, [n, 1])
+
+    _train(loss, batch, steps=800, lr=m.lr)
+    probe = batch(4096)
+    _, gate = structure.masked(probe["next", "state"], probe["next", "belief"])
+    open_fraction = gate.reshape(-1, 8).mean(0)
+    assert (open_fraction[:2] > 0.7).all(), open_fraction
+    assert (open_fraction[2:] < 0.2).all(), open_fraction

@@ -207,3 +207,14 @@ def test_independent_blocks_with_block_gate_and_multi_step_sufficiency(tmp_path)
     assert result["independent_blocks"] is True and result["mist"]["gate"] == "block"
     assert {f"block {b}" for b in range(4)} <= set(result["r2_rows"])  # debug preset: 4 blocks
     assert result["mask_active_dims"] % (result["latent_dims"] // 4) == 0  # whole blocks open or closed
+
+
+def test_split_latent_debug_run_reports_the_parts(tmp_path):
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", "mist.latent=split", "mist.reads=task", f"eval.out={out}",
+                      "logger.backend=none")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["task_dims"] == [8, 8]  # debug preset: 4 blocks, half of them the task part
+    assert {"task part", "rest part"} <= set(result["r2_rows"])
+    assert result["mask_active_dims"] <= 16  # reads=task: the rest part is closed
