@@ -35,7 +35,8 @@ def test_debug_smoke_writes_result(tmp_path, backend):
     assert result["frames"] == 1200 and result["updates"] > 0
     assert result["mist_factors"] == ["agent_x", "agent_y", "goal_x", "goal_y"]
     assert all((result[k] is None) == plain for k in MIST_KEYS)
-    assert (result["mist"] is None) == plain and (result["task_dims"] is None) == plain  # default: split latent
+    assert (result["mist"] is None) == plain
+    assert result["task_dims"] is None  # the default latent is TorchRL's RSSM as is (mist.latent=stock)
     r2 = result["factor_r2_full"]
     assert set(r2) == {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
     assert all(v <= 1.0 for v in r2.values())
@@ -121,8 +122,9 @@ def test_resume_loads_exact_weights(tmp_path):
         ("mist.schedule_end=0.05", "mist.schedule_end=0.05 is out of range: it must be above mist.schedule_start=0.1"),
         ("mist.gate=block", "needs networks.independent_blocks=true"),
         ("mist.latent=dense", "mist.latent='dense' is out of range: valid choices: split, stock"),
-        ("mist.task_fraction=1.0", "mist.task_fraction=1.0"),
-        ("networks.independent_blocks=true", "set mist.latent=stock to use independent blocks"),
+        ("mist.latent=split mist.task_fraction=1.0", "mist.task_fraction=1.0"),
+        ("mist.latent=split networks.independent_blocks=true", "set mist.latent=stock to use independent blocks"),
+        ("mist.reads=task", "mist.reads=task needs a task part"),
         ("mist.descriptor=task", "mist.descriptor=task needs an encoded instruction"),
         ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, lr"),
         ("colector.total_frames=10", "unknown config key 'colector.total_frames'"),
@@ -137,7 +139,7 @@ def test_resume_loads_exact_weights(tmp_path):
     ],
 )
 def test_bad_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, override, timeout=60)
+    proc = run_recipe(tmp_path, *override.split(), timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr

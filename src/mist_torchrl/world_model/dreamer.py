@@ -194,6 +194,12 @@ class SplitModelLoss(DreamerV3ModelLoss):
         prior_net: the RSSM prior (its ``rnn_to_prior_projector`` gives the first-step prior).
         task_categoricals: leading categoricals of ``z`` that form the task part.
         task_kl_weight: the bottleneck's weight (0: no bottleneck).
+        task_reward_net: optional head ``(state, belief) -> reward logits`` on the task part, trained
+            on the true reward (``loss_model_task_reward``), for world models whose own reward head
+            reads the whole latent.
+
+    Also adds ``loss_model_first_prior`` (the first step's dynamics KL, which trains the prior head
+    at ``belief = 0``) and the diagnostic ``task_kl`` (nats per step in the task part).
     """
 
     def __init__(self, world_model, *, prior_net: RSSMPriorV3, task_categoricals: int, task_kl_weight: float,
