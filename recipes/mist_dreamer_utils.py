@@ -315,14 +315,6 @@ def split_task_blocks(cfg: DictConfig) -> int:
     return int(round(cfg.mist.task_fraction * cfg.networks.num_blocks))
 
 
-def task_coordinates(cfg: DictConfig) -> torch.Tensor:
-    """Boolean ``[state_dim + belief_dim]``: the task part of the split latent (its leading blocks)."""
-    n, task = cfg.networks, split_task_blocks(cfg)
-    state_dim = n.num_categoricals * n.num_classes
-    return torch.cat([torch.arange(state_dim) < state_dim * task // n.num_blocks,
-                      torch.arange(n.rnn_hidden_dim) < n.rnn_hidden_dim * task // n.num_blocks])
-
-
 def task_descriptor_in_use(cfg: DictConfig) -> bool:
     """Whether MINE's task descriptor g is the env's encoded instruction (else: the reward, the paper's fallback)."""
     has_task = OmegaConf.select(cfg, "env.task_descriptor", default="none") not in (None, "none")
@@ -348,7 +340,8 @@ def build_structure_loss(cfg: DictConfig, env):
         masked_dynamics=m.sufficiency_horizon > 1,
         groups=latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
                              num_blocks=n.num_blocks) if m.gate == "block" else None,
-        closed=~task_coordinates(cfg) if m.reads == "task" else None,
+        closed=(latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
+                              num_blocks=n.num_blocks) >= split_task_blocks(cfg)) if m.reads == "task" else None,
     )
     return MistStructureLoss(
         structure,

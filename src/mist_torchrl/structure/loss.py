@@ -187,12 +187,10 @@ class MaskedFeatures(nn.Module):
             self.mask = structure.mask
 
     def forward(self, state: torch.Tensor, belief: torch.Tensor):
+        # A registered mask is the structure's own (a deepcopy copies both as one object, and weight
+        # syncs write into it in place), so the structure's cached frozen path applies it.
         structure = self.structure
-        mask = self._modules.get("mask")
-        if mask is not None and mask is not structure.mask:  # a copy whose weights were synced, not its structure
-            masked, _ = mask.frozen(torch.cat([state, belief], -1))
-        else:
-            masked, _ = structure.masked(state, belief, frozen=True)
+        masked, _ = structure.masked(state, belief, frozen=True)
         return masked[..., : structure.state_dim], masked[..., structure.state_dim:]
 
 
@@ -294,7 +292,7 @@ class MistStructureLoss(LossModule):
         self.use_task = use_task
         self.sufficiency_horizon = sufficiency_horizon
         self.register_buffer("progress", torch.zeros(()))
-        self._warned_constant = False
+        self._checked_descriptor = False
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -342,11 +340,13 @@ class MistStructureLoss(LossModule):
                                f"{self.tensor_keys.task!r}, which the input does not have (keys: "
                                f"{sorted(map(str, tensordict.keys(True, True)))})")
             task = task.detach().reshape(x.shape[0], -1).to(x.dtype)
-            if not self._warned_constant and bool((task == task[:1]).all()):
-                self._warned_constant = True
-                warnings.warn("the task descriptor is the same in every sample of this batch (one task per run): "
-                              "I(m.s; task) is 0 by construction, so the MI term measures what the masked latent "
-                              "carries about the reward, the part of g = [task, reward] that varies", stacklevel=2)
+            if not self._checked_descriptor:  # once: a per-update check would sync with the device every step
+                self._checked_descriptor = True
+                if bool((task == task[:1]).all()):
+                        warnings.warn("the task descriptor is the same in every sample of the first batch (one task per "
+                                  "run): I(m.s; task) is then 0 by construction, so the MI term measures what the "
+                                  "masked latent carries about the reward, the part of g = [task, reward] that "
+                                  "varies", stacklevel=2)
             y = torch.cat([task, y], -1)
         # One MINE pass: the statistics network gets the full gradient of the DV surrogate (its
         # max over T), the mask gets it scaled by alpha_MI(t) (zero: no MI gradient on the mask).

@@ -157,21 +157,22 @@ class FirstObservationPosterior(TensorDictModuleBase):
         obs_key (NestedKey): root observation key.
     """
 
-    def __init__(self, encoder: nn.Module, posterior: RSSMPosteriorV3, *, obs_key: str):
+    def __init__(self, encoder: nn.Module, posterior: RSSMPosteriorV3, *, obs_key: str, write_logits: bool = False):
         super().__init__()
         self.encoder, self.posterior = encoder, posterior
-        self.obs_key = obs_key
+        self.obs_key, self.write_logits = obs_key, write_logits
         self.in_keys = [obs_key, keys.STATE, keys.BELIEF]
-        self.out_keys = [keys.STATE, keys.BELIEF, FIRST_POSTERIOR_LOGITS]
+        self.out_keys = [keys.STATE, keys.BELIEF] + ([FIRST_POSTERIOR_LOGITS] if write_logits else [])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs0 = tensordict.get(self.obs_key)[(slice(None),) * (tensordict.ndim - 1) + (0,)]
         state, belief = tensordict.get(keys.STATE), tensordict.get(keys.BELIEF)
         belief0 = belief.new_zeros(belief[..., 0, :].shape)
         logits0, state0 = self.posterior(belief0, self.encoder(obs0))
-        # The first step's posterior logits (no KL term of DreamerV3's covers that step), as a
-        # [*B, T, categoricals, classes] view repeated along time.
-        tensordict.set(FIRST_POSTERIOR_LOGITS, logits0.unsqueeze(-3).expand(*state.shape[:-1], *logits0.shape[-2:]))
+        if self.write_logits:  # for SplitModelLoss: no KL term of DreamerV3's covers the first step
+            # [*B, T, categoricals, classes], a view repeated along time
+            tensordict.set(FIRST_POSTERIOR_LOGITS,
+                           logits0.unsqueeze(-3).expand(*state.shape[:-1], *logits0.shape[-2:]))
         tensordict.set(keys.STATE, torch.cat([state0.unsqueeze(-2), state[..., 1:, :]], -2))
         tensordict.set(keys.BELIEF, torch.zeros_like(belief))
         return tensordict
@@ -454,7 +455,7 @@ def make_dreamer_v3(
         reset_key=None,  # slices never cross episodes; FirstObservationPosterior starts them
     )
     world_model = TensorDictSequential(
-        FirstObservationPosterior(encoder, posterior_net, obs_key=obs_key),
+        FirstObservationPosterior(encoder, posterior_net, obs_key=obs_key, write_logits=task_dims is not None),
         TensorDictModule(encoder, in_keys=[nxt(obs_key)], out_keys=[nxt(keys.ENCODED)]),
         rollout,
         TensorDictModule(decoder, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("reco_" + obs_key)]),
