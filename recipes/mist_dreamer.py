@@ -358,12 +358,14 @@ def train(cfg: DictConfig) -> dict:
             gate = gate.cpu()
             open_dims = gate.float().mean(0) > 0.5
             active_dims = int(open_dims.sum())
-            factor_r2_masked = probe(gate * full)
+            # A projected mask gates a learned basis W s: its coordinates are those of W s.
+            gated = parts.structure.mask.project(full, detach=True)
+            factor_r2_masked = probe(gate * gated)
             kept = kept_factors(factor_r2_masked)
             mask_f1 = f1_score(kept, info.mist_factors) if info.mist_factors is not None else None
             r2_rows["masked latent"] = factor_r2_masked
-            r2_rows["open coordinates"] = probe(full[:, open_dims])
-            r2_rows["closed coordinates"] = probe(full[:, ~open_dims])
+            r2_rows["open coordinates"] = probe(gated[:, open_dims])
+            r2_rows["closed coordinates"] = probe(gated[:, ~open_dims])
         task = parts.task_coordinates()
         if task is not None:
             r2_rows["task part"] = probe(full[:, task])

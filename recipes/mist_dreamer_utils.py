@@ -8,6 +8,7 @@ import os
 import random
 import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -47,21 +48,56 @@ def _group_options(group: str) -> list[str]:
     return sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
 
 
+def _concrete_override_sets(overrides) -> list[list]:
+    """Sweep overrides (``seed=0,1,2``, ``range(..)``) as concrete override lists: the first value of every
+    sweep, then each further value of one sweep at a time (every value checked, not every combination)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    values = []
+    for o in overrides:
+        if not o.is_sweep_override():
+            values.append([o])
+            continue
+        try:
+            options = list(o.sweep_string_iterator())
+        except Exception:  # glob() sweeps need hydra's config loader
+            raise ConfigError(f"cannot check the sweep {o.input_line!r} before running; list its values "
+                              f"(key=a,b,c) or use range(start,stop)") from None
+        prefix = "++" if o.is_force_add() else "+" if o.is_add() else ""
+        values.append([parser.parse_override(f"{prefix}{o.key_or_group}={v}") for v in options])
+    first = [v[0] for v in values]
+    sets = [first]
+    for i, options in enumerate(values):
+        sets += [first[:i] + [v] + first[i + 1:] for v in options[1:]]
+    return sets
+
+
 def check_overrides(argv: list[str]) -> None:
     """Reject unknown groups, options and keys before hydra composes anything.
+
+    Sweeps (``-m seed=0,1,2``) are checked value by value. ``+key=value`` (hydra's append) is refused
+    for any key outside ``hydra.``: the recipe reads only the keys of its config, so an appended one
+    (a typo such as ``+optim.lrr``) would be silently ignored.
 
     Raises:
         ConfigError: one line naming the bad key or value and the valid choices.
     """
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    args = [a for a in argv if not a.startswith("-")]
+    args = [a for a in argv if not a.startswith("-") or a.startswith("++")]
     try:
         overrides = OverridesParser.create().parse_overrides(args)
     except Exception as err:  # hydra's parser error is multi-line
         raise ConfigError(f"cannot parse overrides {args}: {str(err).splitlines()[0]}") from None
+    for concrete in _concrete_override_sets(overrides):
+        _check_concrete_overrides(concrete)
+
+
+def _check_concrete_overrides(overrides) -> None:
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
     group_overrides = []
     for o in overrides:
         key = o.key_or_group
@@ -70,23 +106,42 @@ def check_overrides(argv: list[str]) -> None:
             options = _group_options(key)
             if value not in options:
                 raise ConfigError(f"unknown {key} {value!r}; valid choices for {key}: {', '.join(options)}")
-            group_overrides.append(o.input_line)
+            group_overrides.append(o.input_line.lstrip("+"))
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         base = compose("config", overrides=group_overrides)
         for o in overrides:
             key = o.key_or_group
-            if key in GROUPS or key.startswith("hydra.") or o.is_add() or o.is_force_add():
+            if key in GROUPS or key.startswith("hydra."):
                 continue
             parent, _, leaf = key.rpartition(".")
             node = OmegaConf.select(base, parent) if parent else base
-            if not isinstance(node, DictConfig) or leaf not in node:
+            exists = isinstance(node, DictConfig) and leaf in node
+            if o.is_add() and exists:
+                raise ConfigError(f"{o.input_line!r}: {key!r} is already in the config; set it with {key}=...")
+            if not exists:
                 where = f"'{parent}'" if parent else "the top level"
                 valid = ", ".join(sorted(node.keys())) if isinstance(node, DictConfig) else "(not a section)"
-                raise ConfigError(f"unknown config key {key!r}; valid keys at {where}: {valid}")
-        cfg = compose("config", overrides=[o.input_line for o in overrides if not o.key_or_group.startswith("hydra.")])
+                added = " (a '+' key is one the recipe never reads)" if o.is_add() or o.is_force_add() else ""
+                raise ConfigError(f"unknown config key {key!r}{added}; valid keys at {where}: {valid}")
+        cfg = compose("config", overrides=[o.input_line.lstrip("+") for o in overrides
+                                           if not o.key_or_group.startswith("hydra.")])
     GlobalHydra.instance().clear()
     validate_config(cfg)
+
+
+def _check_writable_file(path: str) -> None:
+    """Fail now, not after training, when ``eval.out`` cannot be written: create its folder and probe it."""
+    target = Path(path)
+    if target.is_dir():
+        raise ConfigError(f"eval.out={path!r} is a folder; give the path of a JSON file to write")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=target.parent, prefix=".write-check-"):
+            pass
+    except OSError as err:
+        raise ConfigError(f"eval.out={path!r} cannot be written: {err.strerror or err} "
+                          f"(folder {str(target.parent)!r})") from None
 
 
 def _need(cond: bool, key: str, value, rule: str) -> None:
@@ -165,6 +220,13 @@ def validate_config(cfg: DictConfig) -> None:
     _number(cfg, "mist.task_kl", 0.0)
     _need(cfg.mist.world_model_heads in ("task", "latent"), "mist.world_model_heads", cfg.mist.world_model_heads,
           "valid choices: task, latent")
+    _need(isinstance(cfg.mist.projected, bool), "mist.projected", cfg.mist.projected, "valid choices: true, false")
+    _number(cfg, "mist.projection_decay", 0.0)
+    if cfg.mist.enabled and cfg.mist.projected and (cfg.mist.cover != "both" or not cfg.mist.mask
+                                                    or cfg.mist.reads != "latent"):
+        raise ConfigError(f"mist.projected=true mixes every latent coordinate: it needs mist.cover=both (got "
+                          f"{cfg.mist.cover}), mist.mask=true (got {cfg.mist.mask}) and mist.reads=latent (got "
+                          f"{cfg.mist.reads})")
     _need(cfg.mist.reads in ("task", "latent"), "mist.reads", cfg.mist.reads, "valid choices: task, latent")
     if cfg.mist.enabled and cfg.mist.reads == "task" and cfg.mist.latent != "split":
         raise ConfigError("mist.reads=task needs a task part: mist.latent=split (or use mist.reads=latent)")
@@ -238,6 +300,8 @@ def validate_config(cfg: DictConfig) -> None:
     _need(cfg.logger.backend in backends, "logger.backend", cfg.logger.backend, f"valid choices: {', '.join(backends)}")
     _need(cfg.logger.wandb_mode in ("offline", "online"), "logger.wandb_mode", cfg.logger.wandb_mode,
           "valid choices: offline, online")
+    if cfg.eval.out is not None:
+        _check_writable_file(str(cfg.eval.out))
     if cfg.resume is not None:
         if not Path(str(cfg.resume)).exists():
             raise ConfigError(f"resume={str(cfg.resume)!r}: no such checkpoint folder")
@@ -340,6 +404,7 @@ def build_structure_loss(cfg: DictConfig, env):
         masked_dynamics=m.sufficiency_horizon > 1,
         groups=latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
                              num_blocks=n.num_blocks) if m.gate == "block" else None,
+        projected=m.projected,
         closed=(latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
                               num_blocks=n.num_blocks) >= split_task_blocks(cfg)) if m.reads == "task" else None,
     )
@@ -352,6 +417,7 @@ def build_structure_loss(cfg: DictConfig, env):
         schedule_start=m.schedule_start,
         schedule_end=m.schedule_end,
         sufficiency_horizon=m.sufficiency_horizon,
+        projection_decay=m.projection_decay if m.projected else 0.0,
     )
 
 

@@ -15,8 +15,10 @@ MIST_KEYS = ("kept_factors", "mask_f1", "factor_r2_masked", "mask_active_dims")
 
 def run_recipe(tmp_path, *overrides, timeout=300):
     env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
+    flags = [o for o in overrides if o.startswith("-") and not o.startswith("++")]  # hydra's argparse: flags first
+    overrides = [o for o in overrides if o not in flags]
     return subprocess.run(
-        [sys.executable, str(RECIPE), f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+        [sys.executable, str(RECIPE), *flags, f"hydra.run.dir={tmp_path / 'run'}", *overrides],
         capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env,
     )
 
@@ -136,6 +138,15 @@ def test_resume_loads_exact_weights(tmp_path):
         ("env.spec=/no/such/spec.yaml", "neither a YAML file nor a built-in spec"),
         ("mist.enabled=maybe", "mist.enabled"),
         ("resume=/no/such/checkpoint", "resume='/no/such/checkpoint': no such checkpoint folder"),
+        ("+not_a_key=1", "unknown config key 'not_a_key' (a '+' key is one the recipe never reads)"),
+        ("+optim.lrr=1e-3", "unknown config key 'optim.lrr' (a '+' key is one the recipe never reads)"),
+        ("++optim.lrr=1e-3", "unknown config key 'optim.lrr'"),
+        ("+seed=3", "'seed' is already in the config; set it with seed=..."),
+        ("eval.out=/proc/nope/result.json", "eval.out='/proc/nope/result.json' cannot be written"),
+        ("-m seed=0,x", "seed='x' is out of range"),
+        ("-m mist.gate=paper,nope", "mist.gate='nope' is out of range"),
+        ("-m env=factored,atari", "valid choices for env"),
+        ("mist.projected=true mist.cover=state", "mist.projected=true mixes every latent coordinate"),
     ],
 )
 def test_bad_input_one_line_before_compute(tmp_path, override, expected):
@@ -145,6 +156,17 @@ def test_bad_input_one_line_before_compute(tmp_path, override, expected):
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("error: ") and expected in lines[0], lines[0]
     assert not (tmp_path / "run").exists()  # nothing ran
+
+
+def test_multirun_sweep_gives_one_folder_per_run(tmp_path):
+    """``-m seed=0,1`` (hydra's multirun) runs both seeds, each in its own folder, with its own result."""
+    sweep = tmp_path / "sweep"
+    proc = run_recipe(tmp_path, "-m", "seed=0,1", "preset=debug", "collector.total_frames=800",
+                      "eval.probe_episodes=0", "logger.backend=none", f"hydra.sweep.dir={sweep}", timeout=400)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    folders = sorted(p.name for p in sweep.iterdir() if p.is_dir() and (p / "eval_return.png").exists())
+    assert folders == ["0", "1"], sorted(p.name for p in sweep.iterdir())
+    assert proc.stdout.count("factored/default  seed 0 ") == 1 and proc.stdout.count("factored/default  seed 1 ") == 1
 
 
 def test_malformed_spec_file_named(tmp_path):

@@ -28,6 +28,9 @@ mist:
   cover: both           # latent part the mask covers: both | belief | state
   gate: paper           # paper: 1(|s| + b_gate > 0) (Appendix D.1); coordinate: 1(b_gate > 0), input-independent;
                         # block: one input-independent gate per latent block (needs networks.independent_blocks)
+  projected: false      # true: gate a learned linear map W s of the latent (W from the identity, trained by the
+                        # structure losses, decayed by projection_decay) instead of its coordinates (departs from the paper)
+  projection_decay: 0.1 # weight of the mean squared entry of W (x dim; the identity scores 1), mist.projected only
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
   descriptor: auto      # MINE's task descriptor g: auto (the encoded instruction when env.task_descriptor is set, else reward) | reward | task
   imagination_reward: world_model  # reward head of imagined steps: world_model (its own) | masked (the MIST reward head)
@@ -98,8 +101,8 @@ logger:
 
 hydra:
   run:
-    dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}  # microseconds: two runs started in one second get two folders
   sweep:
-    dir: runs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: runs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}  # one subfolder per job (hydra.job.num)
   job:
     chdir: false

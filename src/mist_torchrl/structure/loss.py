@@ -99,6 +99,8 @@ class MistStructure(nn.Module):
         closed: boolean ``[state_dim + belief_dim]``, coordinates the MIST states never read (gate fixed
             to 0, also with ``use_mask=False``): the rest part of a split latent
             (:meth:`~mist_torchrl.world_model.DreamerV3Parts.task_coordinates` gives the task part).
+        projected: gate a learned linear map of the latent instead of its coordinates (see
+            :class:`~mist_torchrl.structure.mask.GatedMask`); a departure from the paper's mask.
     """
 
     def __init__(
@@ -106,12 +108,13 @@ class MistStructure(nn.Module):
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
         masked_dynamics: bool = False, groups: torch.Tensor | None = None, closed: torch.Tensor | None = None,
+        projected: bool = False,
     ):
         super().__init__()
         dim = state_dim + belief_dim
         active = cover_mask(state_dim, belief_dim, cover)
         self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate,
-                              groups=groups, closed=closed)
+                              groups=groups, closed=closed, projected=projected)
         self.use_mask = use_mask
         self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
         self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,
@@ -232,6 +235,8 @@ class MistStructureLoss(LossModule):
             whole run); earlier leaves the actor and value time on a mask that has stopped moving.
         use_task: read the task descriptor ``g`` from the ``task`` key (rename it with ``set_keys``);
             ``False`` uses the symlog reward, the paper's fallback when a task has no instruction.
+        projection_decay: weight of the projected mask's decay (``GatedMask.projection_penalty``,
+            ``loss_mist_projection``); 0 without a projection.
 
     ``forward(td)`` reads ``state``, ``belief`` (``[B, T, .]``), ``action`` and ``reward`` and returns
     ``loss_mist_sufficiency``, ``loss_mist_mi`` (statistics network + mask), ``loss_mist_sparsity``
@@ -264,11 +269,12 @@ class MistStructureLoss(LossModule):
         self, structure: MistStructure, *, lambda_sufficiency: float = 1.0, mi_weight_start: float = 0.0,
         mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
         schedule_start: float = 0.1, schedule_end: float = 1.0, use_task: bool = False, sufficiency_horizon: int = 1,
+        projection_decay: float = 0.0,
     ):
         super().__init__()
         for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
                             ("mi_weight_end", mi_weight_end), ("sparsity_start", sparsity_start),
-                            ("sparsity_end", sparsity_end)):
+                            ("sparsity_end", sparsity_end), ("projection_decay", projection_decay)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if isinstance(sufficiency_horizon, bool) or not isinstance(sufficiency_horizon, int) or sufficiency_horizon < 1:
@@ -291,6 +297,7 @@ class MistStructureLoss(LossModule):
         self.schedule_start, self.schedule_end = schedule_start, schedule_end
         self.use_task = use_task
         self.sufficiency_horizon = sufficiency_horizon
+        self.projection_decay = projection_decay
         self.register_buffer("progress", torch.zeros(()))
         self._checked_descriptor = False
 
@@ -357,6 +364,8 @@ class MistStructureLoss(LossModule):
         out["loss_mist_mi"] = loss_mi
         out["loss_mist_sparsity"] = sparsity_weight * s.mask.sparsity(torch.cat([state, belief], -1)) / max(
             int(s.mask.active.sum()), 1)
+        if s.mask.projected:
+            out["loss_mist_projection"] = self.projection_decay * s.mask.projection_penalty()
         active = gate[..., s.mask.active]
         out.update(
             mist_mi_estimate=estimate,

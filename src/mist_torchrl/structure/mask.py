@@ -85,6 +85,12 @@ class GatedMask(nn.Module):
         closed (Tensor, optional): boolean ``[dim]``; coordinates that are always closed (gate fixed
             to 0) and never counted: the part of a latent that the MIST states must never read (the
             rest part of a split latent). Default: none.
+        projected (bool): gate a learned linear map of the latent, ``gate * magnitude(W s)``, instead of
+            its coordinates (``W`` starts as the identity). On an entangled latent, where every
+            coordinate carries every factor, no coordinate mask can drop a distractor; a learned
+            basis can, if what trains ``W`` (the sufficiency term) only pulls task directions into
+            the open rows and a decay (:meth:`projection_penalty`) shrinks the rest. A departure from
+            the paper's coordinate mask. Needs every coordinate active and none closed. Default: False.
 
     Examples:
         >>> mask = GatedMask(4)
@@ -95,7 +101,7 @@ class GatedMask(nn.Module):
 
     def __init__(self, dim: int, *, temperature: float = 0.1, init_open: float = 1.0,
                  active: torch.Tensor | None = None, gate: str = "paper", groups: torch.Tensor | None = None,
-                 closed: torch.Tensor | None = None):
+                 closed: torch.Tensor | None = None, projected: bool = False):
         super().__init__()
         if gate not in GATES:
             raise ValueError(f"gate must be one of {', '.join(GATES)}, got {gate!r}")
@@ -120,6 +126,26 @@ class GatedMask(nn.Module):
                 raise ValueError(f"groups has {groups.numel()} entries, expected dim={dim}")
             same = (groups[:, None] == groups[None, :]).float()
             self.register_buffer("group_average", same / same.sum(1, keepdim=True))
+        self.projected = bool(projected)
+        if self.projected:
+            if not bool(self.active.all()) or bool(closed.any()):
+                raise ValueError("projected=True mixes every coordinate: it needs all of them active (cover='both', "
+                                 "use_mask=True) and none closed")
+            self.weight = nn.Parameter(torch.eye(dim))
+
+    def project(self, latent: torch.Tensor, *, detach: bool = False) -> torch.Tensor:
+        """``W s`` for a projected mask (``detach``: with ``W`` held fixed), else ``latent`` itself."""
+        if not self.projected:
+            return latent
+        weight = self.weight.detach() if detach else self.weight
+        return latent @ weight.to(latent.dtype).T
+
+    def projection_penalty(self) -> torch.Tensor:
+        """Mean squared entry of ``W`` times ``dim`` (the identity scores 1): a decay that empties the rows
+        the sufficiency term does not use. Zero without a projection."""
+        if not self.projected:
+            return self.b_gate.new_zeros(())
+        return self.weight.pow(2).sum() / self.weight.shape[0]
 
     def _bias(self) -> torch.Tensor:
         return self.group_average @ self.b_gate if self.gate == "block" else self.b_gate
@@ -131,13 +157,14 @@ class GatedMask(nn.Module):
 
     def pre_gate(self, latent: torch.Tensor) -> torch.Tensor:
         if self.gate == "paper":
-            return latent.abs() + self.b_gate
+            return self.project(latent).abs() + self.b_gate
         return self._bias().expand_as(latent)
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Return ``(masked latent, binary gate)``, both shaped like ``latent``."""
         # Uncovered coordinates: gate bias +inf (always open), magnitude the identity. Folding
         # ``active`` into the per-coordinate parameters keeps the batch-sized work to a few ops.
+        latent = self.project(latent)
         bias = self._folded_bias()
         scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
         shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
@@ -152,8 +179,8 @@ class GatedMask(nn.Module):
         Input-independent gates: ``threshold`` is ``None``, ``gate`` is the fixed 0/1 gate, folded
         into ``scale`` and ``shift``.
         """
-        stamp = tuple((p._version, p.data_ptr()) for p in (self.b_gate, self.r_mag, self.b_mag, self.active,
-                                                           self.closed))
+        tracked = (self.b_gate, self.r_mag, self.b_mag, self.active, self.closed)
+        stamp = tuple((p._version, p.data_ptr()) for p in tracked + ((self.weight,) if self.projected else ()))
         cached = self.__dict__.get("_coefficients")
         if cached is not None and cached[0] == stamp:
             return cached[1]
@@ -178,6 +205,7 @@ class GatedMask(nn.Module):
         The coefficients are computed once per weight update, so a call costs a handful of ops.
         """
         scale, shift, threshold, fixed_gate = self._frozen_coefficients()
+        latent = self.project(latent, detach=True)
         if threshold is None:
             return torch.addcmul(shift, latent, scale), fixed_gate.to(latent.dtype).expand_as(latent)
         open_ = latent.abs() > threshold
