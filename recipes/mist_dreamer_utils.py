@@ -27,6 +27,7 @@ from mist_torchrl.envs import (
     SpecError,
     add_recurrent_primer,
     builtin_specs,
+    canonical_task,
     load_spec,
     make_env,
     suite_tasks,
@@ -179,7 +180,9 @@ def validate_config(cfg: DictConfig) -> None:
             tasks = suite_tasks(cfg.env.name)
         except MissingDependencyError as err:
             raise ConfigError(str(err)) from None
-        _need(cfg.env.task in tasks, "env.task", cfg.env.task, f"valid {cfg.env.name} tasks: {', '.join(tasks)}")
+        also = " (or robosuite's own names: Lift, PickPlaceCan, Stack, any case)" if cfg.env.name == "robosuite" else ""
+        _need(canonical_task(cfg.env.name, cfg.env.task) in tasks, "env.task", cfg.env.task,
+              f"valid {cfg.env.name} tasks: {', '.join(tasks)}{also}")
         _need(isinstance(cfg.env.from_pixels, bool), "env.from_pixels", cfg.env.from_pixels, "valid choices: true, false")
         _need(isinstance(cfg.env.parallel, bool), "env.parallel", cfg.env.parallel, "valid choices: true, false")
         _positive_int(cfg, "env.action_repeat")
@@ -193,7 +196,8 @@ def validate_config(cfg: DictConfig) -> None:
         if cfg.env.name == "robosuite":
             _positive_int(cfg, "env.horizon")
             if cfg.env.probe_variant is not None:
-                _need(cfg.env.task == "probe", "env.probe_variant", cfg.env.probe_variant, "applies to env.task=probe only")
+                _need(canonical_task(cfg.env.name, cfg.env.task) == "probe", "env.probe_variant",
+                      cfg.env.probe_variant, "applies to env.task=probe only")
                 ok = isinstance(cfg.env.probe_variant, int) and 0 <= cfg.env.probe_variant <= 9
                 _need(ok, "env.probe_variant", cfg.env.probe_variant, "must be an integer in [0, 9] or null")
     for key in ("env.distractors.random_walks", "env.distractors.oscillators", "env.distractors.controllable"):

@@ -251,3 +251,32 @@ def test_parallel_workers_same_layout():
         assert not torch.equal(td["next", keys.STATE_FACTORS][0], td["next", keys.STATE_FACTORS][1])  # own seeds
     finally:
         env.close()
+
+
+@pytest.mark.robosuite
+def test_robosuite_accepts_its_own_task_names():
+    """``env.task=PickPlaceCan`` (robosuite's name) builds the same task as ``pickplace``, in any case."""
+    from mist_dreamer_utils import ConfigError, validate_config
+
+    from mist_torchrl.envs import canonical_task
+
+    for name, short in (("Lift", "lift"), ("PickPlaceCan", "pickplace"), ("STACK", "stack"), ("pickplace", "pickplace"),
+                        ("MistProbeCubes", "probe")):
+        assert canonical_task("robosuite", name) == short
+    env = make_env("robosuite", task="PickPlaceCan", num_envs=1, seed=0, suite_kwargs={"horizon": 5})
+    assert env.suite_info.task == "pickplace" and env.rollout(2)[keys.OBSERVATION].shape[0] == 1
+    env.close()
+    with pytest.raises(UnknownTaskError, match="valid tasks: lift, pickplace, stack, probe"):
+        make_env("robosuite", task="PickPlaceBread", num_envs=1, seed=0)
+    from conftest import ROOT
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        ok = compose("config", overrides=["env=robosuite", "env.task=Lift"])
+        bad = compose("config", overrides=["env=robosuite", "env.task=Lifts"])
+    GlobalHydra.instance().clear()
+    validate_config(ok)
+    with pytest.raises(ConfigError, match="env.task='Lifts' is out of range: valid robosuite tasks: lift"):
+        validate_config(bad)

@@ -40,6 +40,16 @@ def _worker_factory(suite: str) -> Callable:
     return make_kitchen_worker
 
 
+def canonical_task(suite: str, task):
+    """The suite's own name for ``task``: robosuite accepts its env names (``Lift``, ``PickPlaceCan``,
+    ``Stack``) case-insensitively next to the short ones; other suites' names are returned unchanged."""
+    if suite == "robosuite":
+        from mist_torchrl.envs.robosuite import canonical_robosuite_task
+
+        return canonical_robosuite_task(task)
+    return task
+
+
 def suite_tasks(suite: str) -> list[str]:
     """Valid ``task`` names of a suite (raises :class:`MissingDependencyError` if its extra is missing)."""
     if suite not in SUITES:
@@ -160,7 +170,7 @@ def make_env(
         for key, name in (("width", "width"), ("height", "height"), ("fast", "fast_render"), ("camera", "camera")):
             if render.get(key) is not None:
                 options[name] = render[key]
-        creator = _WorkerCreator(factory, task, options)
+        creator = _WorkerCreator(factory, canonical_task(suite, task), options)
         batched = (ParallelEnv if parallel else SerialEnv)(num_envs, creator, device=device)
         info = creator.info  # the batched env built one worker in this process for its metadata
         env = TransformedEnv(batched)

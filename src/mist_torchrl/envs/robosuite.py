@@ -28,7 +28,7 @@ import torch
 from mist_torchrl import keys
 from mist_torchrl.envs.common import SuiteInfo, SuiteObservation, check_task, require, wrap_adapter
 
-__all__ = ["PROBE_VARIANTS", "ROBOSUITE_TASKS", "make_robosuite_worker"]
+__all__ = ["PROBE_VARIANTS", "ROBOSUITE_ALIASES", "ROBOSUITE_TASKS", "canonical_robosuite_task", "make_robosuite_worker"]
 
 SUITE = "robosuite"
 
@@ -40,6 +40,17 @@ ROBOSUITE_TASKS = {
     "stack": ("Stack", {}, "stack the red cube on top of the green cube"),
     "probe": ("MistProbeCubes", {}, "lift the green cube"),
 }
+
+#: Accepted spellings (compared case-insensitively): the short names and robosuite's own env names.
+ROBOSUITE_ALIASES = {"lift": "lift", "pickplace": "pickplace", "pickplacecan": "pickplace", "stack": "stack",
+                     "probe": "probe", "mistprobecubes": "probe"}
+
+
+def canonical_robosuite_task(task):
+    """The short name of a robosuite task given either spelling (``"Lift"``, ``"PickPlaceCan"``, ``"stack"``);
+    an unknown name is returned unchanged (and refused later, with the valid names)."""
+    return ROBOSUITE_ALIASES.get(task.lower(), task) if isinstance(task, str) else task
+
 
 #: The probing scene's variants: (factor, value). Mass and friction are multipliers of the
 #: baseline; roll / pitch / yaw are rotations in degrees about the world x / y / z axis.
@@ -246,6 +257,7 @@ def make_robosuite_worker(
         seed: the env's random generator.
     """
     suite = require("robosuite", suite=SUITE, extra="robosuite", quiet=True)
+    task = canonical_robosuite_task(task)
     check_task(SUITE, task, list(ROBOSUITE_TASKS))
     import logging
 
