@@ -50,29 +50,14 @@ from mist_dreamer_utils import (
     validate_config,
     write_json,
 )
-from torchrl.trainers.algorithms.dreamer_v3 import (
-    DreamerV3OptimizationStepper,
-    DreamerV3Optimizer,
-    DreamerV3UpdateRatio,
-)
+from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3Optimizer, DreamerV3UpdateRatio
 
 from mist_torchrl import keys
 from mist_torchrl.evaluation import OraclePolicy, average_return, evaluate_episodes
 from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2
+from mist_torchrl.training import CheckedOptimizationStepper
 
 EVAL_SEED_OFFSET = 10_000
-
-
-class NonFiniteLossError(RuntimeError):
-    """A loss term became NaN or infinite."""
-
-
-def check_finite(metrics, *, update: int, last_checkpoint: Path | None) -> None:
-    """Raise :class:`NonFiniteLossError` naming the first non-finite ``loss_*`` term."""
-    for key, value in metrics.items():
-        if isinstance(key, str) and key.startswith("loss_") and not torch.isfinite(value).all():
-            kept = f"last good checkpoint: {last_checkpoint}" if last_checkpoint else "no checkpoint was written"
-            raise NonFiniteLossError(f"non-finite loss term '{key}' ({value.item()}) at update {update}; {kept}")
 
 
 def plot_curve(path: Path, history: dict, references: dict) -> None:
@@ -193,7 +178,8 @@ def train(cfg: DictConfig) -> dict:
         agc=cfg.optim.agc,
         warmup_steps=cfg.optim.warmup_steps,
     )
-    stepper = DreamerV3OptimizationStepper(
+    # The stepper checks every loss term before the optimizer step: a NaN never reaches the weights.
+    stepper = CheckedOptimizationStepper(
         parts.loss, optimizer, parts.target_updater, compile_train_step=False, cudagraph=False
     )
     schedule = DreamerV3UpdateRatio(cfg.optim.train_ratio / (B * T))
@@ -282,9 +268,9 @@ def train(cfg: DictConfig) -> dict:
                         parts.loss.structure_loss.set_progress(counters["frames"] / total)
                     sample = replay_buffer.sample().reshape(B, T).to(device)
                     sample.update(parts.sample_template(B, T, device))
+                    stepper.updates, stepper.last_checkpoint = counters["updates"], last_checkpoint
                     metrics = stepper.step(None, sample)
                     counters["updates"] += 1
-                    check_finite(metrics, update=counters["updates"], last_checkpoint=last_checkpoint)
             if metrics is not None and "mist_active_fraction" in metrics.keys():
                 history.setdefault("gate_frames", []).append(counters["frames"])
                 history.setdefault("active_fraction", []).append(metrics["mist_active_fraction"].item())

@@ -112,6 +112,33 @@ def test_update_trains_every_part_and_lowers_model_loss(task):
     assert model_total(last) < 0.8 * model_total(first)
 
 
+def test_non_finite_loss_stops_before_the_optimizer_step():
+    """A NaN reward makes the model loss NaN: the checked stepper raises and no weight or optimizer state moves."""
+    from mist_torchrl.training import CheckedOptimizationStepper, NonFiniteLossError
+
+    env, parts = _parts()
+    batch = _real_batch(env, parts, B=2, T=6)
+    optimizer = DreamerV3Optimizer(parts.loss.parameters(), lr=3e-3, warmup_steps=0)
+    stepper = CheckedOptimizationStepper(parts.loss, optimizer, parts.target_updater, compile_train_step=False,
+                                         cudagraph=False)
+    stepper.step(None, batch.clone())  # one good update: the optimizer has state to protect
+    weights = {k: v.detach().clone() for k, v in parts.loss.named_parameters()}
+    moments = [{k: v.clone() for k, v in s.items() if torch.is_tensor(v)} for s in optimizer.state.values()]
+    assert moments and all(m for m in moments)
+    poisoned = batch.clone()
+    poisoned["next", "reward"][0, 3] = float("nan")
+    with pytest.raises(NonFiniteLossError, match="non-finite loss term 'loss_model_reward'.*update 2"):
+        stepper.step(None, poisoned)
+    after = dict(parts.loss.named_parameters())
+    assert all(torch.equal(weights[k], after[k]) for k in weights), [k for k in weights if not torch.equal(
+        weights[k], after[k])][:5]
+    # Buffers that a forward pass updates (the actor's return normaliser) stay finite too.
+    assert all(torch.isfinite(v).all() for v in parts.loss.state_dict().values() if v.is_floating_point())
+    for before, state in zip(moments, optimizer.state.values()):
+        assert all(torch.equal(v, state[k]) for k, v in before.items())
+    stepper.step(None, batch.clone())  # and training goes on from the good weights
+
+
 def test_policy_acts_within_bounds():
     env, parts = _parts()
     penv = add_recurrent_primer(make_env("factored", task="default", num_envs=4), state_dim=parts.state_dim,

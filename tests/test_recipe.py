@@ -179,10 +179,11 @@ def test_malformed_spec_file_named(tmp_path):
 
 
 def test_non_finite_loss_names_term():
-    from mist_dreamer import NonFiniteLossError, check_finite
+    from mist_torchrl.training import NonFiniteLossError, check_finite
 
     metrics = {"loss_model_reco": torch.tensor(1.0), "loss_actor": torch.tensor(float("nan"))}
-    with pytest.raises(NonFiniteLossError, match="'loss_actor'.*update 7; no checkpoint"):
+    with pytest.raises(NonFiniteLossError, match="'loss_actor'.*update 7; the weights are those before this update; "
+                                                 "no checkpoint"):
         check_finite(metrics, update=7, last_checkpoint=None)
     check_finite({"loss_value": torch.tensor(0.5), "other": torch.tensor(float("nan"))}, update=1,
                  last_checkpoint=None)
