@@ -17,6 +17,7 @@ random and (factored env) an oracle policy.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import time
@@ -37,6 +38,7 @@ from mist_dreamer_utils import (
     build_env,
     build_logger,
     build_replay_buffer,
+    closing_env,
     load_checkpoint,
     replay_keys,
     resolve_checkpoint,
@@ -147,15 +149,27 @@ def main(cfg: DictConfig) -> None:
         sys.exit(2 if isinstance(err, ConfigError) else 1)
 
 
-def train(cfg: DictConfig) -> dict:
+def train(cfg: DictConfig, run_dir: Path | None = None) -> dict:
+    """One run (``run_dir``: default hydra's run folder); every env it builds is closed on the way out
+    (``ParallelEnv`` worker processes included), error or not, so runs in one process (a hydra sweep, a
+    notebook) leave nothing behind."""
+    run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as envs:
+        return _train(cfg, envs, run_dir)
+
+
+def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     start = time.perf_counter()
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
     device = resolve_device(cfg)
     seed_everything(cfg.seed)
 
-    parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=cfg.seed), device)
-    train_env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=cfg.seed, parts=parts)
-    eval_env = build_env(cfg, num_envs=cfg.eval.episodes, seed=cfg.seed + EVAL_SEED_OFFSET, parts=parts)
+    def env(num_envs: int, seed: int, parts=None):
+        return envs.enter_context(closing_env(build_env(cfg, num_envs=num_envs, seed=seed, parts=parts)))
+
+    parts = build_agent(cfg, env(1, cfg.seed), device)
+    train_env = env(cfg.collector.num_envs, cfg.seed, parts)
+    eval_env = env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET, parts)
     info = train_env.suite_info
     episode_length = info.episode_length
     eval_seed = cfg.seed + EVAL_SEED_OFFSET
@@ -314,7 +328,7 @@ def train(cfg: DictConfig) -> dict:
         # collector.num_envs envs (each simulator env costs memory and start-up time).
         per_round = cfg.eval.probe_episodes if info.suite == "factored" else min(cfg.eval.probe_episodes,
                                                                                  cfg.collector.num_envs)
-        probe_env = build_env(cfg, num_envs=per_round, seed=eval_seed + 1, parts=parts)
+        probe_env = env(per_round, eval_seed + 1, parts)
         rounds = [collect_latents(probe_env, parts.policy, steps=episode_length, latent_keys=(keys.STATE, keys.BELIEF,
                                                                                             obs_key))
                   for _ in range(math.ceil(cfg.eval.probe_episodes / per_round))]

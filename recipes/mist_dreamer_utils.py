@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -346,6 +347,16 @@ def _distractors(cfg: DictConfig, seed: int) -> list:
                                                               and cfg.env.task == "pixels") else keys.OBSERVATION
     return [DistractorTransform(random_walks=d.random_walks, oscillators=d.oscillators, controllable=d.controllable,
                                 mode=d.mode, obs_key=obs_key, seed=seed)]
+
+
+@contextlib.contextmanager
+def closing_env(env):
+    """``with closing_env(env):`` closes ``env`` (and a ``ParallelEnv``'s worker processes) on exit."""
+    try:
+        yield env
+    finally:
+        if not env.is_closed:
+            env.close()
 
 
 def build_env(cfg: DictConfig, *, num_envs: int, seed: int, parts=None):

@@ -45,6 +45,58 @@ def test_debug_run_per_suite(tmp_path, suite, task, extra):
     assert (tmp_path / "run" / "eval_return.png").stat().st_size > 0
 
 
+def _children() -> set[int]:
+    """PIDs of this process's live children (Linux ``/proc``), leaving out multiprocessing's resource tracker
+    (one helper per interpreter, started on first use and kept for its lifetime)."""
+    import os
+
+    pids = set()
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == os.getpid() and fields[0] != "Z":
+                with open(f"/proc/{entry}/cmdline", "rb") as f:
+                    if b"resource_tracker" not in f.read():
+                        pids.add(int(entry))
+    return pids
+
+
+@pytest.mark.dmc
+def test_parallel_env_workers_do_not_outlive_a_run(tmp_path, monkeypatch):
+    """``train`` in this process (as a hydra sweep runs its jobs) with ``env.parallel=true``: every worker
+    process it started has exited when it returns, and when it fails (a failed run's traceback keeps its
+    frames, and so its envs, alive)."""
+    import mist_dreamer
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from conftest import ROOT
+    from mist_torchrl.training import NonFiniteLossError
+
+    overrides = ["env=dmc", "env.task=cartpole-swingup", "env.parallel=true", *SHORT, "collector.total_frames=600",
+                 "eval.probe_episodes=2", "eval.every=0", "collector.init_random_frames=200"]
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    GlobalHydra.instance().clear()
+    before = _children()
+    assert mist_dreamer.train(cfg, run_dir=tmp_path / "ok")["frames"] == 600
+    assert _children() - before == set()
+
+    def fail(self, trainer, batch):
+        raise NonFiniteLossError("injected")
+
+    monkeypatch.setattr(mist_dreamer.CheckedOptimizationStepper, "step", fail)
+    with pytest.raises(NonFiniteLossError) as failed:
+        mist_dreamer.train(cfg, run_dir=tmp_path / "failed")
+    assert failed.traceback  # the frames are still referenced here
+    assert _children() - before == set()
+
+
 @pytest.mark.dmc
 def test_dmc_with_distractors_and_descriptor(tmp_path):
     out = tmp_path / "result.json"
