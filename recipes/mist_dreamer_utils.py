@@ -227,6 +227,8 @@ def validate_config(cfg: DictConfig) -> None:
           "valid choices: task, latent")
     _need(isinstance(cfg.mist.projected, bool), "mist.projected", cfg.mist.projected, "valid choices: true, false")
     _number(cfg, "mist.projection_decay", 0.0)
+    _need(cfg.mist.projection_init in ("identity", "small"), "mist.projection_init", cfg.mist.projection_init,
+          "valid choices: identity, small")
     if cfg.mist.enabled and cfg.mist.projected and (cfg.mist.cover != "both" or not cfg.mist.mask
                                                     or cfg.mist.reads != "latent"):
         raise ConfigError(f"mist.projected=true mixes every latent coordinate: it needs mist.cover=both (got "
@@ -420,6 +422,7 @@ def build_structure_loss(cfg: DictConfig, env):
         groups=latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
                              num_blocks=n.num_blocks) if m.gate == "block" else None,
         projected=m.projected,
+        projection_init=m.projection_init,
         closed=(latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
                               num_blocks=n.num_blocks) >= split_task_blocks(cfg)) if m.reads == "task" else None,
     )

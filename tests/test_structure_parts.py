@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from mist_torchrl.probes import probe_r2
-from mist_torchrl.structure.mask import GatedMask, GatedMaskModule
+from mist_torchrl.structure.mask import GatedMask, GatedMaskModule, cover_mask
 from mist_torchrl.structure.mine import MINE, gaussian_mi
 
 
@@ -118,7 +118,7 @@ def test_sparsity_alone_closes_gates():
 
 
 def test_gated_mask_module_keys_and_cover():
-    mask = GatedMask(5)
+    mask = GatedMask(5, active=cover_mask(2, 3, "belief"))
     module = GatedMaskModule(mask, state_dim=2, belief_dim=3, cover="belief", state_key=("next", "state"),
                              belief_key=("next", "belief"))
     with torch.no_grad():
@@ -130,6 +130,24 @@ def test_gated_mask_module_keys_and_cover():
     assert td["next", "mask_gate"].shape == (4, 5)
     with pytest.raises(ValueError, match="cover must be one of both, belief, state"):
         GatedMaskModule(GatedMask(5), state_dim=2, belief_dim=3, cover="stoch")
+
+
+def test_gated_mask_module_leaves_the_mask_as_it_is():
+    """Wrapping a mask never rewrites it: the module's forward and the mask's frozen path agree after wrapping."""
+    mask = GatedMask(5, active=cover_mask(2, 3, "belief"))  # z passes through, h is masked
+    with torch.no_grad():
+        mask.b_gate.fill_(-10.0)  # every covered gate closed
+    latent = torch.full((3, 5), 0.5)
+    frozen_before = mask.frozen(latent)[0].clone()
+    module = GatedMaskModule(mask, state_dim=2, belief_dim=3)
+    assert torch.equal(mask.active, cover_mask(2, 3, "belief"))
+    td = module(TensorDict({"state": latent[:, :2], "belief": latent[:, 2:]}, [3]))
+    masked = torch.cat([td["mist_state"], td["mist_belief"]], -1)
+    assert torch.equal(masked, mask.frozen(latent)[0]) and torch.equal(masked, frozen_before)
+    assert torch.equal(masked, torch.tensor([[0.5, 0.5, 0.0, 0.0, 0.0]] * 3))
+    with pytest.raises(ValueError, match="cover='both' asks for 5 covered coordinates but the mask covers 3"):
+        GatedMaskModule(mask, state_dim=2, belief_dim=3, cover="both")
+    assert torch.equal(mask.active, cover_mask(2, 3, "belief"))  # a refused wrap changes nothing either
 
 
 def test_probe_r2_separates_encoded_from_absent_factors():

@@ -30,6 +30,7 @@ mist:
                         # block: one input-independent gate per latent block (needs networks.independent_blocks)
   projected: false      # true: gate a learned linear map W s of the latent (W from the identity, trained by the
                         # structure losses, decayed by projection_decay) instead of its coordinates (departs from the paper)
+  projection_init: identity  # W at the start: identity (the coordinate mask) | small (near-empty rows)
   projection_decay: 0.1 # weight of the mean squared entry of W (x dim; the identity scores 1), mist.projected only
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
   descriptor: auto      # MINE's task descriptor g: auto (the encoded instruction when env.task_descriptor is set, else reward) | reward | task

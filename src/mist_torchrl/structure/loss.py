@@ -101,6 +101,7 @@ class MistStructure(nn.Module):
             (:meth:`~mist_torchrl.world_model.DreamerV3Parts.task_coordinates` gives the task part).
         projected: gate a learned linear map of the latent instead of its coordinates (see
             :class:`~mist_torchrl.structure.mask.GatedMask`); a departure from the paper's mask.
+        projection_init: ``"identity"`` or ``"small"``, the projection's start (``GatedMask``).
     """
 
     def __init__(
@@ -108,13 +109,14 @@ class MistStructure(nn.Module):
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
         masked_dynamics: bool = False, groups: torch.Tensor | None = None, closed: torch.Tensor | None = None,
-        projected: bool = False,
+        projected: bool = False, projection_init: str = "identity",
     ):
         super().__init__()
         dim = state_dim + belief_dim
         active = cover_mask(state_dim, belief_dim, cover)
         self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate,
-                              groups=groups, closed=closed, projected=projected)
+                              groups=groups, closed=closed, projected=projected,
+                              projection_init=projection_init)
         self.use_mask = use_mask
         self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
         self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,

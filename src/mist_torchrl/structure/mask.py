@@ -33,7 +33,7 @@ from torch import nn
 
 from mist_torchrl import keys
 
-__all__ = ["GATES", "MASKED_BELIEF", "MASKED_STATE", "MASK_GATE", "GatedMask", "GatedMaskModule"]
+__all__ = ["GATES", "MASKED_BELIEF", "MASKED_STATE", "MASK_GATE", "GatedMask", "GatedMaskModule", "cover_mask"]
 
 MASKED_STATE = "mist_state"
 MASKED_BELIEF = "mist_belief"
@@ -91,6 +91,9 @@ class GatedMask(nn.Module):
             basis can, if what trains ``W`` (the sufficiency term) only pulls task directions into
             the open rows and a decay (:meth:`projection_penalty`) shrinks the rest. A departure from
             the paper's coordinate mask. Needs every coordinate active and none closed. Default: False.
+        projection_init (str): ``W`` at the start: ``"identity"`` (the mask starts as the coordinate mask)
+            or ``"small"`` (entries ``N(0, 0.01^2 / dim)``: every row starts close to empty, so what it
+            carries is what the losses that train it put there). Default: ``"identity"``.
 
     Examples:
         >>> mask = GatedMask(4)
@@ -101,7 +104,7 @@ class GatedMask(nn.Module):
 
     def __init__(self, dim: int, *, temperature: float = 0.1, init_open: float = 1.0,
                  active: torch.Tensor | None = None, gate: str = "paper", groups: torch.Tensor | None = None,
-                 closed: torch.Tensor | None = None, projected: bool = False):
+                 closed: torch.Tensor | None = None, projected: bool = False, projection_init: str = "identity"):
         super().__init__()
         if gate not in GATES:
             raise ValueError(f"gate must be one of {', '.join(GATES)}, got {gate!r}")
@@ -131,7 +134,10 @@ class GatedMask(nn.Module):
             if not bool(self.active.all()) or bool(closed.any()):
                 raise ValueError("projected=True mixes every coordinate: it needs all of them active (cover='both', "
                                  "use_mask=True) and none closed")
-            self.weight = nn.Parameter(torch.eye(dim))
+            if projection_init not in ("identity", "small"):
+                raise ValueError(f"projection_init must be 'identity' or 'small', got {projection_init!r}")
+            init = torch.eye(dim) if projection_init == "identity" else torch.randn(dim, dim) * (0.01 / dim ** 0.5)
+            self.weight = nn.Parameter(init)
 
     def project(self, latent: torch.Tensor, *, detach: bool = False) -> torch.Tensor:
         """``W s`` for a projected mask (``detach``: with ``W`` held fixed), else ``latent`` itself."""
@@ -230,24 +236,34 @@ class GatedMaskModule(TensorDictModuleBase):
     ``mask_gate`` (the binary gate over ``[state, belief]``), under the same prefix
     (pass ``("next", "state")`` etc. to mask the posterior of a world-model output).
 
+    The mask is used as it is: which coordinates it covers is its own ``active`` (build it with
+    ``GatedMask(dim, active=cover_mask(state_dim, belief_dim, cover))``), and wrapping it changes
+    nothing in it, so the module, the mask's :meth:`~GatedMask.frozen` path and any other holder of
+    the mask agree.
+
     Args:
         mask: a :class:`GatedMask` over ``state_dim + belief_dim`` coordinates.
 
     Keyword Args:
         state_dim, belief_dim: sizes of the two parts.
-        cover: ``"both"``, ``"belief"`` or ``"state"``; uncovered coordinates pass through.
+        cover: ``None`` (default): whatever the mask covers; ``"both"``, ``"belief"`` or ``"state"``: check
+            that the mask covers exactly that part (a mismatch raises, naming both).
         state_key, belief_key: input keys. Defaults: ``"state"``, ``"belief"``.
     """
 
-    def __init__(self, mask: GatedMask, *, state_dim: int, belief_dim: int, cover: str = "both",
+    def __init__(self, mask: GatedMask, *, state_dim: int, belief_dim: int, cover: str | None = None,
                  state_key=keys.STATE, belief_key=keys.BELIEF):
         super().__init__()
-        active = cover_mask(state_dim, belief_dim, cover)
         if mask.b_gate.numel() != state_dim + belief_dim:
             raise ValueError(f"mask has {mask.b_gate.numel()} coordinates, expected state_dim + belief_dim = "
                              f"{state_dim + belief_dim}")
-        with torch.no_grad():
-            mask.active.copy_(active & ~mask.closed)
+        if cover is not None:
+            wanted = cover_mask(state_dim, belief_dim, cover) & ~mask.closed.cpu()
+            if not torch.equal(wanted, mask.active.cpu()):
+                raise ValueError(f"cover={cover!r} asks for {int(wanted.sum())} covered coordinates but the mask "
+                                 f"covers {int(mask.active.sum())}; build the mask with "
+                                 f"GatedMask({state_dim + belief_dim}, active=cover_mask({state_dim}, {belief_dim}, "
+                                 f"{cover!r})), or pass cover=None to use the mask as it is")
         self.mask, self.state_dim, self.cover = mask, state_dim, cover
         prefix = state_key[:-1] if isinstance(state_key, tuple) else ()
 
