@@ -57,7 +57,7 @@ from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3Optimizer, DreamerV3
 from mist_torchrl import keys
 from mist_torchrl.evaluation import OraclePolicy, average_return, evaluate_episodes
 from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2
-from mist_torchrl.training import CheckedOptimizationStepper
+from mist_torchrl.training import CheckedOptimizationStepper, NonFiniteLossError
 
 EVAL_SEED_OFFSET = 10_000
 
@@ -172,6 +172,9 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     eval_env = env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET, parts)
     info = train_env.suite_info
     episode_length = info.episode_length
+    if cfg.replay_buffer.seq_len > episode_length:  # the sampler keeps sequences within one episode
+        raise ConfigError(f"replay_buffer.seq_len={cfg.replay_buffer.seq_len} is longer than an episode of "
+                          f"{info.suite}/{info.task} ({episode_length} steps); valid: 1..{episode_length}")
     eval_seed = cfg.seed + EVAL_SEED_OFFSET
     obs_key = parts.obs_key
     uses_task = cfg.mist.enabled and task_descriptor_in_use(cfg)  # MINE reads the encoded instruction
@@ -222,7 +225,8 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             average_return(eval_env, OraclePolicy(eval_env.base_env), max_steps=episode_length, seed=eval_seed)
             if info.suite == "factored" else None
         )
-    warmup_frames = max(cfg.collector.init_random_frames, B * T)
+    # The first update needs one trajectory of seq_len steps in some env row.
+    warmup_frames = max(cfg.collector.init_random_frames, B * T, T * cfg.collector.num_envs)
     eval_every = cfg.eval.every or cfg.collector.total_frames
     ckpt_every = cfg.checkpoint.every
     ckpt_dir = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"
@@ -269,7 +273,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     collector = build_collector(cfg, train_env, parts.policy, device, frames_done=counters["frames"])
     try:
         for data in collector if counters["frames"] < total else []:
-            replay_buffer.extend(data.select(*replay_keys(obs_key, task=uses_task)).reshape(-1))
+            replay_buffer.extend(data.select(*replay_keys(obs_key, task=uses_task)))  # [num_envs, time]
             counters["frames"] += data.numel()
             if ("next", keys.SIM_ERROR) in data.keys(True):
                 errors = int(data["next", keys.SIM_ERROR].sum())

@@ -176,6 +176,11 @@ def validate_config(cfg: DictConfig) -> None:
                 load_spec(str(cfg.env.spec))
             except SpecError as err:
                 raise ConfigError(f"env.spec={cfg.env.spec!r}: {err}") from None
+        spec = load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)
+        seq_len = cfg.replay_buffer.seq_len
+        if isinstance(seq_len, int) and seq_len > spec.episode_length:  # sequences stay within one episode
+            raise ConfigError(f"replay_buffer.seq_len={seq_len} is longer than an episode of factored/"
+                              f"{spec.name} ({spec.episode_length} steps); valid: 1..{spec.episode_length}")
     else:
         try:
             tasks = suite_tasks(cfg.env.name)
@@ -288,8 +293,15 @@ def validate_config(cfg: DictConfig) -> None:
         for key in ("networks.hidden_dim", "networks.num_categoricals"):
             _need(OmegaConf.select(cfg, key) % cfg.networks.num_blocks == 0, key, OmegaConf.select(cfg, key),
                   f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks} with independent blocks")
-    _need(cfg.replay_buffer.size >= cfg.replay_buffer.batch_size * cfg.replay_buffer.seq_len,
-          "replay_buffer.size", cfg.replay_buffer.size, "must hold at least batch_size * seq_len transitions")
+    rb, c = cfg.replay_buffer, cfg.collector
+    _need(rb.size >= rb.batch_size * rb.seq_len, "replay_buffer.size", rb.size,
+          "must hold at least batch_size * seq_len transitions")
+    _need(rb.size >= c.num_envs * rb.seq_len, "replay_buffer.size", rb.size,
+          f"each of the collector.num_envs={c.num_envs} env rows must hold replay_buffer.seq_len={rb.seq_len} "
+          f"steps: at least {c.num_envs * rb.seq_len}")
+    _need(c.total_frames >= c.num_envs * rb.seq_len, "collector.total_frames", c.total_frames,
+          f"no env would reach replay_buffer.seq_len={rb.seq_len} steps: at least num_envs * seq_len = "
+          f"{c.num_envs * rb.seq_len}")
     _number(cfg, "optim.lr", 0.0, 1.0, open_low=True)
     _number(cfg, "optim.model_lr", 0.0, 1.0, open_low=True)
     _number(cfg, "optim.agc", 0.0)
@@ -476,12 +488,18 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
 
 
 def build_replay_buffer(cfg: DictConfig) -> ReplayBuffer:
-    """Sequences of ``seq_len`` steps that never cross a trajectory (``SliceSampler``)."""
+    """Sequences of ``seq_len`` steps that never cross a trajectory (``SliceSampler``).
+
+    The storage is ``[num_envs, time]`` (``ndim=2``, written along time, ``dim_extend=1``): each
+    collector batch ``[num_envs, frames_per_batch / num_envs]`` continues every env's row, so a
+    sequence can span collector batches and ``seq_len`` is bounded by the episode, not the batch.
+    """
     rb = cfg.replay_buffer
     return ReplayBuffer(
-        storage=LazyTensorStorage(max_size=rb.size, device="cpu"),
+        storage=LazyTensorStorage(max_size=rb.size, device="cpu", ndim=2),
         sampler=SliceSampler(slice_len=rb.seq_len, traj_key=("collector", "traj_ids"), strict_length=True),
         batch_size=rb.batch_size * rb.seq_len,
+        dim_extend=1,
     )
 
 

@@ -138,6 +138,10 @@ def test_resume_loads_exact_weights(tmp_path):
         ("env.spec=/no/such/spec.yaml", "neither a YAML file nor a built-in spec"),
         ("mist.enabled=maybe", "mist.enabled"),
         ("resume=/no/such/checkpoint", "resume='/no/such/checkpoint': no such checkpoint folder"),
+        ("replay_buffer.seq_len=250", "replay_buffer.seq_len=250 is longer than an episode of factored/default (200 "
+                                      "steps); valid: 1..200"),
+        ("collector.num_envs=4 replay_buffer.size=100 replay_buffer.batch_size=1 replay_buffer.seq_len=30",
+         "each of the collector.num_envs=4 env rows must hold replay_buffer.seq_len=30"),
         ("+not_a_key=1", "unknown config key 'not_a_key' (a '+' key is one the recipe never reads)"),
         ("+optim.lrr=1e-3", "unknown config key 'optim.lrr' (a '+' key is one the recipe never reads)"),
         ("++optim.lrr=1e-3", "unknown config key 'optim.lrr'"),
@@ -167,6 +171,36 @@ def test_multirun_sweep_gives_one_folder_per_run(tmp_path):
     folders = sorted(p.name for p in sweep.iterdir() if p.is_dir() and (p / "eval_return.png").exists())
     assert folders == ["0", "1"], sorted(p.name for p in sweep.iterdir())
     assert proc.stdout.count("factored/default  seed 0 ") == 1 and proc.stdout.count("factored/default  seed 1 ") == 1
+
+
+def test_sequences_longer_than_a_collector_batch(tmp_path):
+    """DreamerV3's usual seq_len=64 with 50 steps per env per collector batch: sequences span batches."""
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", "replay_buffer.seq_len=64", "replay_buffer.batch_size=2",
+                      "eval.probe_episodes=0", "logger.backend=none", f"eval.out={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(out.read_text())["updates"] > 0
+
+
+def test_replay_rows_are_env_trajectories_across_batches():
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from mist_dreamer_utils import build_replay_buffer
+    from tensordict import TensorDict
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose("config", overrides=["preset=debug", "replay_buffer.seq_len=30", "replay_buffer.batch_size=64"])
+    GlobalHydra.instance().clear()
+    rb = build_replay_buffer(cfg)
+    for start in (0, 20):  # two collector batches of [4 envs, 20 steps]; env e runs trajectory e throughout
+        t = torch.arange(start, start + 20).expand(4, 20)
+        rb.extend(TensorDict({"t": t, "env": torch.arange(4)[:, None].expand(4, 20),
+                              ("collector", "traj_ids"): torch.arange(4)[:, None].expand(4, 20)}, [4, 20]))
+    sample = rb.sample().reshape(64, 30)
+    assert (sample["env"] == sample["env"][:, :1]).all()  # one env per sequence
+    assert (sample["t"].diff(dim=1) == 1).all()  # consecutive steps of it
+    assert (sample["t"][:, 0] < 20).all() and (sample["t"][:, -1] >= 20).all()  # every 30-step slice spans both
 
 
 def test_malformed_spec_file_named(tmp_path):
