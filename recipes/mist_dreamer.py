@@ -213,6 +213,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         stepper.load_state_dict(state["stepper"])
         schedule.load_state_dict(state["schedule"])
         counters, history, logger_state = state["counters"], state["history"], state.get("logger")
+        counters["traj_offset"] = counters.get("traj_next", 0)
         set_rng_state(state["rng"], train_env, reseed=cfg.seed + counters["frames"])
         print(f"resumed from {last_checkpoint} at {counters['frames']} frames, {counters['updates']} updates")
     logger = build_logger(cfg, run_dir, state_dict=logger_state)
@@ -263,6 +264,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 "config": OmegaConf.to_container(cfg, resolve=True),
             },
             replay_buffer=replay_buffer,
+            keep=cfg.checkpoint.keep,
         )
 
     start_segment = [start]
@@ -273,6 +275,11 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     collector = build_collector(cfg, train_env, parts.policy, device, frames_done=counters["frames"])
     try:
         for data in collector if counters["frames"] < total else []:
+            # A resumed collector numbers its trajectories from 0 again: shift them past every stored one, or
+            # the sampler would join the first new episode of each env row to the last stored one.
+            traj = data.get(("collector", "traj_ids")) + counters.setdefault("traj_offset", 0)
+            data.set(("collector", "traj_ids"), traj)
+            counters["traj_next"] = max(counters.get("traj_next", 0), int(traj.max()) + 1)
             replay_buffer.extend(data.select(*replay_keys(obs_key, task=uses_task)))  # [num_envs, time]
             counters["frames"] += data.numel()
             if ("next", keys.SIM_ERROR) in data.keys(True):

@@ -276,7 +276,7 @@ def validate_config(cfg: DictConfig) -> None:
                 "replay_buffer.size", "replay_buffer.batch_size", "replay_buffer.seq_len", "eval.episodes",
                 "loss.imagination_horizon"):
         _positive_int(cfg, key)
-    for key in ("collector.init_random_frames", "optim.warmup_steps", "eval.every", "checkpoint.every",
+    for key in ("collector.init_random_frames", "optim.warmup_steps", "eval.every", "checkpoint.every", "checkpoint.keep",
                 "eval.probe_episodes"):
         _positive_int(cfg, key, minimum=0)
     for key in ("networks.hidden_dim", "networks.rnn_hidden_dim", "networks.num_categoricals",
@@ -548,8 +548,13 @@ def build_logger(cfg: DictConfig, run_dir: Path, state_dict=None):
 
 
 # --------------------------------------------------------------------------- checkpoints
-def save_checkpoint(directory: Path, *, state: dict, replay_buffer: ReplayBuffer) -> Path:
-    """Write ``<directory>/frames_<n>/`` atomically and point ``<directory>/latest`` at it."""
+def save_checkpoint(directory: Path, *, state: dict, replay_buffer: ReplayBuffer, keep: int = 0) -> Path:
+    """Write ``<directory>/frames_<n>/`` and point ``<directory>/latest`` at it, atomically.
+
+    The folder is written under a temporary name and renamed, and ``latest`` is replaced by an
+    ``os.replace`` of a fully written file, so a kill at any moment leaves ``latest`` naming a
+    complete checkpoint. ``keep > 0``: afterwards, delete all but the ``keep`` newest checkpoints.
+    """
     directory.mkdir(parents=True, exist_ok=True)
     final = directory / f"frames_{state['counters']['frames']:09d}"
     tmp = directory / (final.name + ".tmp")
@@ -557,9 +562,26 @@ def save_checkpoint(directory: Path, *, state: dict, replay_buffer: ReplayBuffer
     tmp.mkdir()
     torch.save(state, tmp / "state.pt")
     replay_buffer.dumps(tmp / "replay")
-    shutil.rmtree(final, ignore_errors=True)
-    tmp.rename(final)
-    (directory / "latest").write_text(final.name + "\n")
+    if final.exists():  # the same frame count written again (a resumed run): move the old one out first
+        old = directory / (final.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        tmp.rename(final)
+    pointer = directory / "latest.tmp"
+    with open(pointer, "w") as f:
+        f.write(final.name + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(pointer, directory / "latest")
+    if keep:
+        done = sorted(p for p in directory.glob("frames_*") if p.is_dir() and p.suffix == "" and
+                      (p / "state.pt").is_file())
+        for old in done[:-keep]:
+            if old != final:
+                shutil.rmtree(old, ignore_errors=True)
     return final
 
 
@@ -579,18 +601,40 @@ def load_checkpoint(path: Path, replay_buffer: ReplayBuffer) -> dict:
     return state
 
 
-def rng_state(env) -> dict:
-    """Global torch RNG (sampling, exploration noise) and the training env's own generator.
+def _numpy_state() -> dict:
+    """numpy's global RNG state in types ``torch.load(weights_only=True)`` reads back."""
+    name, state_keys, pos, has_gauss, gauss = np.random.get_state()
+    return {"name": name, "keys": torch.from_numpy(state_keys.astype(np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "gauss": float(gauss)}
 
-    Simulator suites keep their randomness inside the simulators: only the torch RNG is saved,
-    and a resumed run re-seeds the env (:func:`set_rng_state`), so it continues from fresh episodes.
+
+def rng_state(env) -> dict:
+    """Every random stream a run draws from: torch (CPU and, when present, every CUDA device: sampling,
+    exploration noise), numpy, python's ``random``, and the training env's own generator.
+
+    Simulator suites keep their randomness inside the simulators: a resumed run re-seeds the env
+    (:func:`set_rng_state`), so it continues from fresh episodes.
     """
     generator = getattr(env.base_env, "generator", None) if env.suite_info.suite == "factored" else None
-    return {"torch": torch.get_rng_state(), "env": generator.get_state() if generator is not None else None}
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        "numpy": _numpy_state(),
+        "python": random.getstate(),
+        "env": generator.get_state() if generator is not None else None,
+    }
 
 
 def set_rng_state(state: dict, env, *, reseed: int = 0) -> None:
     torch.set_rng_state(state["torch"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    if state.get("numpy") is not None:
+        n = state["numpy"]
+        np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    if state.get("python") is not None:
+        version, internal, gauss = state["python"]
+        random.setstate((version, tuple(internal), gauss))
     if state["env"] is not None:
         env.base_env.generator.set_state(state["env"])
     else:

@@ -100,6 +100,54 @@ def test_resume_round_trip(tmp_path):
         assert torch.equal(value, results[1]["loss"][key]), key
 
 
+def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
+    """SIGKILL at a random moment after the first checkpoint, then resume: ``latest`` names a complete
+    checkpoint, the run finishes, only the ``checkpoint.keep`` newest checkpoints are left, and the
+    episodes collected after the resume are new trajectories (never joined to the stored ones).
+
+    A resumed run starts fresh episodes (the envs' mid-episode state is not checkpointed), so it is
+    not bitwise the unbroken run; resuming twice from one checkpoint is (``test_resume_round_trip``)."""
+    import random
+    import signal
+    import time
+
+    common = ("preset=debug", "collector.total_frames=2400", "checkpoint.every=800", "checkpoint.keep=2",
+              "eval.probe_episodes=0", "eval.every=0", "logger.backend=none", "logger.progress=false")
+    killed = tmp_path / "killed"
+    env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
+    proc = subprocess.Popen([sys.executable, str(RECIPE), f"hydra.run.dir={tmp_path / 'k'}", *common,
+                             f"checkpoint.dir={killed}"], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 600
+    while not (killed / "latest").is_file() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(random.Random().uniform(0.0, 2.0))  # somewhere in the updates after the 800-frame checkpoint
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = (killed / "latest").read_text().strip()
+    assert (killed / first / "state.pt").is_file()  # whatever the kill interrupted, latest is complete
+    resumed = run_recipe(tmp_path, *common, f"checkpoint.dir={killed}", f"resume={killed}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    final = _state(killed / "frames_000002400")
+    assert final["counters"]["frames"] == 2400
+    assert sorted(p.name for p in killed.iterdir() if p.name.startswith("frames_")) == ["frames_000001600",
+                                                                                        "frames_000002400"]
+    from mist_dreamer_utils import build_replay_buffer
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        rb = build_replay_buffer(compose("config", overrides=["preset=debug"]))
+    GlobalHydra.instance().clear()
+    rb.loads(killed / "frames_000002400" / "replay")
+    rows = rb.storage.get(slice(None))  # [time, env]
+    ids, init = rows["collector", "traj_ids"], rows["is_init"].squeeze(-1)
+    # Every episode start (is_init) opens a new trajectory id in its env row, across the resume too.
+    changed = torch.cat([torch.ones_like(ids[:1], dtype=torch.bool), ids[1:] != ids[:-1]])
+    assert torch.equal(changed, init), (changed != init).nonzero()[:5]
+
+
 def test_resume_loads_exact_weights(tmp_path):
     """Resuming with no frames left loads and re-saves the checkpoint unchanged."""
     ckpts = tmp_path / "ckpt"

@@ -92,6 +92,7 @@ eval:
 checkpoint:
   every: 0              # env steps between checkpoints (0: none)
   dir: null             # default: <run dir>/checkpoints
+  keep: 2               # newest checkpoints kept (each holds the replay buffer); 0: keep all
 
 logger:
   backend: csv          # wandb | tensorboard | csv | none
