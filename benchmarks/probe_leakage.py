@@ -6,7 +6,12 @@ honest probe should score it near 0. Splitting steps at random (steps of one epi
 sides) lets the probe read the static factors (the goal) as an episode label and look the
 distractor up; splitting by episode does not. Prints one JSON line per spec and policy.
 
-    python benchmarks/probe_leakage.py [--specs default distractors chain] [--episodes 64]
+``--history K`` adds a second latent: the true MIST factors of the last ``K + 1`` steps. A
+recurrent belief remembers such a history, and a distractor driven by the same action as a task
+factor (the default spec's lamp moves with ``action:0``, like ``agent_x``) can be reconstructed
+from it: what a "minimal" belief can still be made to carry.
+
+    python benchmarks/probe_leakage.py [--specs default distractors chain] [--episodes 64] [--history 8]
 """
 
 import argparse
@@ -24,6 +29,7 @@ def main() -> None:
     parser.add_argument("--specs", nargs="+", default=["default", "distractors", "chain"])
     parser.add_argument("--episodes", type=int, default=64)
     parser.add_argument("--steps", type=int, default=800, help="probe fitting steps")
+    parser.add_argument("--history", type=int, default=0, help="also probe the MIST factors of the last K+1 steps")
     args = parser.parse_args()
     for spec in args.specs:
         env = FactoredPOMDPEnv(spec, num_envs=args.episodes)
@@ -41,6 +47,16 @@ def main() -> None:
                               "latent": "true MIST factors", "distractor_r2_split_by_step":
                               {n: round(by_step[n], 3) for n in distractors},
                               "distractor_r2_split_by_episode": {n: round(by_episode[n], 3) for n in distractors}}))
+            if args.history:
+                mist_steps = rollout.get("state_factors")[..., mist]  # [episodes, T, |MIST|]
+                lagged = [torch.cat([mist_steps[:, :1].expand(-1, k, -1), mist_steps[:, :-k]], 1) if k else mist_steps
+                          for k in range(args.history + 1)]  # the first step repeated before the episode start
+                history = torch.cat(lagged, -1).reshape(-1, len(mist) * (args.history + 1))
+                with_history = probe_r2(history, factors, names=names, steps=args.steps, groups=episodes)
+                print(json.dumps({"benchmark": "probe_leakage", "spec": spec, "policy": policy_name,
+                                  "latent": f"true MIST factors, last {args.history + 1} steps",
+                                  "distractor_r2_split_by_episode": {n: round(with_history[n], 3)
+                                                                     for n in distractors}}))
 
 
 if __name__ == "__main__":
