@@ -132,9 +132,9 @@ def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
     assert final["counters"]["frames"] == 2400
     assert sorted(p.name for p in killed.iterdir() if p.name.startswith("frames_")) == ["frames_000001600",
                                                                                         "frames_000002400"]
-    from mist_dreamer_utils import build_replay_buffer
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
+    from mist_dreamer_utils import build_replay_buffer
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
@@ -186,8 +186,8 @@ def test_resume_loads_exact_weights(tmp_path):
         ("env.spec=/no/such/spec.yaml", "neither a YAML file nor a built-in spec"),
         ("mist.enabled=maybe", "mist.enabled"),
         ("resume=/no/such/checkpoint", "resume='/no/such/checkpoint': no such checkpoint folder"),
-        ("replay_buffer.seq_len=250", "replay_buffer.seq_len=250 is longer than an episode of factored/default (200 "
-                                      "steps); valid: 1..200"),
+        ("replay_buffer.seq_len=250",
+         "replay_buffer.seq_len=250 is longer than an episode of factored/default (200 steps); valid: 1..200"),
         ("collector.num_envs=4 replay_buffer.size=100 replay_buffer.batch_size=1 replay_buffer.seq_len=30",
          "each of the collector.num_envs=4 env rows must hold replay_buffer.seq_len=30"),
         ("+not_a_key=1", "unknown config key 'not_a_key' (a '+' key is one the recipe never reads)"),

@@ -71,10 +71,10 @@ def test_parallel_env_workers_do_not_outlive_a_run(tmp_path, monkeypatch):
     process it started has exited when it returns, and when it fails (a failed run's traceback keeps its
     frames, and so its envs, alive)."""
     import mist_dreamer
+    from conftest import ROOT
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from conftest import ROOT
     from mist_torchrl.training import NonFiniteLossError
 
     overrides = ["env=dmc", "env.task=cartpole-swingup", "env.parallel=true", *SHORT, "collector.total_frames=600",
