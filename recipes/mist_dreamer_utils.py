@@ -232,6 +232,7 @@ def validate_config(cfg: DictConfig) -> None:
           "valid choices: task, latent")
     _need(isinstance(cfg.mist.projected, bool), "mist.projected", cfg.mist.projected, "valid choices: true, false")
     _number(cfg, "mist.projection_decay", 0.0)
+    _number(cfg, "mist.rate", 0.0)
     _need(cfg.mist.projection_init in ("identity", "small"), "mist.projection_init", cfg.mist.projection_init,
           "valid choices: identity, small")
     if cfg.mist.enabled and cfg.mist.projected and (cfg.mist.cover != "both" or not cfg.mist.mask
@@ -448,6 +449,7 @@ def build_structure_loss(cfg: DictConfig, env):
         schedule_end=m.schedule_end,
         sufficiency_horizon=m.sufficiency_horizon,
         projection_decay=m.projection_decay if m.projected else 0.0,
+        rate_weight=m.rate,
     )
 
 

@@ -32,6 +32,8 @@ mist:
                         # structure losses, decayed by projection_decay) instead of its coordinates (departs from the paper)
   projection_init: identity  # W at the start: identity (the coordinate mask) | small (near-empty rows)
   projection_decay: 0.1 # weight of the mean squared entry of W (x dim; the identity scores 1), mist.projected only
+  rate: 0.0             # > 0: information bottleneck on the masked latent (sufficiency reads m + N(0, I) noise, plus
+                        # rate * KL(N(m, I) || N(0, I))); 0: none (the paper's objective). Research switch
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
   descriptor: auto      # MINE's task descriptor g: auto (the encoded instruction when env.task_descriptor is set, else reward) | reward | task
   imagination_reward: world_model  # reward head of imagined steps: world_model (its own) | masked (the MIST reward head)

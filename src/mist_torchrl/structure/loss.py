@@ -239,6 +239,11 @@ class MistStructureLoss(LossModule):
             ``False`` uses the symlog reward, the paper's fallback when a task has no instruction.
         projection_decay: weight of the projected mask's decay (``GatedMask.projection_penalty``,
             ``loss_mist_projection``); 0 without a projection.
+        rate_weight: an information bottleneck on the masked latent ``m`` (a variational one with fixed
+            unit noise): the sufficiency terms read ``m + eps``, ``eps ~ N(0, I)``, and
+            ``loss_mist_rate = rate_weight * mean(0.5 * ||m||^2)`` is ``KL(N(m, I) || N(0, I))`` in nats
+            per step, so a direction of ``m`` that does not help predict the reward costs without paying.
+            The actor and value read ``m`` itself. 0 (default): no bottleneck (the paper's objective).
 
     ``forward(td)`` reads ``state``, ``belief`` (``[B, T, .]``), ``action`` and ``reward`` and returns
     ``loss_mist_sufficiency``, ``loss_mist_mi`` (statistics network + mask), ``loss_mist_sparsity``
@@ -271,12 +276,13 @@ class MistStructureLoss(LossModule):
         self, structure: MistStructure, *, lambda_sufficiency: float = 1.0, mi_weight_start: float = 0.0,
         mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
         schedule_start: float = 0.1, schedule_end: float = 1.0, use_task: bool = False, sufficiency_horizon: int = 1,
-        projection_decay: float = 0.0,
+        projection_decay: float = 0.0, rate_weight: float = 0.0,
     ):
         super().__init__()
         for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
                             ("mi_weight_end", mi_weight_end), ("sparsity_start", sparsity_start),
-                            ("sparsity_end", sparsity_end), ("projection_decay", projection_decay)):
+                            ("sparsity_end", sparsity_end), ("projection_decay", projection_decay),
+                            ("rate_weight", rate_weight)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if isinstance(sufficiency_horizon, bool) or not isinstance(sufficiency_horizon, int) or sufficiency_horizon < 1:
@@ -300,6 +306,7 @@ class MistStructureLoss(LossModule):
         self.use_task = use_task
         self.sufficiency_horizon = sufficiency_horizon
         self.projection_decay = projection_decay
+        self.rate_weight = rate_weight
         self.register_buffer("progress", torch.zeros(()))
         self._checked_descriptor = False
 
@@ -338,7 +345,8 @@ class MistStructureLoss(LossModule):
         mi_weight, sparsity_weight = self.weights()
         masked, gate = s.masked(state, belief)
         out = {}
-        sufficiency = self._sufficiency(masked, action, reward)
+        read = masked + torch.randn_like(masked) if self.rate_weight > 0 else masked
+        sufficiency = self._sufficiency(read, action, reward)
         out["loss_mist_sufficiency"] = self.lambda_sufficiency * sufficiency
         x = masked.reshape(-1, masked.shape[-1])
         y = symlog(reward).reshape(x.shape[0], -1).to(x.dtype)
@@ -366,6 +374,8 @@ class MistStructureLoss(LossModule):
         out["loss_mist_mi"] = loss_mi
         out["loss_mist_sparsity"] = sparsity_weight * s.mask.sparsity(torch.cat([state, belief], -1)) / max(
             int(s.mask.active.sum()), 1)
+        if self.rate_weight > 0:
+            out["loss_mist_rate"] = self.rate_weight * 0.5 * masked.pow(2).sum(-1).mean()
         if s.mask.projected:
             out["loss_mist_projection"] = self.projection_decay * s.mask.projection_penalty()
         active = gate[..., s.mask.active]
