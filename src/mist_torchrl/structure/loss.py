@@ -130,6 +130,17 @@ class MistStructure(nn.Module):
         self.dynamics = (DreamerV3MLP(dim + action_dim, dim, depth=mlp_layers, num_cells=hidden_dim, outscale=0.0)
                          if masked_dynamics else None)
 
+    def check_sizes(self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor | None = None) -> None:
+        """Raise a ``ValueError`` naming the sizes when the inputs do not match the ones the structure was built for."""
+        got = {"state": state.shape[-1], "belief": belief.shape[-1]}
+        want = {"state": self.state_dim, "belief": self.belief_dim}
+        if action is not None:
+            got["action"], want["action"] = action.shape[-1], self.action_dim
+        if got != want:
+            bad = ", ".join(f"{k} has {got[k]} (built for {k}_dim={want[k]})" for k in got if got[k] != want[k])
+            raise ValueError(f"MistStructure: {bad}. With TorchRL's DreamerV3, state_dim = num_categoricals * "
+                             f"num_classes and belief_dim = the RSSM's hidden size")
+
     def masked(self, state: torch.Tensor, belief: torch.Tensor, *, frozen: bool = False):
         """``(masked latent [.., D], gate [.., D])``; ``frozen``: no gradient reaches the mask's weights.
 
@@ -237,6 +248,10 @@ class MistStructureLoss(LossModule):
             whole run); earlier leaves the actor and value time on a mask that has stopped moving.
         use_task: read the task descriptor ``g`` from the ``task`` key (rename it with ``set_keys``);
             ``False`` uses the symlog reward, the paper's fallback when a task has no instruction.
+        total_steps: the number of training updates. Given, each forward pass in training mode advances
+            the schedules by ``1 / total_steps`` (no :meth:`set_progress` calls needed). Without it and
+            without :meth:`set_progress`, the MI and sparsity weights stay at their start values (0 by
+            default): a warning says so after 1,000 training forwards.
         projection_decay: weight of the projected mask's decay (``GatedMask.projection_penalty``,
             ``loss_mist_projection``); 0 without a projection.
         rate_weight: an information bottleneck on the masked latent ``m`` (a variational one with fixed
@@ -259,14 +274,19 @@ class MistStructureLoss(LossModule):
             state (NestedKey): posterior stochastic latent z. Default ``("next", "state")``.
             belief (NestedKey): posterior deterministic latent h. Default ``("next", "belief")``.
             action (NestedKey): action a_t. Default ``"action"``.
-            reward (NestedKey): true reward r. Default ``("next", "reward")``.
+            reward (NestedKey): true reward r. Default ``("next", "true_reward")``: where TorchRL's
+                ``DreamerV3ModelLoss`` moves the sample's reward (its output's ``("next", "reward")`` is
+                the world model's *prediction*, which the structure must not fit).
+            raw_reward (NestedKey): read when ``reward`` is absent: the reward key of a replay sample
+                that no model loss has seen. Default ``("next", "reward")``.
             task (NestedKey): task descriptor g (read when ``use_task``). Default ``"task"``.
         """
 
         state: NestedKey = ("next", keys.STATE)
         belief: NestedKey = ("next", keys.BELIEF)
         action: NestedKey = keys.ACTION
-        reward: NestedKey = ("next", keys.REWARD)
+        reward: NestedKey = ("next", "true_reward")
+        raw_reward: NestedKey = ("next", keys.REWARD)
         task: NestedKey = "task"
 
     tensor_keys: _AcceptedKeys
@@ -276,9 +296,12 @@ class MistStructureLoss(LossModule):
         self, structure: MistStructure, *, lambda_sufficiency: float = 1.0, mi_weight_start: float = 0.0,
         mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
         schedule_start: float = 0.1, schedule_end: float = 1.0, use_task: bool = False, sufficiency_horizon: int = 1,
-        projection_decay: float = 0.0, rate_weight: float = 0.0,
+        projection_decay: float = 0.0, rate_weight: float = 0.0, total_steps: int | None = None,
     ):
         super().__init__()
+        if total_steps is not None and (isinstance(total_steps, bool) or not isinstance(total_steps, int)
+                                        or total_steps < 1):
+            raise ValueError(f"total_steps must be a positive integer or None, got {total_steps!r}")
         for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
                             ("mi_weight_end", mi_weight_end), ("sparsity_start", sparsity_start),
                             ("sparsity_end", sparsity_end), ("projection_decay", projection_decay),
@@ -308,13 +331,50 @@ class MistStructureLoss(LossModule):
         self.projection_decay = projection_decay
         self.rate_weight = rate_weight
         self.register_buffer("progress", torch.zeros(()))
+        self.total_steps = total_steps
         self._checked_descriptor = False
+        self._forwards_at_zero = 0
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
+    def param_groups(self, lr: float = 1e-3) -> list[dict]:
+        """The structure's parameters as one optimizer group (``{"params", "lr"}``). They belong to no
+        TorchRL DreamerV3 loss: an optimizer built from the model, actor and value losses alone never
+        trains the mask, the masked reward head or MINE. Add these groups to it."""
+        return [{"params": list(self.structure.parameters()), "lr": lr}]
+
     def set_progress(self, fraction: float) -> None:
         self.progress.fill_(min(max(float(fraction), 0.0), 1.0))
+
+    def _advance(self) -> None:
+        if not self.training:
+            return
+        if self.total_steps is not None:  # one step more, counted in whole updates (no drift from float sums)
+            done = min(round(float(self.progress) * self.total_steps) + 1, self.total_steps)
+            self.progress.fill_(done / self.total_steps)
+            return
+        if self._forwards_at_zero >= 0:
+            if float(self.progress) > 0.0:
+                self._forwards_at_zero = -1  # set_progress is being called: stop counting
+            else:
+                self._forwards_at_zero += 1
+                if self._forwards_at_zero == 1000:
+                    self._forwards_at_zero = -1
+                    warnings.warn("MistStructureLoss: 1,000 training updates and the progress is still 0, so the MI "
+                                  "and sparsity weights have not moved from their start values; call "
+                                  "set_progress(fraction_done) each update, or build the loss with total_steps=N",
+                                  stacklevel=3)
+
+    def _read(self, tensordict: TensorDictBase, key: NestedKey, *, fallback: NestedKey | None = None) -> torch.Tensor:
+        value = tensordict.get(key, None)
+        if value is None and fallback is not None:
+            value = tensordict.get(fallback, None)
+        if value is None:
+            tried = f"{key!r}" + (f" or {fallback!r}" if fallback is not None else "")
+            raise KeyError(f"MistStructureLoss reads {tried}, which the input does not have (keys: "
+                           f"{sorted(map(str, tensordict.keys(True, True)))}); rename with set_keys(...)")
+        return value.detach()
 
     def weights(self) -> tuple[float, float]:
         p = float(self.progress)
@@ -338,10 +398,12 @@ class MistStructureLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         s = self.structure
-        state = tensordict.get(self.tensor_keys.state).detach()
-        belief = tensordict.get(self.tensor_keys.belief).detach()
-        action = tensordict.get(self.tensor_keys.action).detach()
-        reward = tensordict.get(self.tensor_keys.reward).detach()
+        k = self.tensor_keys
+        state, belief = self._read(tensordict, k.state), self._read(tensordict, k.belief)
+        action = self._read(tensordict, k.action)
+        reward = self._read(tensordict, k.reward, fallback=k.raw_reward)
+        s.check_sizes(state, belief, action)
+        self._advance()
         mi_weight, sparsity_weight = self.weights()
         masked, gate = s.masked(state, belief)
         out = {}
@@ -383,10 +445,31 @@ class MistStructureLoss(LossModule):
             mist_mi_estimate=estimate,
             mist_sufficiency=sufficiency.detach(),
             mist_active_fraction=active.mean().detach() if active.numel() else gate.new_ones(()),
-            mist_mi_weight=torch.tensor(mi_weight),
-            mist_sparsity_weight=torch.tensor(sparsity_weight),
+            mist_mi_weight=masked.new_tensor(mi_weight),
+            mist_sparsity_weight=masked.new_tensor(sparsity_weight),
         )
         return TensorDict(out, [])
+
+
+def _from_model_loss(cls, model_loss, structure: MistStructure, **kwargs) -> MistStructureLoss:
+    """A structure loss that reads the output of ``model_loss`` (TorchRL's ``DreamerV3ModelLoss``): the
+    true reward under the key the model loss moves it to (its ``true_reward`` key), the posterior
+    under ``("next", "state")`` / ``("next", "belief")``. ``kwargs`` go to the constructor.
+
+    Examples:
+        >>> mist_loss = MistStructureLoss.from_model_loss(model_loss, structure, total_steps=10_000)
+        >>> model_terms, posterior = model_loss(sample)
+        >>> mist_terms = mist_loss(posterior)
+    """
+    loss = cls(structure, **kwargs)
+    k = model_loss.tensor_keys
+    loss.set_keys(reward=("next", k.true_reward), raw_reward=("next", k.reward))
+    return loss
+
+
+# Set after the class exists: TorchRL's loss metaclass wraps every public method whose name ends in
+# "loss" as a forward pass (exploration and recurrent modes), which a classmethod does not survive.
+MistStructureLoss.from_model_loss = classmethod(_from_model_loss)
 
 
 class MistDreamerV3Loss(DreamerV3Loss):
@@ -420,7 +503,7 @@ class MistDreamerV3Loss(DreamerV3Loss):
                 keys_.state: context.get(self.tensor_keys.state),
                 keys_.belief: context.get(self.tensor_keys.belief),
                 keys_.action: sample.get(keys_.action),
-                keys_.reward: sample.get(keys_.reward),
+                keys_.reward: self.structure_loss._read(sample, keys_.reward, fallback=keys_.raw_reward),
             },
             sample.batch_size,
         )
