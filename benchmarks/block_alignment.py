@@ -39,10 +39,13 @@ def run(variant: str, args) -> dict:
     model_loss = parts.loss.model_loss
     optimizer = DreamerV3Optimizer(model_loss.parameters(), lr=3e-3, warmup_steps=100)
     B, T = 16, 16
+    # Slices stay within one episode: the rollout resets each env every episode_length steps.
+    length = load_spec(args.task).episode_length
+    starts = torch.tensor([t for t in range(steps - T + 1) if t % length <= length - T])
     start = time.perf_counter()
     for _ in range(args.updates):
         env_index = torch.randint(64, (B,))
-        t0 = torch.randint(0, steps - T, (B,))
+        t0 = starts[torch.randint(len(starts), (B,))]
         sample = data[env_index[:, None], t0[:, None] + torch.arange(T)].clone()
         sample.update(parts.sample_template(B, T))
         terms, _ = model_loss(sample)
@@ -58,11 +61,12 @@ def run(variant: str, args) -> dict:
     latent = torch.cat([posterior.get(("next", keys.STATE)), posterior.get(("next", keys.BELIEF))], -1).flatten(0, 1)
     factors = probe.get(("next", keys.STATE_FACTORS)).flatten(0, 1)
     pick = torch.randperm(latent.shape[0], generator=torch.Generator().manual_seed(0))[: args.probe_samples]
-    latent, factors = latent[pick], factors[pick]
+    episodes = torch.arange(64).repeat_interleave(200)  # each probe env runs one 200-step episode
+    latent, factors, episodes = latent[pick], factors[pick], episodes[pick]
     blocks = latent_blocks(state_dim=state_dim, belief_dim=64, num_blocks=args.blocks)
-    matrix = {f"block {b}": probe_r2(latent[:, blocks == b], factors, names=names, steps=800)
+    matrix = {f"block {b}": probe_r2(latent[:, blocks == b], factors, names=names, steps=800, groups=episodes)
               for b in range(args.blocks)}
-    full = probe_r2(latent, factors, names=names, steps=800)
+    full = probe_r2(latent, factors, names=names, steps=800, groups=episodes)
     ranked = {n: sorted((row[n] for row in matrix.values()), reverse=True) for n in names}
     return {
         "benchmark": "block_alignment", "variant": variant, "task": args.task, "seed": args.seed,
