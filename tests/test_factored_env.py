@@ -291,3 +291,33 @@ def test_throughput_benchmark_prints_json():
     )
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["num_envs"] == 256 and result["steps_per_s"] > 0
+
+
+VELOCITY_SPEC = {  # the action moves a velocity, the velocity moves the position the reward reads
+    "action_dim": 1, "obs": {"kind": "vector", "dim": 8}, "episode_length": 200,
+    "factors": {"pos": {"parents": ["pos", "vel"]}, "vel": {"parents": ["vel", "action:0"]},
+                "goal": {"parents": ["goal"], "static": True, "init": [-0.8, 0.8]}},
+    "reward_parents": ["pos", "goal"], "reward": {"kind": "distance", "pairs": [["pos", "goal"]]}, "seed": 0,
+}
+
+
+@pytest.mark.parametrize("spec", ["chain", VELOCITY_SPEC], ids=["chain", "velocity"])
+def test_oracle_plans_through_intermediate_factors(spec):
+    """Where the action reaches the reward only through another factor, the oracle plans over the path: it
+    beats random by a wide margin, and the greedy one-step lookahead it replaces (which acts blindly there)."""
+    from tensordict.nn import TensorDictModule
+
+    env = FactoredPOMDPEnv(spec, num_envs=8)
+    assert env.action_reward_depth() == 2
+    oracle = float(average_return(env, OraclePolicy(env), max_steps=200, seed=3))
+    random_ = float(average_return(env, None, max_steps=200, seed=3))
+
+    def greedy_action(factors):  # the previous oracle: best next reward over a 9-point action grid
+        grid = torch.linspace(-1, 1, 9)[:, None]
+        nxt = env.transition_mean(factors[:, None].expand(-1, 9, -1), grid.expand(factors.shape[0], 9, 1))
+        return grid[env.reward_fn(nxt).squeeze(-1).argmax(-1)]
+
+    greedy = TensorDictModule(greedy_action, in_keys=["state_factors"], out_keys=["action"])
+    one_step = float(average_return(env, greedy, max_steps=200, seed=3))
+    assert oracle > 0.35 * random_, (oracle, random_)  # random is about -160 to -180 here
+    assert oracle > one_step + 0.25 * abs(one_step), (oracle, one_step)

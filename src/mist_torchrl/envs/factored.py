@@ -315,17 +315,59 @@ class FactoredPOMDPEnv(EnvBase):
         td = TensorDict({(keys.INTERVENTION, "values"): values, (keys.INTERVENTION, "mask"): mask}, self.batch_size)
         return self.reset(td)
 
-    def oracle_action(self, factors: torch.Tensor, num_candidates: int = 9) -> torch.Tensor:
-        """Scripted reference policy: the action maximising the next reward under the true model.
+    def action_reward_depth(self) -> int | None:
+        """Steps from an action to the reward: 1 when an action is a parent of a reward parent, 2 when it
+        reaches one through one other factor (action -> heater -> temp), ...; ``None`` if no action
+        reaches the reward."""
+        spec = self.spec_
+        depth = {f.name: 1 for f in spec.factors if f.action_parents and not f.static}
+        changed = True
+        while changed:
+            changed = False
+            for f in spec.factors:
+                via = [depth[p] + 1 for p in f.factor_parents if p in depth and p != f.name and not f.static]
+                if via and min(via) < depth.get(f.name, 10 ** 9):
+                    depth[f.name], changed = min(via), True
+        reached = [depth[name] for name in spec.reward_parents if name in depth]
+        return min(reached) if reached else None
 
-        Greedy one-step lookahead over a ``num_candidates ** action_dim`` grid of
-        actions (capped at 4096 candidates) using the noise-free transition.
-        Reads ground-truth factors, so it is a reference, not an agent.
+    def oracle_action(self, factors: torch.Tensor, num_candidates: int = 9, *, horizon: int | None = None,
+                      population: int = 256, iterations: int = 6) -> torch.Tensor:
+        """Scripted reference policy: plans under the true, noise-free model, reading ground-truth factors
+        (a reference, not an agent).
+
+        Where the action reaches the reward in one step (:meth:`action_reward_depth` is 1), the action
+        maximising the next reward over a ``num_candidates ** action_dim`` grid (capped at 4096). Where it
+        reaches the reward only through other factors (action -> heater -> temp, action -> velocity ->
+        position), the next reward does not depend on the action and a one-step lookahead acts blindly:
+        then a cross-entropy-method planner over ``horizon`` steps (default ``8 * depth``) maximises the
+        summed reward, and the first action of the best plan is taken (re-planned every step).
         """
+        depth = self.action_reward_depth()
         A = self.spec_.action_dim
-        per_dim = max(2, min(num_candidates, int(round(4096 ** (1.0 / A)))))
-        axis = torch.linspace(-1.0, 1.0, per_dim, device=factors.device)
-        grid = torch.stack(torch.meshgrid(*([axis] * A), indexing="ij"), -1).reshape(-1, A)  # [K, A]
-        expanded = factors.unsqueeze(-2).expand(*factors.shape[:-1], grid.shape[0], factors.shape[-1])
-        reward = self.reward_fn(self.transition_mean(expanded, grid.expand(*factors.shape[:-1], *grid.shape)))
-        return grid[reward.squeeze(-1).argmax(-1)]
+        if depth is None or depth <= 1 and horizon is None:
+            per_dim = max(2, min(num_candidates, int(round(4096 ** (1.0 / A)))))
+            axis = torch.linspace(-1.0, 1.0, per_dim, device=factors.device)
+            grid = torch.stack(torch.meshgrid(*([axis] * A), indexing="ij"), -1).reshape(-1, A)  # [K, A]
+            expanded = factors.unsqueeze(-2).expand(*factors.shape[:-1], grid.shape[0], factors.shape[-1])
+            reward = self.reward_fn(self.transition_mean(expanded, grid.expand(*factors.shape[:-1], *grid.shape)))
+            return grid[reward.squeeze(-1).argmax(-1)]
+        H = horizon or 8 * depth
+        batch = factors.shape[:-1]
+        # The planner's own generator: the oracle never moves the global RNG (the agent's exploration stream).
+        generator = torch.Generator(device=factors.device).manual_seed(0)
+        mean = torch.zeros(*batch, H, A, device=factors.device)
+        std = torch.full_like(mean, 0.8)
+        elites = max(2, population // 8)
+        for _ in range(iterations):
+            noise = torch.randn(*batch, population, H, A, generator=generator, device=factors.device)
+            plans = (mean.unsqueeze(-3) + std.unsqueeze(-3) * noise).clamp(-1.0, 1.0)  # [..., P, H, A]
+            state = factors.unsqueeze(-2).expand(*batch, population, factors.shape[-1])
+            total = torch.zeros(*batch, population, device=factors.device)
+            for t in range(H):
+                state = self.transition_mean(state, plans[..., t, :])
+                total = total + self.reward_fn(state).squeeze(-1)
+            best = total.topk(elites, dim=-1).indices  # [..., E]
+            chosen = plans.gather(-3, best[..., None, None].expand(*best.shape, H, A))
+            mean, std = chosen.mean(-3), chosen.std(-3).clamp_min(0.05)
+        return mean[..., 0, :]
