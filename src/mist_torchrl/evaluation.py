@@ -17,7 +17,8 @@ __all__ = ["OraclePolicy", "average_return", "evaluate_episodes"]
 class OraclePolicy(TensorDictModuleBase):
     """Scripted reference policy of a :class:`FactoredPOMDPEnv` (reads ground-truth factors).
 
-    Acts with :meth:`FactoredPOMDPEnv.oracle_action`: greedy one-step lookahead under the true model.
+    Acts with :meth:`FactoredPOMDPEnv.oracle_action`: plans under the true model, over as many steps as
+    the action needs to reach the reward (greedy one-step where it reaches it at once).
     """
 
     def __init__(self, env: FactoredPOMDPEnv):
