@@ -251,6 +251,16 @@ def test_replay_rows_are_env_trajectories_across_batches():
     assert (sample["t"][:, 0] < 20).all() and (sample["t"][:, -1] >= 20).all()  # every 30-step slice spans both
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_debug_smoke(tmp_path):
+    """device=cuda end to end, probes included (CPU observations must reach the CUDA encoder cast)."""
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", "device=cuda", "logger.backend=none", f"eval.out={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["updates"] > 0 and result["factor_r2_full"] and result["factor_r2_masked"]
+
+
 def test_malformed_spec_file_named(tmp_path):
     spec = tmp_path / "bad.yaml"
     spec.write_text("action_dim: 2\nobs: {kind: vector}\nepisode_length: 10\nfactors: {a: {parents: [b]}}\n"
