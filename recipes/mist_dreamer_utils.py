@@ -320,8 +320,12 @@ def validate_config(cfg: DictConfig) -> None:
     _need(cfg.logger.backend in backends, "logger.backend", cfg.logger.backend, f"valid choices: {', '.join(backends)}")
     _need(cfg.logger.wandb_mode in ("offline", "online"), "logger.wandb_mode", cfg.logger.wandb_mode,
           "valid choices: offline, online")
-    if cfg.eval.out is not None:
-        _check_writable_file(str(cfg.eval.out))
+    try:
+        out = cfg.eval.out
+    except Exception:  # noqa: BLE001 - an interpolation such as ${hydra:runtime.output_dir}: checked inside the run
+        out = None
+    if out is not None:
+        _check_writable_file(str(out))
     if cfg.resume is not None:
         if not Path(str(cfg.resume)).exists():
             raise ConfigError(f"resume={str(cfg.resume)!r}: no such checkpoint folder")
