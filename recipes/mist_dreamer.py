@@ -215,6 +215,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         counters, history, logger_state = state["counters"], state["history"], state.get("logger")
         counters["traj_offset"] = counters.get("traj_next", 0)
         set_rng_state(state["rng"], train_env, reseed=cfg.seed + counters["frames"])
+        stepper.updates, stepper.last_checkpoint = counters["updates"], last_checkpoint  # named by a NaN error
         print(f"resumed from {last_checkpoint} at {counters['frames']} frames, {counters['updates']} updates")
     logger = build_logger(cfg, run_dir, state_dict=logger_state)
 
@@ -293,7 +294,6 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                         parts.loss.structure_loss.set_progress(counters["frames"] / total)
                     sample = replay_buffer.sample().reshape(B, T).to(device)
                     sample.update(parts.sample_template(B, T, device))
-                    stepper.updates, stepper.last_checkpoint = counters["updates"], last_checkpoint
                     metrics = stepper.step(None, sample)
                     counters["updates"] += 1
             if metrics is not None and "mist_active_fraction" in metrics.keys():
@@ -303,7 +303,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 evaluate()
                 next_eval += eval_every
             if next_ckpt is not None and counters["frames"] >= next_ckpt:
-                last_checkpoint = checkpoint()
+                last_checkpoint = stepper.last_checkpoint = checkpoint()
                 next_ckpt += ckpt_every
             if logger is not None:
                 logger.log_scalar("train/reward", data["next", "reward"].mean().item(), step=counters["frames"])

@@ -30,14 +30,16 @@ class CheckedOptimizationStepper(DreamerV3OptimizationStepper):
 
     A NaN or infinite term raises :class:`NonFiniteLossError` (naming the term, the update and
     ``last_checkpoint``) with the weights, the optimizer state and the target networks as they were
-    before the update. The check reads the losses on the host once per update (the eager path; a
-    compiled or captured step is checked on its returned metrics the same way).
+    before the update. The check reads the losses on the host once per update, on the eager path
+    (``compile_train_step=False, cudagraph=False``, as the recipe runs it); inside a compiled step
+    it is skipped.
 
     Keyword Args:
         as :class:`DreamerV3OptimizationStepper`.
 
     Attributes:
-        updates (int): updates taken; ``last_checkpoint`` (path or ``None``) is named in the error.
+        updates (int): updates taken (set it when resuming); ``last_checkpoint`` (path or ``None``) is
+            named in the error.
     """
 
     def __init__(self, *args, **kwargs):

@@ -334,6 +334,7 @@ class MistStructureLoss(LossModule):
         self.total_steps = total_steps
         self._checked_descriptor = False
         self._forwards_at_zero = 0
+        self._steps = None  # updates done with total_steps, read once from ``progress`` (which a checkpoint restores)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -346,13 +347,20 @@ class MistStructureLoss(LossModule):
 
     def set_progress(self, fraction: float) -> None:
         self.progress.fill_(min(max(float(fraction), 0.0), 1.0))
+        self._steps = None
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        super()._load_from_state_dict(*args, **kwargs)
+        self._steps = None  # re-read from the loaded progress
 
     def _advance(self) -> None:
         if not self.training:
             return
-        if self.total_steps is not None:  # one step more, counted in whole updates (no drift from float sums)
-            done = min(round(float(self.progress) * self.total_steps) + 1, self.total_steps)
-            self.progress.fill_(done / self.total_steps)
+        if self.total_steps is not None:  # counted in whole updates: no drift from float sums, no device read
+            if self._steps is None:
+                self._steps = round(float(self.progress) * self.total_steps)
+            self._steps = min(self._steps + 1, self.total_steps)
+            self.progress.fill_(self._steps / self.total_steps)
             return
         if self._forwards_at_zero >= 0:
             if float(self.progress) > 0.0:
