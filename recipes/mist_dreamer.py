@@ -18,13 +18,11 @@ random and (factored env) an oracle policy.
 from __future__ import annotations
 
 import contextlib
-import math
 import sys
 import time
 from pathlib import Path
 
 import hydra
-import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
@@ -38,105 +36,28 @@ from mist_dreamer_utils import (
     build_env,
     build_logger,
     build_replay_buffer,
-    closing_env,
-    load_checkpoint,
-    replay_keys,
     resolve_checkpoint,
     resolve_device,
-    rng_state,
     run_cli,
-    save_checkpoint,
-    seed_everything,
-    set_rng_state,
     task_descriptor_in_use,
     validate_config,
-    write_json,
 )
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3Optimizer, DreamerV3UpdateRatio
 
 from mist_torchrl import keys
+from mist_torchrl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from mist_torchrl.evaluation import OraclePolicy, average_return, evaluate_episodes
-from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2
-from mist_torchrl.training import CheckedOptimizationStepper, NonFiniteLossError
+from mist_torchrl.replay import replay_keys
+from mist_torchrl.report import plot_active_fraction, plot_curve, plot_r2_matrix, r2_table, structure_report
+from mist_torchrl.training import (
+    CheckedOptimizationStepper,
+    NonFiniteLossError,
+    closing_env,
+    seed_everything,
+    write_json,
+)
 
 EVAL_SEED_OFFSET = 10_000
-
-
-def plot_curve(path: Path, history: dict, references: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(history["frames"], history["eval_return"], marker="o", label="DreamerV3 policy")
-    for name, value in references.items():
-        if value is not None:
-            ax.axhline(value, linestyle="--", color="grey" if name == "random" else "green", label=name)
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("eval return")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims) -> str:
-    """``mist`` is the true MIST set, or ``None`` where it is unknown (simulator suites)."""
-    if not full:
-        return ""
-    width = max(12, *(len(n) for n in full))
-    lines = ["  probe R^2 by factor (held-out 60%):", f"    {'factor':<{width}} {'full':>7} {'masked':>7}  in MIST  kept"]
-    for name, r2 in full.items():
-        m = f"{masked[name]:7.3f}" if masked else "      -"
-        k = ("yes" if name in kept else "no") if kept is not None else "-"
-        in_mist = "-" if mist is None else ("yes" if name in mist else "no")
-        lines.append(f"    {name:<{width}} {r2:7.3f} {m}  {in_mist:<7}  {k}")
-    if f1 is not None:
-        lines.append(f"  mask F1 {f1:.2f}, open gates {active_dims}/{latent_dims}")
-    elif active_dims is not None:
-        lines.append(f"  open gates {active_dims}/{latent_dims} (mask F1 needs the true MIST set)")
-    return "\n".join(lines) + "\n"
-
-
-def plot_r2_matrix(path: Path, rows: dict, mist_factors) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = list(next(iter(rows.values())))
-    values = [[max(rows[r][n], 0.0) for n in names] for r in rows]
-    fig, ax = plt.subplots(figsize=(1.1 * len(names) + 2.5, 0.6 * len(rows) + 1.5))
-    image = ax.imshow(values, vmin=0, vmax=1, cmap="viridis")
-    ax.set_xticks(range(len(names)), [n + ("*" if n in mist_factors else "") for n in names], rotation=30)
-    ax.set_yticks(range(len(rows)), list(rows))
-    for i, row in enumerate(values):
-        for j, v in enumerate(row):
-            ax.text(j, i, f"{v:.2f}", ha="center", va="center", color="white" if v < 0.6 else "black", fontsize=8)
-    ax.set_title("probe R^2: latent group -> true factor (* = MIST)")
-    fig.colorbar(image, ax=ax, fraction=0.03)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_active_fraction(path: Path, history: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.plot(history["gate_frames"], history["active_fraction"])
-    ax.set_xlabel("env steps")
-    ax.set_ylabel("open-gate fraction")
-    ax.set_ylim(0, 1.05)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
@@ -176,8 +97,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         raise ConfigError(f"replay_buffer.seq_len={cfg.replay_buffer.seq_len} is longer than an episode of "
                           f"{info.suite}/{info.task} ({episode_length} steps); valid: 1..{episode_length}")
     eval_seed = cfg.seed + EVAL_SEED_OFFSET
-    obs_key = parts.obs_key
-    uses_task = cfg.mist.enabled and task_descriptor_in_use(cfg)  # MINE reads the encoded instruction
+    stored_keys = replay_keys(parts.loss)  # what the loss reads, less the recurrent state each sample starts from
     B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
 
     model_params = list(parts.loss.model_loss.parameters())
@@ -255,6 +175,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         return save_checkpoint(
             ckpt_dir,
             state={
+                "agent": parts.spec,  # rebuilds the networks without this config (mist_torchrl.agent.load_agent)
                 "loss": parts.loss.state_dict(),
                 "stepper": stepper.state_dict(),
                 "schedule": schedule.state_dict(),
@@ -281,7 +202,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             traj = data.get(("collector", "traj_ids")) + counters.setdefault("traj_offset", 0)
             data.set(("collector", "traj_ids"), traj)
             counters["traj_next"] = max(counters.get("traj_next", 0), int(traj.max()) + 1)
-            replay_buffer.extend(data.select(*replay_keys(obs_key, task=uses_task)))  # [num_envs, time]
+            replay_buffer.extend(data.select(*stored_keys))  # [num_envs, time]
             counters["frames"] += data.numel()
             if ("next", keys.SIM_ERROR) in data.keys(True):
                 errors = int(data["next", keys.SIM_ERROR].sum())
@@ -332,61 +253,18 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         last_checkpoint = checkpoint()
     counters["wall_time_s"] += time.perf_counter() - start_segment[0]
 
-    factor_r2_full = factor_r2_masked = kept = mask_f1 = active_dims = None
-    r2_rows = {}
+    report = {}
     if cfg.eval.probe_episodes:
         # The factored POMDP batches all probe episodes at once; a simulator suite runs them in rounds of
         # collector.num_envs envs (each simulator env costs memory and start-up time).
         per_round = cfg.eval.probe_episodes if info.suite == "factored" else min(cfg.eval.probe_episodes,
                                                                                  cfg.collector.num_envs)
-        probe_env = env(per_round, eval_seed + 1, parts)
-        rounds = [collect_latents(probe_env, parts.policy, steps=episode_length, latent_keys=(keys.STATE, keys.BELIEF,
-                                                                                            obs_key))
-                  for _ in range(math.ceil(cfg.eval.probe_episodes / per_round))]
-        for i, r in enumerate(rounds):  # episode ids distinct across rounds
-            r[0].set("episode", r[0].get("episode") + i * per_round)
-        latents = torch.cat([r[0] for r in rounds]) if len(rounds) > 1 else rounds[0][0]
-        factors = torch.cat([r[1] for r in rounds])
-        probe_env.close()
-        state, belief, episodes = latents.get(keys.STATE), latents.get(keys.BELIEF), latents.get("episode")
-        # z is probed through its posterior class probabilities: a one-hot sample carries the same
-        # information plus sampling noise that a probe fitted on few episodes overfits to.
-        with torch.no_grad():
-            probs = torch.cat([parts.posterior_probs(chunk_obs.to(device), chunk_belief.to(device)).cpu()
-                               for chunk_obs, chunk_belief in zip(latents.get(obs_key).split(4096),
-                                                                  belief.split(4096))])
-        full = torch.cat([probs, belief], -1)
-        names = list(probe_env.suite_info.factor_names)
-
-        def probe(features):
-            return probe_r2(features, factors, names=names, seed=cfg.seed, groups=episodes)
-
-        factor_r2_full = probe(full)
-        r2_rows["full latent"] = factor_r2_full
-        if parts.structure is not None:
-            with torch.no_grad():
-                _, gate = parts.structure.masked(state.to(device), belief.to(device))
-            gate = gate.cpu()
-            open_dims = gate.float().mean(0) > 0.5
-            active_dims = int(open_dims.sum())
-            # A projected mask gates a learned basis W s: its coordinates are those of W s.
-            gated = parts.structure.mask.project(full, detach=True)
-            factor_r2_masked = probe(gate * gated)
-            kept = kept_factors(factor_r2_masked)
-            mask_f1 = f1_score(kept, info.mist_factors) if info.mist_factors is not None else None
-            r2_rows["masked latent"] = factor_r2_masked
-            r2_rows["open coordinates"] = probe(gated[:, open_dims])
-            r2_rows["closed coordinates"] = probe(gated[:, ~open_dims])
-        task = parts.task_coordinates()
-        if task is not None:
-            r2_rows["task part"] = probe(full[:, task])
-            r2_rows["rest part"] = probe(full[:, ~task])
-        r2_rows["state (z)"] = probe(probs)
-        r2_rows["belief (h)"] = probe(belief)
-        if parts.latent_blocks is not None and task is None:  # the paper's latent groups: one row per block
-            for block in range(int(parts.latent_blocks.max()) + 1):
-                r2_rows[f"block {block}"] = probe(full[:, parts.latent_blocks == block])
-        plot_r2_matrix(run_dir / "r2_matrix.png", r2_rows, info.mist_factors or ())
+        report = structure_report(parts, lambda n: env(n, eval_seed + 1, parts), episodes=cfg.eval.probe_episodes,
+                                  per_round=per_round, steps=episode_length, seed=cfg.seed, device=device)
+        plot_r2_matrix(run_dir / "r2_matrix.png", report["r2_rows"], info.mist_factors or ())
+    factor_r2_full, factor_r2_masked = report.get("factor_r2_full"), report.get("factor_r2_masked")
+    kept, mask_f1, active_dims = report.get("kept_factors"), report.get("mask_f1"), report.get("mask_active_dims")
+    r2_rows = report.get("r2_rows", {})
     if history.get("active_fraction"):
         plot_active_fraction(run_dir / "active_gates.png", history)
 

@@ -2,25 +2,21 @@
 
 from __future__ import annotations
 
-import contextlib
-import json
 import math
 import os
-import random
-import shutil
 import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torchrl.collectors import Collector
-from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.data.replay_buffers.samplers import SliceSampler
+from torchrl.data import ReplayBuffer
 from torchrl.envs.utils import ExplorationType
 
 from mist_torchrl import keys
+from mist_torchrl.agent import make_agent
+from mist_torchrl.checkpoint import resolve_checkpoint as _resolve_checkpoint
 from mist_torchrl.envs import (
     SUITES,
     DistractorTransform,
@@ -33,9 +29,9 @@ from mist_torchrl.envs import (
     make_env,
     suite_tasks,
 )
-from mist_torchrl.structure import MistStructure, MistStructureLoss
+from mist_torchrl.replay import sequence_replay_buffer
 from mist_torchrl.structure.mask import GATES
-from mist_torchrl.world_model import latent_blocks, make_dreamer_v3
+from mist_torchrl.world_model import latent_blocks
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
 GROUPS = ("env", "preset")
@@ -347,12 +343,6 @@ def resolve_device(cfg: DictConfig) -> torch.device:
     return torch.device(cfg.device)
 
 
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
 _COMMON_ENV_KEYS = {"name", "task", "spec", "from_pixels", "action_repeat", "max_episode_steps", "parallel", "render",
                     "distractors", "task_descriptor"}
 _TEXT_ENCODERS: dict = {}
@@ -366,16 +356,6 @@ def _distractors(cfg: DictConfig, seed: int) -> list:
                                                               and cfg.env.task == "pixels") else keys.OBSERVATION
     return [DistractorTransform(random_walks=d.random_walks, oscillators=d.oscillators, controllable=d.controllable,
                                 mode=d.mode, obs_key=obs_key, seed=seed)]
-
-
-@contextlib.contextmanager
-def closing_env(env):
-    """``with closing_env(env):`` closes ``env`` (and a ``ParallelEnv``'s worker processes) on exit."""
-    try:
-        yield env
-    finally:
-        if not env.is_closed:
-            env.close()
 
 
 def build_env(cfg: DictConfig, *, num_envs: int, seed: int, parts=None):
@@ -419,13 +399,15 @@ def task_descriptor_in_use(cfg: DictConfig) -> bool:
     return cfg.mist.descriptor == "task" or (cfg.mist.descriptor == "auto" and has_task)
 
 
-def build_structure_loss(cfg: DictConfig, env):
-    """The MIST structure loss when ``mist.enabled``, else ``None`` (plain DreamerV3)."""
+def structure_spec(cfg: DictConfig, env) -> tuple[dict | None, dict | None]:
+    """Keyword arguments of ``MistStructure`` and ``MistStructureLoss`` when ``mist.enabled``, else ``(None, None)``."""
     if not cfg.mist.enabled:
-        return None
+        return None, None
     n, m = cfg.networks, cfg.mist
     use_task = task_descriptor_in_use(cfg)
-    structure = MistStructure(
+    blocks = latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
+                           num_blocks=n.num_blocks)
+    structure = dict(
         task_dim=int(env.observation_spec[keys.TASK].shape[-1]) if use_task else 0,
         state_dim=n.num_categoricals * n.num_classes,
         belief_dim=n.rnn_hidden_dim,
@@ -436,15 +418,12 @@ def build_structure_loss(cfg: DictConfig, env):
         mine_hidden=m.mine_hidden,
         gate=m.gate,
         masked_dynamics=m.sufficiency_horizon > 1,
-        groups=latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
-                             num_blocks=n.num_blocks) if m.gate == "block" else None,
+        groups=blocks if m.gate == "block" else None,
         projected=m.projected,
         projection_init=m.projection_init,
-        closed=(latent_blocks(state_dim=n.num_categoricals * n.num_classes, belief_dim=n.rnn_hidden_dim,
-                              num_blocks=n.num_blocks) >= split_task_blocks(cfg)) if m.reads == "task" else None,
+        closed=(blocks >= split_task_blocks(cfg)) if m.reads == "task" else None,
     )
-    return MistStructureLoss(
-        structure,
+    loss = dict(
         use_task=use_task,
         lambda_sufficiency=m.sufficiency,
         mi_weight_end=m.mi_weight,
@@ -455,18 +434,21 @@ def build_structure_loss(cfg: DictConfig, env):
         projection_decay=m.projection_decay if m.projected else 0.0,
         rate_weight=m.rate,
     )
+    return structure, loss
 
 
-def build_agent(cfg: DictConfig, env, device: torch.device):
+def agent_spec(cfg: DictConfig, env) -> dict:
+    """The agent spec (``mist_torchrl.agent``) of this config on ``env``: what checkpoints store."""
     obs_key = env.suite_info.obs_key
-    obs_shape = tuple(env.observation_spec[obs_key].shape[1:])
     n = cfg.networks
-    return make_dreamer_v3(
-        structure_loss=build_structure_loss(cfg, env),
+    action_dim = int(env.action_spec.shape[-1])
+    low, high = (b.reshape(-1, action_dim)[0].clone().cpu() for b in (env.action_spec.space.low,
+                                                                      env.action_spec.space.high))
+    structure, structure_loss = structure_spec(cfg, env)
+    dreamer = dict(
         imagination_reward=cfg.mist.imagination_reward,
         obs_key=obs_key,
-        obs_shape=obs_shape,
-        action_spec=env.action_spec,
+        obs_shape=list(env.observation_spec[obs_key].shape[1:]),
         hidden_dim=n.hidden_dim,
         rnn_hidden_dim=n.rnn_hidden_dim,
         num_categoricals=n.num_categoricals,
@@ -489,39 +471,18 @@ def build_agent(cfg: DictConfig, env, device: torch.device):
         entropy_bonus=cfg.loss.entropy_bonus,
         replay_value_loss_weight=cfg.loss.replay_value_loss_weight,
         slow_critic_tau=cfg.loss.slow_critic_tau,
-        device=device,
     )
+    return {"dreamer": dreamer, "action_low": low, "action_high": high, "structure": structure,
+            "structure_loss": structure_loss}
+
+
+def build_agent(cfg: DictConfig, env, device: torch.device):
+    return make_agent(agent_spec(cfg, env), device=device)
 
 
 def build_replay_buffer(cfg: DictConfig) -> ReplayBuffer:
-    """Sequences of ``seq_len`` steps that never cross a trajectory (``SliceSampler``).
-
-    The storage is ``[num_envs, time]`` (``ndim=2``, written along time, ``dim_extend=1``): each
-    collector batch ``[num_envs, frames_per_batch / num_envs]`` continues every env's row, so a
-    sequence can span collector batches and ``seq_len`` is bounded by the episode, not the batch.
-    """
     rb = cfg.replay_buffer
-    return ReplayBuffer(
-        storage=LazyTensorStorage(max_size=rb.size, device="cpu", ndim=2),
-        sampler=SliceSampler(slice_len=rb.seq_len, traj_key=("collector", "traj_ids"), strict_length=True),
-        batch_size=rb.batch_size * rb.seq_len,
-        dim_extend=1,
-    )
-
-
-def replay_keys(obs_key: str, *, task: bool = False) -> list:
-    """Keys a transition keeps in the replay buffer (``task``: the task descriptor g too)."""
-    return [*([keys.TASK] if task else []),
-        obs_key,
-        keys.ACTION,
-        keys.IS_INIT,
-        ("next", obs_key),
-        ("next", keys.REWARD),
-        ("next", "done"),
-        ("next", "terminated"),
-        ("next", keys.STATE_FACTORS),
-        ("collector", "traj_ids"),
-    ]
+    return sequence_replay_buffer(size=rb.size, batch_size=rb.batch_size, seq_len=rb.seq_len)
 
 
 def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frames_done: int) -> Collector:
@@ -553,101 +514,8 @@ def build_logger(cfg: DictConfig, run_dir: Path, state_dict=None):
     return get_logger(cfg.logger.backend, str(run_dir / "logs"), exp_name, state_dict=state_dict, **kwargs)
 
 
-# --------------------------------------------------------------------------- checkpoints
-def save_checkpoint(directory: Path, *, state: dict, replay_buffer: ReplayBuffer, keep: int = 0) -> Path:
-    """Write ``<directory>/frames_<n>/`` and point ``<directory>/latest`` at it, atomically.
-
-    The folder is written under a temporary name and renamed, and ``latest`` is replaced by an
-    ``os.replace`` of a fully written file, so a kill at any moment leaves ``latest`` naming a
-    complete checkpoint. ``keep > 0``: afterwards, delete all but the ``keep`` newest checkpoints.
-    """
-    directory.mkdir(parents=True, exist_ok=True)
-    final = directory / f"frames_{state['counters']['frames']:09d}"
-    tmp = directory / (final.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    torch.save(state, tmp / "state.pt")
-    replay_buffer.dumps(tmp / "replay")
-    if final.exists():  # the same frame count written again (a resumed run): move the old one out first
-        old = directory / (final.name + ".old")
-        shutil.rmtree(old, ignore_errors=True)
-        final.rename(old)
-        tmp.rename(final)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        tmp.rename(final)
-    pointer = directory / "latest.tmp"
-    with open(pointer, "w") as f:
-        f.write(final.name + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(pointer, directory / "latest")
-    if keep:
-        done = sorted(p for p in directory.glob("frames_*") if p.is_dir() and p.suffix == "" and
-                      (p / "state.pt").is_file())
-        for old in done[:-keep]:
-            if old != final:
-                shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
 def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint folder, or a checkpoints folder whose ``latest`` file names one."""
-    path = Path(path)
-    if (path / "state.pt").is_file():
-        return path
-    if (path / "latest").is_file():
-        return path / (path / "latest").read_text().strip()
-    raise ConfigError(f"resume={str(path)!r} is neither a checkpoint (no state.pt) nor a folder with a 'latest' file")
-
-
-def load_checkpoint(path: Path, replay_buffer: ReplayBuffer) -> dict:
-    state = torch.load(path / "state.pt", weights_only=True, map_location="cpu")
-    replay_buffer.loads(path / "replay")
-    return state
-
-
-def _numpy_state() -> dict:
-    """numpy's global RNG state in types ``torch.load(weights_only=True)`` reads back."""
-    name, state_keys, pos, has_gauss, gauss = np.random.get_state()
-    return {"name": name, "keys": torch.from_numpy(state_keys.astype(np.int64)), "pos": int(pos),
-            "has_gauss": int(has_gauss), "gauss": float(gauss)}
-
-
-def rng_state(env) -> dict:
-    """Every random stream a run draws from: torch (CPU and, when present, every CUDA device: sampling,
-    exploration noise), numpy, python's ``random``, and the training env's own generator.
-
-    Simulator suites keep their randomness inside the simulators: a resumed run re-seeds the env
-    (:func:`set_rng_state`), so it continues from fresh episodes.
-    """
-    generator = getattr(env.base_env, "generator", None) if env.suite_info.suite == "factored" else None
-    return {
-        "torch": torch.get_rng_state(),
-        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-        "numpy": _numpy_state(),
-        "python": random.getstate(),
-        "env": generator.get_state() if generator is not None else None,
-    }
-
-
-def set_rng_state(state: dict, env, *, reseed: int = 0) -> None:
-    torch.set_rng_state(state["torch"])
-    if state.get("cuda") is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    if state.get("numpy") is not None:
-        n = state["numpy"]
-        np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-    if state.get("python") is not None:
-        version, internal, gauss = state["python"]
-        random.setstate((version, tuple(internal), gauss))
-    if state["env"] is not None:
-        env.base_env.generator.set_state(state["env"])
-    else:
-        env.set_seed(reseed)
-
-
-def write_json(path: str | Path, payload: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(payload, indent=2) + "\n")
+    try:
+        return _resolve_checkpoint(path)
+    except FileNotFoundError as err:
+        raise ConfigError(f"resume={str(path)!r}: {err}") from None

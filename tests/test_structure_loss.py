@@ -6,6 +6,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import DreamerV3MLP, RSSMPosteriorV3, RSSMPriorV3, RSSMRolloutV3, SymExpTwoHot
 from torchrl.objectives import DreamerV3ModelLoss
 
+from mist_torchrl.replay import replay_keys
 from mist_torchrl.envs import make_env
 from mist_torchrl.structure import MaskedFeatures, MistStructure, MistStructureLoss, cosine_schedule
 from mist_torchrl.world_model import make_dreamer_v3
@@ -242,6 +243,7 @@ def test_task_descriptor_reaches_mine_and_the_replay_keys():
                             rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
                             imagination_horizon=2, structure_loss=MistStructureLoss(structure, use_task=True))
     assert "task" in parts.loss.in_keys  # the stepper keeps only in_keys of a replay sample
+    assert "task" in replay_keys(parts.loss) and "state" not in replay_keys(parts.loss)  # so does the replay buffer
     sample = env.rollout(6)
     sample.update(parts.sample_template(2, 6))
     sample.set("task", torch.randn(5).expand(2, 6, 5).clone())

@@ -1,14 +1,44 @@
-"""Training-loop pieces that every recipe needs: a learner step that refuses non-finite losses."""
+"""Training-loop pieces that every recipe needs: a learner step that refuses non-finite losses, seeding,
+env closing, result files."""
 
 from __future__ import annotations
 
+import contextlib
+import json
+import random
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper
 
-__all__ = ["CheckedOptimizationStepper", "NonFiniteLossError", "check_finite"]
+__all__ = ["CheckedOptimizationStepper", "NonFiniteLossError", "check_finite", "closing_env", "seed_everything",
+           "write_json"]
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python's ``random``, numpy and torch (every device)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def closing_env(env):
+    """``with closing_env(env):`` closes ``env`` (and a ``ParallelEnv``'s worker processes) on exit."""
+    try:
+        yield env
+    finally:
+        if not env.is_closed:
+            env.close()
+
+
+def write_json(path: str | Path, payload: dict) -> None:
+    """Write ``payload`` as indented JSON, creating the folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(payload, indent=2) + "\n")
 
 
 class NonFiniteLossError(RuntimeError):

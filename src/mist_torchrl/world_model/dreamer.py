@@ -259,6 +259,8 @@ class DreamerV3Parts:
     task_dims: tuple[int, int] | None = None  # (state, belief) sizes of the task part of a split latent
     encoder: nn.Module | None = None  # observation -> embedding
     posterior_net: RSSMPosteriorV3 | None = None
+    prior_net: RSSMPriorV3 | None = None  # (state, belief, action) -> (prior logits, prior state, next belief)
+    spec: dict | None = None  # the agent spec it was built from (mist_torchrl.agent.make_agent)
 
     def task_coordinates(self) -> torch.Tensor | None:
         """Boolean ``[state_dim + belief_dim]``: the task part of a split latent (``None`` without a split)."""
@@ -611,4 +613,5 @@ def make_dreamer_v3(
         task_dims=task_dims,
         encoder=encoder,
         posterior_net=posterior_net,
+        prior_net=prior_net,
     )

@@ -1,0 +1,135 @@
+"""Checkpoints every recipe writes and reads: atomic, pruned, with every random stream of the run.
+
+A checkpoint is a folder ``<dir>/frames_<n>/`` holding ``state.pt`` (a dict of plain tensors and
+containers, read back with ``torch.load(weights_only=True)``) and, when a replay buffer is
+given, ``replay/`` (:meth:`~torchrl.data.ReplayBuffer.dumps`). ``<dir>/latest`` names the newest
+complete one.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+from torchrl.data import ReplayBuffer
+
+__all__ = ["load_checkpoint", "resolve_checkpoint", "rng_state", "save_checkpoint", "set_rng_state"]
+
+
+def save_checkpoint(directory: str | Path, *, state: dict, replay_buffer: ReplayBuffer | None = None,
+                    keep: int = 0) -> Path:
+    """Write ``<directory>/frames_<n>/`` (``n = state["counters"]["frames"]``) and point
+    ``<directory>/latest`` at it, atomically.
+
+    The folder is written under a temporary name and renamed, and ``latest`` is replaced by an
+    ``os.replace`` of a fully written file, so a kill at any moment leaves ``latest`` naming a
+    complete checkpoint. ``keep > 0``: afterwards, delete all but the ``keep`` newest checkpoints.
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    final = directory / f"frames_{state['counters']['frames']:09d}"
+    tmp = directory / (final.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    torch.save(state, tmp / "state.pt")
+    if replay_buffer is not None:
+        replay_buffer.dumps(tmp / "replay")
+    if final.exists():  # the same frame count written again (a resumed run): move the old one out first
+        old = directory / (final.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        tmp.rename(final)
+    pointer = directory / "latest.tmp"
+    with open(pointer, "w") as f:
+        f.write(final.name + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(pointer, directory / "latest")
+    if keep:
+        done = sorted(p for p in directory.glob("frames_*") if p.is_dir() and p.suffix == "" and
+                      (p / "state.pt").is_file())
+        for old in done[:-keep]:
+            if old != final:
+                shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint folder, or a checkpoints folder whose ``latest`` file names one.
+
+    Raises:
+        FileNotFoundError: naming ``path`` when it is neither.
+    """
+    path = Path(path)
+    if (path / "state.pt").is_file():
+        return path
+    if (path / "latest").is_file():
+        return path / (path / "latest").read_text().strip()
+    raise FileNotFoundError(f"{str(path)!r} is neither a checkpoint (no state.pt) nor a folder with a 'latest' file")
+
+
+def load_checkpoint(path: str | Path, replay_buffer: ReplayBuffer | None = None) -> dict:
+    """The ``state`` dict of a checkpoint (``path``: see :func:`resolve_checkpoint`); fills
+    ``replay_buffer`` from it when given."""
+    path = resolve_checkpoint(path)
+    state = torch.load(path / "state.pt", weights_only=True, map_location="cpu")
+    if replay_buffer is not None:
+        replay_buffer.loads(path / "replay")
+    return state
+
+
+def _numpy_state() -> dict:
+    """numpy's global RNG state in types ``torch.load(weights_only=True)`` reads back."""
+    name, state_keys, pos, has_gauss, gauss = np.random.get_state()
+    return {"name": name, "keys": torch.from_numpy(state_keys.astype(np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "gauss": float(gauss)}
+
+
+def _env_generator(env):
+    base = getattr(env, "base_env", env)
+    return getattr(base, "generator", None) if isinstance(getattr(base, "generator", None), torch.Generator) else None
+
+
+def rng_state(env=None) -> dict:
+    """Every random stream a run draws from: torch (CPU and, when present, every CUDA device: sampling,
+    exploration noise), numpy, python's ``random``, and the env's own ``torch.Generator`` when it has
+    one (the factored POMDP).
+
+    Simulator suites keep their randomness inside the simulators: a resumed run re-seeds the env
+    (:func:`set_rng_state`), so it continues from fresh episodes.
+    """
+    generator = _env_generator(env) if env is not None else None
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+        "numpy": _numpy_state(),
+        "python": random.getstate(),
+        "env": generator.get_state() if generator is not None else None,
+    }
+
+
+def set_rng_state(state: dict, env=None, *, reseed: int = 0) -> None:
+    """Restore :func:`rng_state`; an env without a stored generator is re-seeded with ``reseed``."""
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    if state.get("numpy") is not None:
+        n = state["numpy"]
+        np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    if state.get("python") is not None:
+        version, internal, gauss = state["python"]
+        random.setstate((version, tuple(internal), gauss))
+    if env is None:
+        return
+    generator = _env_generator(env)
+    if state.get("env") is not None and generator is not None:
+        generator.set_state(state["env"])
+    else:
+        env.set_seed(reseed)

@@ -1,0 +1,169 @@
+"""The end-of-run structure report: R^2 probes of the latent, the mask and its parts, and the plots.
+
+:func:`structure_report` is what ``mist_dreamer.py`` prints and stores at the end of a run; any
+recipe holding a :class:`~mist_torchrl.world_model.DreamerV3Parts` can call it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from mist_torchrl import keys
+from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2
+
+__all__ = ["plot_active_fraction", "plot_curve", "plot_r2_matrix", "r2_table", "structure_report"]
+
+
+def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes: int, per_round: int, steps: int,
+                     seed: int = 0, device: torch.device | str = "cpu") -> dict:
+    """Probe what the latent, and the MIST states, hold about each true factor.
+
+    Args:
+        parts: the trained agent (:class:`~mist_torchrl.world_model.DreamerV3Parts`).
+        make_probe_env: ``num_envs -> env`` with the recurrent primer of ``parts`` and ``state_factors``
+            (random factor configurations); called once, the env is closed afterwards.
+        episodes: probe episodes in all, collected ``per_round`` at a time with ``parts.policy``.
+        steps: steps per episode. ``seed``: the probes' split and initialisation.
+
+    Returns:
+        ``factor_r2_full`` and ``factor_r2_masked`` (factor -> R^2, masked ``None`` without a
+        structure), ``kept_factors``, ``mask_f1`` (``None`` where the true MIST set is unknown),
+        ``mask_active_dims`` (coordinates open on more than half the samples) and ``r2_rows``
+        (latent group -> factor -> R^2: full, masked, open / closed coordinates, parts, z, h, blocks).
+    """
+    probe_env = make_probe_env(per_round)
+    try:
+        obs_key = parts.obs_key
+        rounds = [collect_latents(probe_env, parts.policy, steps=steps, latent_keys=(keys.STATE, keys.BELIEF, obs_key))
+                  for _ in range(math.ceil(episodes / per_round))]
+        info = probe_env.suite_info
+    finally:
+        probe_env.close()
+    for i, r in enumerate(rounds):  # episode ids distinct across rounds
+        r[0].set("episode", r[0].get("episode") + i * per_round)
+    latents = torch.cat([r[0] for r in rounds]) if len(rounds) > 1 else rounds[0][0]
+    factors = torch.cat([r[1] for r in rounds])
+    state, belief, episode = latents.get(keys.STATE), latents.get(keys.BELIEF), latents.get("episode")
+    # z is probed through its posterior class probabilities: a one-hot sample carries the same
+    # information plus sampling noise that a probe fitted on few episodes overfits to.
+    with torch.no_grad():
+        probs = torch.cat([parts.posterior_probs(chunk_obs.to(device), chunk_belief.to(device)).cpu()
+                           for chunk_obs, chunk_belief in zip(latents.get(obs_key).split(4096), belief.split(4096))])
+    full = torch.cat([probs, belief], -1)
+    names = list(info.factor_names)
+
+    def probe(features):
+        return probe_r2(features, factors, names=names, seed=seed, groups=episode)
+
+    out = {"factor_r2_full": probe(full), "factor_r2_masked": None, "kept_factors": None, "mask_f1": None,
+           "mask_active_dims": None}
+    rows = {"full latent": out["factor_r2_full"]}
+    if parts.structure is not None:
+        with torch.no_grad():
+            _, gate = parts.structure.masked(state.to(device), belief.to(device))
+        gate = gate.cpu()
+        open_dims = gate.float().mean(0) > 0.5
+        # A projected mask gates a learned basis W s: its coordinates are those of W s.
+        gated = parts.structure.mask.project(full, detach=True)
+        masked = probe(gate * gated)
+        kept = kept_factors(masked)
+        out.update(factor_r2_masked=masked, kept_factors=kept, mask_active_dims=int(open_dims.sum()),
+                   mask_f1=f1_score(kept, info.mist_factors) if info.mist_factors is not None else None)
+        rows["masked latent"] = masked
+        rows["open coordinates"] = probe(gated[:, open_dims])
+        rows["closed coordinates"] = probe(gated[:, ~open_dims])
+    task = parts.task_coordinates()
+    if task is not None:
+        rows["task part"] = probe(full[:, task])
+        rows["rest part"] = probe(full[:, ~task])
+    rows["state (z)"] = probe(probs)
+    rows["belief (h)"] = probe(belief)
+    if parts.latent_blocks is not None and task is None:  # the paper's latent groups: one row per block
+        for block in range(int(parts.latent_blocks.max()) + 1):
+            rows[f"block {block}"] = probe(full[:, parts.latent_blocks == block])
+    out["r2_rows"] = rows
+    return out
+
+
+def plot_curve(path: Path, history: dict, references: dict) -> None:
+    """Eval return against env steps (``history["frames"]`` / ``["eval_return"]``), references as lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(history["frames"], history["eval_return"], marker="o", label="DreamerV3 policy")
+    for name, value in references.items():
+        if value is not None:
+            ax.axhline(value, linestyle="--", color="grey" if name == "random" else "green", label=name)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval return")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims) -> str:
+    """``mist`` is the true MIST set, or ``None`` where it is unknown (simulator suites)."""
+    if not full:
+        return ""
+    width = max(12, *(len(n) for n in full))
+    lines = ["  probe R^2 by factor (held-out 60%):", f"    {'factor':<{width}} {'full':>7} {'masked':>7}  in MIST  kept"]
+    for name, r2 in full.items():
+        m = f"{masked[name]:7.3f}" if masked else "      -"
+        k = ("yes" if name in kept else "no") if kept is not None else "-"
+        in_mist = "-" if mist is None else ("yes" if name in mist else "no")
+        lines.append(f"    {name:<{width}} {r2:7.3f} {m}  {in_mist:<7}  {k}")
+    if f1 is not None:
+        lines.append(f"  mask F1 {f1:.2f}, open gates {active_dims}/{latent_dims}")
+    elif active_dims is not None:
+        lines.append(f"  open gates {active_dims}/{latent_dims} (mask F1 needs the true MIST set)")
+    return "\n".join(lines) + "\n"
+
+
+def plot_r2_matrix(path: Path, rows: dict, mist_factors) -> None:
+    """Heat map of ``rows`` (latent group -> factor -> R^2); MIST factors starred."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(next(iter(rows.values())))
+    values = [[max(rows[r][n], 0.0) for n in names] for r in rows]
+    fig, ax = plt.subplots(figsize=(1.1 * len(names) + 2.5, 0.6 * len(rows) + 1.5))
+    image = ax.imshow(values, vmin=0, vmax=1, cmap="viridis")
+    ax.set_xticks(range(len(names)), [n + ("*" if n in mist_factors else "") for n in names], rotation=30)
+    ax.set_yticks(range(len(rows)), list(rows))
+    for i, row in enumerate(values):
+        for j, v in enumerate(row):
+            ax.text(j, i, f"{v:.2f}", ha="center", va="center", color="white" if v < 0.6 else "black", fontsize=8)
+    ax.set_title("probe R^2: latent group -> true factor (* = MIST)")
+    fig.colorbar(image, ax=ax, fraction=0.03)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_active_fraction(path: Path, history: dict) -> None:
+    """Open-gate fraction against env steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(history["gate_frames"], history["active_fraction"])
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("open-gate fraction")
+    ax.set_ylim(0, 1.05)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
