@@ -34,7 +34,6 @@ from mist_torchrl.structure.mask import GATES
 from mist_torchrl.world_model import latent_blocks
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
-GROUPS = ("env", "preset")
 
 
 class ConfigError(ValueError):
@@ -42,8 +41,12 @@ class ConfigError(ValueError):
 
 
 # --------------------------------------------------------------------------- checks
-def _group_options(group: str) -> list[str]:
-    return sorted(p.stem for p in (CONFIG_DIR / group).glob("*.yaml"))
+def _group_options(group: str, config_dir: Path = CONFIG_DIR) -> list[str]:
+    return sorted(p.stem for p in (config_dir / group).glob("*.yaml"))
+
+
+def _groups(config_dir: Path) -> tuple[str, ...]:
+    return tuple(sorted(p.name for p in config_dir.iterdir() if p.is_dir() and list(p.glob("*.yaml"))))
 
 
 def _concrete_override_sets(overrides) -> list[list]:
@@ -71,12 +74,16 @@ def _concrete_override_sets(overrides) -> list[list]:
     return sets
 
 
-def check_overrides(argv: list[str]) -> None:
+def check_overrides(argv: list[str], *, config_dir: Path = CONFIG_DIR, config_name: str = "config",
+                    validate=None) -> None:
     """Reject unknown groups, options and keys before hydra composes anything.
 
     Sweeps (``-m seed=0,1,2``) are checked value by value. ``+key=value`` (hydra's append) is refused
     for any key outside ``hydra.``: the recipe reads only the keys of its config, so an appended one
     (a typo such as ``+optim.lrr``) would be silently ignored.
+
+    ``config_dir`` / ``config_name``: the recipe's hydra config (its groups are the folders of
+    ``config_dir``); ``validate``: the recipe's value checks (default: :func:`validate_config`).
 
     Raises:
         ConfigError: one line naming the bad key or value and the valid choices.
@@ -89,28 +96,29 @@ def check_overrides(argv: list[str]) -> None:
     except Exception as err:  # hydra's parser error is multi-line
         raise ConfigError(f"cannot parse overrides {args}: {str(err).splitlines()[0]}") from None
     for concrete in _concrete_override_sets(overrides):
-        _check_concrete_overrides(concrete)
+        _check_concrete_overrides(concrete, config_dir, config_name, validate or validate_config)
 
 
-def _check_concrete_overrides(overrides) -> None:
+def _check_concrete_overrides(overrides, config_dir: Path, config_name: str, validate) -> None:
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    groups = _groups(config_dir)
     group_overrides = []
     for o in overrides:
         key = o.key_or_group
-        if key in GROUPS:
+        if key in groups:
             value = o.value()
-            options = _group_options(key)
+            options = _group_options(key, config_dir)
             if value not in options:
                 raise ConfigError(f"unknown {key} {value!r}; valid choices for {key}: {', '.join(options)}")
             group_overrides.append(o.input_line.lstrip("+"))
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        base = compose("config", overrides=group_overrides)
+    with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
+        base = compose(config_name, overrides=group_overrides)
         for o in overrides:
             key = o.key_or_group
-            if key in GROUPS or key.startswith("hydra."):
+            if key in groups or key.startswith("hydra."):
                 continue
             parent, _, leaf = key.rpartition(".")
             node = OmegaConf.select(base, parent) if parent else base
@@ -122,13 +130,13 @@ def _check_concrete_overrides(overrides) -> None:
                 valid = ", ".join(sorted(node.keys())) if isinstance(node, DictConfig) else "(not a section)"
                 added = " (a '+' key is one the recipe never reads)" if o.is_add() or o.is_force_add() else ""
                 raise ConfigError(f"unknown config key {key!r}{added}; valid keys at {where}: {valid}")
-        cfg = compose("config", overrides=[o.input_line.lstrip("+") for o in overrides
-                                           if not o.key_or_group.startswith("hydra.")])
+        cfg = compose(config_name, overrides=[o.input_line.lstrip("+") for o in overrides
+                                              if not o.key_or_group.startswith("hydra.")])
     GlobalHydra.instance().clear()
-    validate_config(cfg)
+    validate(cfg)
 
 
-def _check_writable_file(path: str) -> None:
+def check_writable_file(path: str) -> None:
     """Fail now, not after training, when ``eval.out`` cannot be written: create its folder and probe it."""
     target = Path(path)
     if target.is_dir():
@@ -142,101 +150,107 @@ def _check_writable_file(path: str) -> None:
                           f"(folder {str(target.parent)!r})") from None
 
 
-def _need(cond: bool, key: str, value, rule: str) -> None:
+def need(cond: bool, key: str, value, rule: str) -> None:
     if not cond:
         raise ConfigError(f"{key}={value!r} is out of range: {rule}")
 
 
-def _positive_int(cfg: DictConfig, key: str, minimum: int = 1) -> None:
+def positive_int(cfg: DictConfig, key: str, minimum: int = 1) -> None:
     value = OmegaConf.select(cfg, key)
     ok = isinstance(value, int) and not isinstance(value, bool) and value >= minimum
-    _need(ok, key, value, f"must be an integer >= {minimum}")
+    need(ok, key, value, f"must be an integer >= {minimum}")
 
 
-def _number(cfg: DictConfig, key: str, low: float, high: float = math.inf, *, open_low: bool = False) -> None:
+def number(cfg: DictConfig, key: str, low: float, high: float = math.inf, *, open_low: bool = False) -> None:
     value = OmegaConf.select(cfg, key)
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     ok = ok and (value > low if open_low else value >= low) and value <= high
-    _need(ok, key, value, f"must be a number in {'(' if open_low else '['}{low}, {high}]")
+    need(ok, key, value, f"must be a number in {'(' if open_low else '['}{low}, {high}]")
 
 
-def validate_config(cfg: DictConfig) -> None:
-    """Check every value the recipe reads; raise :class:`ConfigError` on the first bad one."""
-    _need(cfg.env.name in SUITES, "env", cfg.env.name, f"valid suites: {', '.join(SUITES)}")
+def validate_env(cfg: DictConfig) -> None:
+    """Check ``env.*``, ``device`` and ``seed`` (what every recipe reads); raise :class:`ConfigError`."""
+    need(cfg.env.name in SUITES, "env", cfg.env.name, f"valid suites: {', '.join(SUITES)}")
     if cfg.env.name == "factored":
         if cfg.env.spec is None:
             names = sorted(builtin_specs())
-            _need(cfg.env.task in names, "env.task", cfg.env.task, f"valid factored tasks: {', '.join(names)}")
+            need(cfg.env.task in names, "env.task", cfg.env.task, f"valid factored tasks: {', '.join(names)}")
         else:
             try:
                 load_spec(str(cfg.env.spec))
             except SpecError as err:
                 raise ConfigError(f"env.spec={cfg.env.spec!r}: {err}") from None
-        spec = load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)
-        seq_len = cfg.replay_buffer.seq_len
-        if isinstance(seq_len, int) and seq_len > spec.episode_length:  # sequences stay within one episode
-            raise ConfigError(f"replay_buffer.seq_len={seq_len} is longer than an episode of factored/"
-                              f"{spec.name} ({spec.episode_length} steps); valid: 1..{spec.episode_length}")
     else:
         try:
             tasks = suite_tasks(cfg.env.name)
         except MissingDependencyError as err:
             raise ConfigError(str(err)) from None
         also = " (or robosuite's own names: Lift, PickPlaceCan, Stack, any case)" if cfg.env.name == "robosuite" else ""
-        _need(canonical_task(cfg.env.name, cfg.env.task) in tasks, "env.task", cfg.env.task,
+        need(canonical_task(cfg.env.name, cfg.env.task) in tasks, "env.task", cfg.env.task,
               f"valid {cfg.env.name} tasks: {', '.join(tasks)}{also}")
-        _need(isinstance(cfg.env.from_pixels, bool), "env.from_pixels", cfg.env.from_pixels, "valid choices: true, false")
-        _need(isinstance(cfg.env.parallel, bool), "env.parallel", cfg.env.parallel, "valid choices: true, false")
-        _positive_int(cfg, "env.action_repeat")
+        need(isinstance(cfg.env.from_pixels, bool), "env.from_pixels", cfg.env.from_pixels, "valid choices: true, false")
+        need(isinstance(cfg.env.parallel, bool), "env.parallel", cfg.env.parallel, "valid choices: true, false")
+        positive_int(cfg, "env.action_repeat")
         if cfg.env.max_episode_steps is not None:
-            _positive_int(cfg, "env.max_episode_steps")
+            positive_int(cfg, "env.max_episode_steps")
         for key in ("env.render.width", "env.render.height"):
-            _positive_int(cfg, key)
-        _need(isinstance(cfg.env.render.fast, bool), "env.render.fast", cfg.env.render.fast, "valid choices: true, false")
-        _need(cfg.env.task_descriptor in ("none", "minilm", "roberta"), "env.task_descriptor",
+            positive_int(cfg, key)
+        need(isinstance(cfg.env.render.fast, bool), "env.render.fast", cfg.env.render.fast, "valid choices: true, false")
+        need(cfg.env.task_descriptor in ("none", "minilm", "roberta"), "env.task_descriptor",
               cfg.env.task_descriptor, "valid choices: none, minilm, roberta")
         if cfg.env.name == "robosuite":
-            _positive_int(cfg, "env.horizon")
+            positive_int(cfg, "env.horizon")
             if cfg.env.probe_variant is not None:
-                _need(canonical_task(cfg.env.name, cfg.env.task) == "probe", "env.probe_variant",
+                need(canonical_task(cfg.env.name, cfg.env.task) == "probe", "env.probe_variant",
                       cfg.env.probe_variant, "applies to env.task=probe only")
                 ok = isinstance(cfg.env.probe_variant, int) and 0 <= cfg.env.probe_variant <= 9
-                _need(ok, "env.probe_variant", cfg.env.probe_variant, "must be an integer in [0, 9] or null")
+                need(ok, "env.probe_variant", cfg.env.probe_variant, "must be an integer in [0, 9] or null")
     for key in ("env.distractors.random_walks", "env.distractors.oscillators", "env.distractors.controllable"):
-        _positive_int(cfg, key, minimum=0)
-    _need(cfg.env.distractors.mode in ("append", "mix"), "env.distractors.mode", cfg.env.distractors.mode,
+        positive_int(cfg, key, minimum=0)
+    need(cfg.env.distractors.mode in ("append", "mix"), "env.distractors.mode", cfg.env.distractors.mode,
           "valid choices: append, mix")
-    _need(cfg.device in ("auto", "cpu", "cuda"), "device", cfg.device, "valid choices: auto, cpu, cuda")
+    need(cfg.device in ("auto", "cpu", "cuda"), "device", cfg.device, "valid choices: auto, cpu, cuda")
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("device='cuda' but no CUDA device is available; valid choices here: auto, cpu")
-    _need(isinstance(cfg.seed, int) and not isinstance(cfg.seed, bool) and cfg.seed >= 0, "seed", cfg.seed,
+    need(isinstance(cfg.seed, int) and not isinstance(cfg.seed, bool) and cfg.seed >= 0, "seed", cfg.seed,
           "must be an integer >= 0")
-    _need(isinstance(cfg.mist.enabled, bool), "mist.enabled", cfg.mist.enabled, "valid choices: true, false")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Check every value ``mist_dreamer.py`` reads; raise :class:`ConfigError` on the first bad one."""
+    validate_env(cfg)
+    if cfg.env.name == "factored":
+        spec = load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)
+        seq_len = cfg.replay_buffer.seq_len
+        if isinstance(seq_len, int) and seq_len > spec.episode_length:  # sequences stay within one episode
+            raise ConfigError(f"replay_buffer.seq_len={seq_len} is longer than an episode of factored/"
+                              f"{spec.name} ({spec.episode_length} steps); valid: 1..{spec.episode_length}")
+    need(isinstance(cfg.mist.enabled, bool), "mist.enabled", cfg.mist.enabled, "valid choices: true, false")
     for key in ("mist.mask",):
-        _need(isinstance(OmegaConf.select(cfg, key), bool), key, OmegaConf.select(cfg, key), "valid choices: true, false")
-    _need(cfg.mist.cover in ("both", "belief", "state"), "mist.cover", cfg.mist.cover,
+        need(isinstance(OmegaConf.select(cfg, key), bool), key, OmegaConf.select(cfg, key), "valid choices: true, false")
+    need(cfg.mist.cover in ("both", "belief", "state"), "mist.cover", cfg.mist.cover,
           "valid choices: both, belief, state")
-    _need(cfg.mist.gate in GATES, "mist.gate", cfg.mist.gate, f"valid choices: {', '.join(GATES)}")
+    need(cfg.mist.gate in GATES, "mist.gate", cfg.mist.gate, f"valid choices: {', '.join(GATES)}")
     if cfg.mist.gate == "block" and cfg.networks.independent_blocks is not True:
         raise ConfigError("mist.gate=block gates whole latent blocks; it needs networks.independent_blocks=true")
-    _need(cfg.mist.latent in LATENTS, "mist.latent", cfg.mist.latent, f"valid choices: {', '.join(LATENTS)}")
-    _need(isinstance(cfg.mist.decoder_task_grad, bool), "mist.decoder_task_grad", cfg.mist.decoder_task_grad,
+    need(cfg.mist.latent in LATENTS, "mist.latent", cfg.mist.latent, f"valid choices: {', '.join(LATENTS)}")
+    need(isinstance(cfg.mist.decoder_task_grad, bool), "mist.decoder_task_grad", cfg.mist.decoder_task_grad,
           "valid choices: true, false")
-    _number(cfg, "mist.task_fraction", 0.0, 1.0, open_low=True)
-    _number(cfg, "mist.task_kl", 0.0)
-    _need(cfg.mist.world_model_heads in ("task", "latent"), "mist.world_model_heads", cfg.mist.world_model_heads,
+    number(cfg, "mist.task_fraction", 0.0, 1.0, open_low=True)
+    number(cfg, "mist.task_kl", 0.0)
+    need(cfg.mist.world_model_heads in ("task", "latent"), "mist.world_model_heads", cfg.mist.world_model_heads,
           "valid choices: task, latent")
-    _need(isinstance(cfg.mist.projected, bool), "mist.projected", cfg.mist.projected, "valid choices: true, false")
-    _number(cfg, "mist.projection_decay", 0.0)
-    _number(cfg, "mist.rate", 0.0)
-    _need(cfg.mist.projection_init in ("identity", "small"), "mist.projection_init", cfg.mist.projection_init,
+    need(isinstance(cfg.mist.projected, bool), "mist.projected", cfg.mist.projected, "valid choices: true, false")
+    number(cfg, "mist.projection_decay", 0.0)
+    number(cfg, "mist.rate", 0.0)
+    need(cfg.mist.projection_init in ("identity", "small"), "mist.projection_init", cfg.mist.projection_init,
           "valid choices: identity, small")
     if cfg.mist.enabled and cfg.mist.projected and (cfg.mist.cover != "both" or not cfg.mist.mask
                                                     or cfg.mist.reads != "latent"):
         raise ConfigError(f"mist.projected=true mixes every latent coordinate: it needs mist.cover=both (got "
                           f"{cfg.mist.cover}), mist.mask=true (got {cfg.mist.mask}) and mist.reads=latent (got "
                           f"{cfg.mist.reads})")
-    _need(cfg.mist.reads in ("task", "latent"), "mist.reads", cfg.mist.reads, "valid choices: task, latent")
+    need(cfg.mist.reads in ("task", "latent"), "mist.reads", cfg.mist.reads, "valid choices: task, latent")
     if cfg.mist.enabled and cfg.mist.reads == "task" and cfg.mist.latent != "split":
         raise ConfigError("mist.reads=task needs a task part: mist.latent=split (or use mist.reads=latent)")
     if cfg.mist.enabled and cfg.mist.latent == "split":
@@ -244,19 +258,19 @@ def validate_config(cfg: DictConfig) -> None:
             raise ConfigError("networks.independent_blocks=true and mist.latent=split are two latent structures; "
                               "set mist.latent=stock to use independent blocks")
         k = cfg.networks.num_blocks
-        _need(k >= 2, "networks.num_blocks", k, "mist.latent=split needs at least 2 blocks (task part and rest)")
+        need(k >= 2, "networks.num_blocks", k, "mist.latent=split needs at least 2 blocks (task part and rest)")
         task = split_task_blocks(cfg)
-        _need(0 < task < k, "mist.task_fraction", cfg.mist.task_fraction,
+        need(0 < task < k, "mist.task_fraction", cfg.mist.task_fraction,
               f"with networks.num_blocks={k} it must leave at least one block to each part (got {task} task blocks)")
         for key in ("networks.hidden_dim", "networks.num_categoricals"):
-            _need(OmegaConf.select(cfg, key) % k == 0, key, OmegaConf.select(cfg, key),
+            need(OmegaConf.select(cfg, key) % k == 0, key, OmegaConf.select(cfg, key),
                   f"must be a multiple of networks.num_blocks={k} with mist.latent=split")
     for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
-        _number(cfg, key, 0.0)
-    _need(cfg.mist.imagination_reward in ("masked", "world_model"), "mist.imagination_reward",
+        number(cfg, key, 0.0)
+    need(cfg.mist.imagination_reward in ("masked", "world_model"), "mist.imagination_reward",
           cfg.mist.imagination_reward, "valid choices: masked, world_model")
-    _positive_int(cfg, "mist.sufficiency_horizon")
-    _need(cfg.mist.descriptor in ("auto", "reward", "task"), "mist.descriptor", cfg.mist.descriptor,
+    positive_int(cfg, "mist.sufficiency_horizon")
+    need(cfg.mist.descriptor in ("auto", "reward", "task"), "mist.descriptor", cfg.mist.descriptor,
           "valid choices: auto, reward, task")
     if cfg.mist.descriptor == "task" and OmegaConf.select(cfg, "env.task_descriptor", default="none") in (None, "none"):
         raise ConfigError("mist.descriptor=task needs an encoded instruction: set env.task_descriptor=minilm|roberta "
@@ -264,73 +278,74 @@ def validate_config(cfg: DictConfig) -> None:
     if isinstance(cfg.replay_buffer.seq_len, int) and cfg.mist.sufficiency_horizon > cfg.replay_buffer.seq_len:
         raise ConfigError(f"mist.sufficiency_horizon={cfg.mist.sufficiency_horizon} is longer than the replayed "
                           f"sequences (replay_buffer.seq_len={cfg.replay_buffer.seq_len}); valid: 1..{cfg.replay_buffer.seq_len}")
-    _number(cfg, "mist.schedule_start", 0.0, 0.99)
-    _number(cfg, "mist.schedule_end", 0.0, 1.0, open_low=True)
-    _need(cfg.mist.schedule_end > cfg.mist.schedule_start, "mist.schedule_end", cfg.mist.schedule_end,
+    number(cfg, "mist.schedule_start", 0.0, 0.99)
+    number(cfg, "mist.schedule_end", 0.0, 1.0, open_low=True)
+    need(cfg.mist.schedule_end > cfg.mist.schedule_start, "mist.schedule_end", cfg.mist.schedule_end,
           f"it must be above mist.schedule_start={cfg.mist.schedule_start}")
-    _number(cfg, "mist.lr", 0.0, 1.0, open_low=True)
+    number(cfg, "mist.lr", 0.0, 1.0, open_low=True)
     for key in ("collector.total_frames", "collector.num_envs", "collector.frames_per_batch",
                 "replay_buffer.size", "replay_buffer.batch_size", "replay_buffer.seq_len", "eval.episodes",
                 "loss.imagination_horizon"):
-        _positive_int(cfg, key)
+        positive_int(cfg, key)
     for key in ("collector.init_random_frames", "optim.warmup_steps", "eval.every", "checkpoint.every", "checkpoint.keep",
                 "eval.probe_episodes"):
-        _positive_int(cfg, key, minimum=0)
+        positive_int(cfg, key, minimum=0)
     for key in ("networks.hidden_dim", "networks.rnn_hidden_dim", "networks.num_categoricals",
                 "networks.num_classes", "networks.obs_embed_dim", "networks.mlp_layers", "networks.num_blocks",
                 "networks.cnn_depth"):
-        _positive_int(cfg, key)
-    _need(cfg.collector.frames_per_batch % cfg.collector.num_envs == 0, "collector.frames_per_batch",
+        positive_int(cfg, key)
+    need(cfg.collector.frames_per_batch % cfg.collector.num_envs == 0, "collector.frames_per_batch",
           cfg.collector.frames_per_batch, f"must be a multiple of collector.num_envs={cfg.collector.num_envs}")
-    _need(cfg.networks.rnn_hidden_dim % cfg.networks.num_blocks == 0, "networks.rnn_hidden_dim",
+    need(cfg.networks.rnn_hidden_dim % cfg.networks.num_blocks == 0, "networks.rnn_hidden_dim",
           cfg.networks.rnn_hidden_dim, f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks}")
-    _need(isinstance(cfg.networks.independent_blocks, bool), "networks.independent_blocks",
+    need(isinstance(cfg.networks.independent_blocks, bool), "networks.independent_blocks",
           cfg.networks.independent_blocks, "valid choices: true, false")
     if cfg.networks.independent_blocks:
         for key in ("networks.hidden_dim", "networks.num_categoricals"):
-            _need(OmegaConf.select(cfg, key) % cfg.networks.num_blocks == 0, key, OmegaConf.select(cfg, key),
+            need(OmegaConf.select(cfg, key) % cfg.networks.num_blocks == 0, key, OmegaConf.select(cfg, key),
                   f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks} with independent blocks")
     rb, c = cfg.replay_buffer, cfg.collector
-    _need(rb.size >= rb.batch_size * rb.seq_len, "replay_buffer.size", rb.size,
+    need(rb.size >= rb.batch_size * rb.seq_len, "replay_buffer.size", rb.size,
           "must hold at least batch_size * seq_len transitions")
-    _need(rb.size >= c.num_envs * rb.seq_len, "replay_buffer.size", rb.size,
+    need(rb.size >= c.num_envs * rb.seq_len, "replay_buffer.size", rb.size,
           f"each of the collector.num_envs={c.num_envs} env rows must hold replay_buffer.seq_len={rb.seq_len} "
           f"steps: at least {c.num_envs * rb.seq_len}")
-    _need(c.total_frames >= c.num_envs * rb.seq_len, "collector.total_frames", c.total_frames,
+    need(c.total_frames >= c.num_envs * rb.seq_len, "collector.total_frames", c.total_frames,
           f"no env would reach replay_buffer.seq_len={rb.seq_len} steps: at least num_envs * seq_len = "
           f"{c.num_envs * rb.seq_len}")
-    _number(cfg, "optim.lr", 0.0, 1.0, open_low=True)
-    _number(cfg, "optim.model_lr", 0.0, 1.0, open_low=True)
-    _number(cfg, "optim.agc", 0.0)
-    _number(cfg, "optim.train_ratio", 0.0, open_low=True)
-    _number(cfg, "loss.gamma", 0.0, 1.0, open_low=True)
-    _number(cfg, "loss.lmbda", 0.0, 1.0)
-    _number(cfg, "loss.free_bits", 0.0)
-    _number(cfg, "loss.entropy_bonus", 0.0)
-    _number(cfg, "loss.replay_value_loss_weight", 0.0)
-    _number(cfg, "loss.slow_critic_tau", 0.0, 1.0, open_low=True)
-    _number(cfg, "networks.policy_min_std", 0.0, open_low=True)
-    _need(cfg.networks.policy_max_std > cfg.networks.policy_min_std, "networks.policy_max_std",
+    number(cfg, "optim.lr", 0.0, 1.0, open_low=True)
+    number(cfg, "optim.model_lr", 0.0, 1.0, open_low=True)
+    number(cfg, "optim.agc", 0.0)
+    number(cfg, "optim.train_ratio", 0.0, open_low=True)
+    number(cfg, "loss.gamma", 0.0, 1.0, open_low=True)
+    number(cfg, "loss.lmbda", 0.0, 1.0)
+    number(cfg, "loss.free_bits", 0.0)
+    number(cfg, "loss.entropy_bonus", 0.0)
+    number(cfg, "loss.replay_value_loss_weight", 0.0)
+    number(cfg, "loss.slow_critic_tau", 0.0, 1.0, open_low=True)
+    number(cfg, "networks.policy_min_std", 0.0, open_low=True)
+    need(cfg.networks.policy_max_std > cfg.networks.policy_min_std, "networks.policy_max_std",
           cfg.networks.policy_max_std, "must exceed networks.policy_min_std")
     backends = ("wandb", "tensorboard", "csv", "none")
-    _need(cfg.logger.backend in backends, "logger.backend", cfg.logger.backend, f"valid choices: {', '.join(backends)}")
-    _need(cfg.logger.wandb_mode in ("offline", "online"), "logger.wandb_mode", cfg.logger.wandb_mode,
+    need(cfg.logger.backend in backends, "logger.backend", cfg.logger.backend, f"valid choices: {', '.join(backends)}")
+    need(cfg.logger.wandb_mode in ("offline", "online"), "logger.wandb_mode", cfg.logger.wandb_mode,
           "valid choices: offline, online")
     try:
         out = cfg.eval.out
     except Exception:  # noqa: BLE001 - an interpolation such as ${hydra:runtime.output_dir}: checked inside the run
         out = None
     if out is not None:
-        _check_writable_file(str(out))
+        check_writable_file(str(out))
     if cfg.resume is not None:
         if not Path(str(cfg.resume)).exists():
             raise ConfigError(f"resume={str(cfg.resume)!r}: no such checkpoint folder")
 
 
-def run_cli(argv: list[str]) -> None:
-    """Validate ``argv`` overrides; on a bad one print one line and exit with status 2."""
+def run_cli(argv: list[str], **kwargs) -> None:
+    """Validate ``argv`` overrides (``kwargs``: see :func:`check_overrides`); on a bad one print one line and
+    exit with status 2."""
     try:
-        check_overrides(argv)
+        check_overrides(argv, **kwargs)
     except (ConfigError, SpecError) as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)

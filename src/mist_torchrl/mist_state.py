@@ -40,6 +40,11 @@ MIST_OBS = "mist_obs"
 FEATURES = ("mist", "latent")
 
 
+def _no_draws(device: torch.device):
+    """Leave the global random stream as it was (a module whose forward samples, for its deterministic part)."""
+    return torch.random.fork_rng(devices=[device] if device.type == "cuda" else [])
+
+
 class MistStateTransform(Transform):
     """Write the MIST states (or the whole latent) of a trained world model as an observation.
 
@@ -88,10 +93,23 @@ class MistStateTransform(Transform):
 
     # ----------------------------------------------------------------------------------- filter
     def _posterior(self, belief: torch.Tensor, observation: torch.Tensor) -> torch.Tensor:
-        logits, state = self.posterior(belief, self.encoder(observation))
+        embedding = self.encoder(observation)
         if self.sample:
-            return state
+            return self.posterior(belief, embedding)[1]
+        # The mode draws no random numbers (RSSMPosteriorV3's forward samples): runs with and without
+        # the transform see the same random stream, e.g. the same seeded random-policy reference.
+        if hasattr(self.posterior, "_logits"):
+            logits = self.posterior._logits(belief, embedding)
+        else:
+            with _no_draws(belief.device):
+                logits = self.posterior(belief, embedding)[0]
         return nn.functional.one_hot(logits.argmax(-1), logits.shape[-1]).to(belief.dtype).flatten(-2)
+
+    def _next_belief(self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        if hasattr(self.prior, "_update_belief"):  # the GRU step alone: no prior sample drawn
+            return self.prior._update_belief(state, belief, action)
+        with _no_draws(belief.device):
+            return self.prior(state, belief, action)[2]
 
     def _features(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
         if self.structure is None:
@@ -121,7 +139,7 @@ class MistStateTransform(Transform):
         device = self.model_device
         state, belief = tensordict.get(self.state_key).to(device), tensordict.get(self.belief_key).to(device)
         action = tensordict.get(keys.ACTION).to(device)
-        _, _, belief = self.prior(state, belief, action)
+        belief = self._next_belief(state, belief, action)
         state = self._posterior(belief, next_tensordict.get(self.obs_key).to(device))
         return self._write(next_tensordict, state, belief)
 

@@ -89,7 +89,7 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
     return out
 
 
-def plot_curve(path: Path, history: dict, references: dict) -> None:
+def plot_curve(path: Path, history: dict, references: dict, *, label: str = "DreamerV3 policy") -> None:
     """Eval return against env steps (``history["frames"]`` / ``["eval_return"]``), references as lines."""
     import matplotlib
 
@@ -97,7 +97,7 @@ def plot_curve(path: Path, history: dict, references: dict) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(history["frames"], history["eval_return"], marker="o", label="DreamerV3 policy")
+    ax.plot(history["frames"], history["eval_return"], marker="o", label=label)
     for name, value in references.items():
         if value is not None:
             ax.axhline(value, linestyle="--", color="grey" if name == "random" else "green", label=name)

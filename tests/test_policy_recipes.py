@@ -1,0 +1,65 @@
+"""PPO and SAC on MIST states (recipes/mist_ppo.py, recipes/mist_sac.py) as a user runs them: debug preset."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from conftest import ROOT
+
+RECIPES = ROOT / "recipes"
+
+
+def run(recipe, tmp_path, *overrides, timeout=300):
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
+    return subprocess.run([sys.executable, str(RECIPES / recipe), f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+                          capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env)
+
+
+@pytest.fixture(scope="module")
+def world_model(tmp_path_factory):
+    """A debug-size MIST-WM checkpoint from mist_dreamer.py."""
+    tmp = tmp_path_factory.mktemp("wm")
+    proc = run("mist_dreamer.py", tmp, "preset=debug", "checkpoint.every=1200", f"checkpoint.dir={tmp / 'ckpt'}",
+               "logger.backend=none", "eval.probe_episodes=0")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return tmp / "ckpt"
+
+
+@pytest.mark.parametrize("recipe", ["mist_ppo.py"])
+def test_policy_recipe_debug_on_every_input(tmp_path, world_model, recipe):
+    results = {}
+    for policy_input in ("observation", "mist", "latent"):
+        out = tmp_path / f"{policy_input}.json"
+        extra = [] if policy_input == "observation" else [f"policy.world_model={world_model}"]
+        proc = run(recipe, tmp_path / policy_input, "preset=debug", f"policy.input={policy_input}", *extra,
+                   f"eval.out={out}", "logger.backend=csv")
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        results[policy_input] = r = json.loads(out.read_text())
+        assert r["policy_input"] == policy_input and r["frames"] == 1024 and r["updates"] > 0
+        assert (r["world_model"] is None) == (policy_input == "observation")
+        assert r["eval_curve"]["frames"][-1] == 1024 and len(r["eval_curve"]["frames"]) == 2
+        assert r["oracle_return"] > r["random_return"]
+        assert (tmp_path / policy_input / "run" / "eval_return.png").stat().st_size > 0
+    # The transform draws no random numbers: the seeded random reference is the same with it and without it.
+    assert results["mist"]["random_return"] == results["observation"]["random_return"]
+    assert results["latent"]["random_return"] == results["observation"]["random_return"]
+
+
+@pytest.mark.parametrize("recipe", ["mist_ppo.py"])
+@pytest.mark.parametrize("override, expected", [
+    ("policy.input=mist", "policy.input=mist reads a trained world model: set policy.world_model="),
+    ("policy.input=pixels", "policy.input='pixels' is out of range: valid choices: mist, latent, observation"),
+    ("policy.world_model=/no/such/ckpt", "policy.world_model: '/no/such/ckpt' is neither a checkpoint"),
+    ("env.task=pixels policy.input=observation", "pixel observations need policy.input=mist or latent"),
+    ("policy.input=observation collector.frames_per_batch=100", "collector.frames_per_batch=100 is out of range: must be a multiple of"),
+    ("env=atari", "valid choices for env: dmc, factored, kitchen, metaworld, robosuite"),
+    ("policy.num_celss=3", "unknown config key 'policy.num_celss'"),
+])
+def test_policy_recipe_bad_input_one_line_before_compute(tmp_path, recipe, override, expected):
+    proc = run(recipe, tmp_path, *override.split(), timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], proc.stderr
