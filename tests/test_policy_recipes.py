@@ -28,7 +28,7 @@ def world_model(tmp_path_factory):
     return tmp / "ckpt"
 
 
-@pytest.mark.parametrize("recipe", ["mist_ppo.py"])
+@pytest.mark.parametrize("recipe", ["mist_ppo.py", "mist_sac.py"])
 def test_policy_recipe_debug_on_every_input(tmp_path, world_model, recipe):
     results = {}
     for policy_input in ("observation", "mist", "latent"):
@@ -48,13 +48,13 @@ def test_policy_recipe_debug_on_every_input(tmp_path, world_model, recipe):
     assert results["latent"]["random_return"] == results["observation"]["random_return"]
 
 
-@pytest.mark.parametrize("recipe", ["mist_ppo.py"])
+@pytest.mark.parametrize("recipe", ["mist_ppo.py", "mist_sac.py"])
 @pytest.mark.parametrize("override, expected", [
     ("policy.input=mist", "policy.input=mist reads a trained world model: set policy.world_model="),
     ("policy.input=pixels", "policy.input='pixels' is out of range: valid choices: mist, latent, observation"),
     ("policy.world_model=/no/such/ckpt", "policy.world_model: '/no/such/ckpt' is neither a checkpoint"),
     ("env.task=pixels policy.input=observation", "pixel observations need policy.input=mist or latent"),
-    ("policy.input=observation collector.frames_per_batch=100", "collector.frames_per_batch=100 is out of range: must be a multiple of"),
+    ("policy.input=observation collector.frames_per_batch=101", "collector.frames_per_batch=101 is out of range: must be a multiple of"),
     ("env=atari", "valid choices for env: dmc, factored, kitchen, metaworld, robosuite"),
     ("policy.num_celss=3", "unknown config key 'policy.num_celss'"),
 ])

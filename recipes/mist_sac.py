@@ -1,0 +1,153 @@
+"""SAC (TorchRL's ``SACLoss``) on the MIST states of a trained MIST-WM world model.
+
+    python recipes/mist_dreamer.py checkpoint.every=40000            # 1. a world model (its checkpoints)
+    python recipes/mist_sac.py policy.world_model=runs/<date>/<time>/checkpoints   # 2. SAC on its MIST states
+    python recipes/mist_sac.py policy.world_model=... policy.input=latent          # ... on the whole latent
+    python recipes/mist_sac.py policy.input=observation env=metaworld env.task=reach   # ... on raw observations
+    python recipes/mist_sac.py preset=debug policy.input=observation               # seconds
+
+The paper trains its reported Meta-World and RoboSuite policies this way ("for Meta-World and
+RoboSuite, they use SAC"), with its SAC table as this recipe's defaults. The loop: a TorchRL
+``Collector`` (uniform random actions for ``collector.init_random_frames``) runs the actor in the
+batched env, where :class:`~mist_torchrl.mist_state.MistStateTransform` filters the frozen world
+model online; transitions go to a ``ReplayBuffer``; after each batch, ``sac.utd_ratio`` updates
+per env step of ``SACLoss`` (twin Q, learned temperature) with a ``SoftUpdate`` of the target
+Q-networks. Evaluation and the result JSON are those of ``mist_ppo.py``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from mist_dreamer_utils import (
+    CONFIG_DIR,
+    ConfigError,
+    build_logger,
+    need,
+    number,
+    positive_int,
+    resolve_device,
+    run_cli,
+)
+from policy_utils import POLICY_OBS, PolicyRun, load_world_model, validate_policy_config
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from mist_torchrl import keys
+from mist_torchrl.policies import mlp_actor, mlp_qvalue
+from mist_torchrl.training import seed_everything
+
+SAC_CONFIG_DIR = CONFIG_DIR / "sac"
+
+
+def validate_sac_config(cfg: DictConfig) -> None:
+    """Check every value the SAC recipe reads; raise :class:`ConfigError` on the first bad one."""
+    validate_policy_config(cfg, positive=("replay_buffer.size", "replay_buffer.batch_size", "sac.num_qvalue_nets"),
+                           booleans=("sac.fixed_alpha",))
+    positive_int(cfg, "collector.init_random_frames", minimum=0)
+    rb = cfg.replay_buffer
+    need(rb.size >= rb.batch_size, "replay_buffer.size", rb.size, f"must hold a batch (batch_size={rb.batch_size})")
+    number(cfg, "sac.utd_ratio", 0.0, open_low=True)
+    number(cfg, "sac.lr", 0.0, 1.0, open_low=True)
+    number(cfg, "sac.gamma", 0.0, 1.0, open_low=True)
+    number(cfg, "sac.tau", 0.0, 1.0, open_low=True)
+    number(cfg, "sac.alpha_init", 0.0, open_low=True)
+
+
+@hydra.main(version_base="1.3", config_path="config/sac", config_name="config")
+def main(cfg: DictConfig) -> None:
+    try:
+        validate_sac_config(cfg)
+        train(cfg)
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+
+
+def train(cfg: DictConfig, run_dir: Path | None = None) -> dict:
+    """One SAC run; every env it builds is closed on the way out."""
+    run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as envs:
+        return _train(cfg, envs, run_dir)
+
+
+def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
+    start = time.perf_counter()
+    device = resolve_device(cfg)
+    seed_everything(cfg.seed)
+    c, p, s = cfg.collector, cfg.policy, cfg.sac
+    run = PolicyRun(cfg, envs, load_world_model(cfg, device))
+    train_env = run.train_env
+    net = {"in_key": POLICY_OBS, "in_dim": run.in_dim, "num_cells": p.num_cells, "depth": p.depth, "device": device}
+    actor = mlp_actor(action_spec=train_env.action_spec, **net)
+    qvalue = mlp_qvalue(action_dim=int(train_env.action_spec.shape[-1]), **net)
+    loss = SACLoss(actor, qvalue, num_qvalue_nets=s.num_qvalue_nets, loss_function="l2", alpha_init=s.alpha_init,
+                   fixed_alpha=s.fixed_alpha, delay_qvalue=True)
+    loss.make_value_estimator(gamma=s.gamma)
+    target = SoftUpdate(loss, tau=s.tau)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=s.lr, betas=(0.9, 0.999))
+    rb = cfg.replay_buffer
+    buffer = ReplayBuffer(storage=LazyTensorStorage(rb.size, device=device), batch_size=rb.batch_size)
+    logger = build_logger(cfg, run_dir)
+
+    frames, updates, owed, metrics = 0, 0, 0.0, {}
+    eval_every = cfg.eval.every or c.total_frames
+    next_eval = eval_every
+    collector = Collector(train_env, actor, frames_per_batch=c.frames_per_batch, total_frames=c.total_frames,
+                          init_random_frames=c.init_random_frames, policy_device=device, env_device="cpu",
+                          storing_device=device)
+    pbar = tqdm(total=c.total_frames, unit="frame", disable=not cfg.logger.progress, dynamic_ncols=True)
+    try:
+        for data in collector:
+            frames += data.numel()
+            buffer.extend(data.reshape(-1))
+            if frames >= max(c.init_random_frames, rb.batch_size):
+                owed += data.numel() * s.utd_ratio
+                for _ in range(int(owed)):
+                    terms = loss(buffer.sample())
+                    (terms["loss_actor"] + terms["loss_qvalue"] + terms["loss_alpha"]).backward()
+                    optimizer.step()
+                    optimizer.zero_grad(set_to_none=True)
+                    target.step()
+                    updates += 1
+                owed -= int(owed)
+                if updates:
+                    metrics = {k: v.item() for k, v in terms.items() if k.startswith("loss_") or k == "alpha"}
+                collector.update_policy_weights_()
+            reward = data["next", keys.REWARD].mean().item()
+            if logger is not None:
+                logger.log_scalar("train/reward", reward, step=frames)
+                for k, v in metrics.items():
+                    logger.log_scalar(f"train/{k}", v, step=frames)
+            if frames >= next_eval or frames >= c.total_frames:
+                run.evaluate(actor, frames, logger)
+                next_eval += eval_every
+            history = run.history["eval_return"]
+            pbar.set_postfix({"upd": updates, "reward": f"{reward:.3f}",
+                              **({"eval": f"{history[-1]:.1f}"} if history else {})}, refresh=False)
+            pbar.update(data.numel())
+    finally:
+        collector.shutdown()
+        pbar.close()
+    if not run.history["frames"] or run.history["frames"][-1] != frames:
+        run.evaluate(actor, frames, logger)
+    return run.finish(recipe="mist_sac", run_dir=run_dir, frames=frames, updates=updates,
+                      wall=time.perf_counter() - start, metrics=metrics)
+
+
+if __name__ == "__main__":
+    run_cli(sys.argv[1:], config_dir=SAC_CONFIG_DIR, validate=validate_sac_config)
+    main()
