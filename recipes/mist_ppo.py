@@ -92,7 +92,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     train_env = run.train_env
     if p.normalize_reward:
         train_env.append_transform(VecNorm(in_keys=[keys.REWARD], out_keys=["reward_norm"], new_api=True,
-                                           decay=0.9999))
+                                           decay=0.9999, reduce_batch_dims=True))
     net = {"in_key": POLICY_OBS, "in_dim": run.in_dim, "num_cells": p.num_cells, "depth": p.depth, "device": device}
     actor = mlp_actor(action_spec=train_env.action_spec, **net)
     critic = mlp_value(**net)

@@ -89,7 +89,8 @@ def policy_env(cfg: DictConfig, *, num_envs: int, seed: int, parts, normalize: b
         source = MIST_OBS
     norm = None
     if normalize:
-        norm = VecNorm(in_keys=[source], out_keys=[POLICY_OBS], new_api=True, decay=0.9999)
+        # One set of statistics over all envs (reduce_batch_dims): the eval env, of another size, reads them too.
+        norm = VecNorm(in_keys=[source], out_keys=[POLICY_OBS], new_api=True, decay=0.9999, reduce_batch_dims=True)
         env.append_transform(norm)
     else:
         env.append_transform(RenameTransform([source], [POLICY_OBS], create_copy=True))

@@ -12,4 +12,4 @@ policy:
   depth: 2
 eval:
   every: 512
-  episodes: 4
+  episodes: 6            # not num_envs: the eval env reads the training statistics at another batch size
