@@ -223,7 +223,7 @@ def test_frozen_mask_is_reused_only_for_the_same_unchanged_latent():
 
 @pytest.mark.parametrize("source", ["masked", "world_model"])
 def test_imagination_reward_source(source):
-    from mist_torchrl.structure.loss import MaskedReward
+    from mist_torchrl.structure.networks import MaskedReward
 
     env = make_env("factored", task="default", num_envs=1)
     structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16)

@@ -1,16 +1,15 @@
 """Structure learning parts of MIST-WM (paper Section 3.1, Appendix D.1)."""
 
-from mist_torchrl.structure.loss import (
-    MaskedFeatures,
-    MaskedFeaturesModule,
-    MistDreamerV3Loss,
-    MistStructure,
-    MistStructureLoss,
-    cosine_schedule,
-    masked_features_module,
-)
+from mist_torchrl.structure.loss import MistDreamerV3Loss, MistStructureLoss, cosine_schedule
 from mist_torchrl.structure.mask import MASK_GATE, MASKED_BELIEF, MASKED_STATE, GatedMask, GatedMaskModule
 from mist_torchrl.structure.mine import MINE, MINEStatistics, gaussian_mi
+from mist_torchrl.structure.networks import (
+    MaskedFeatures,
+    MaskedFeaturesModule,
+    MaskedReward,
+    MistStructure,
+    masked_features_module,
+)
 
 __all__ = [
     "MASKED_BELIEF",
@@ -22,6 +21,7 @@ __all__ = [
     "MINEStatistics",
     "MaskedFeatures",
     "MaskedFeaturesModule",
+    "MaskedReward",
     "MistDreamerV3Loss",
     "MistStructure",
     "MistStructureLoss",

@@ -468,7 +468,7 @@ def make_dreamer_v3(
 
     structure = structure_loss.structure if structure_loss is not None else None
     if structure is not None:
-        from mist_torchrl.structure.loss import MaskedReward, masked_features_module
+        from mist_torchrl.structure.networks import MaskedReward, masked_features_module
         from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE
 
         if (structure.state_dim, structure.belief_dim, structure.action_dim) != (state_dim, rnn_hidden_dim, action_dim):
