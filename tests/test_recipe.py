@@ -41,7 +41,7 @@ def test_debug_smoke_writes_result(tmp_path, backend):
     assert result["task_dims"] is None  # the default latent is TorchRL's RSSM as is (mist.latent=stock)
     r2 = result["factor_r2_full"]
     assert set(r2) == {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
-    assert all(v <= 1.0 for v in r2.values())
+    assert r2 == result["r2_rows"]["full latent"] and len({round(v, 6) for v in r2.values()}) == len(r2)  # one fit each
     assert result["oracle_return"] > result["random_return"]
     assert (tmp_path / "run" / "eval_return.png").stat().st_size > 0
     if backend == "csv":
@@ -307,8 +307,18 @@ def test_mist_debug_fills_structure_keys_and_plots(tmp_path):
     result = json.loads(out.read_text())
     names = {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
     assert set(result["factor_r2_masked"]) == names and set(result["factor_r2_full"]) == names
-    assert 0.0 <= result["mask_f1"] <= 1.0 and set(result["kept_factors"]) <= names
-    assert 0 <= result["mask_active_dims"] <= result["latent_dims"]
+    # The report agrees with itself: kept = masked R^2 >= 0.5, F1 of kept against the true set, and with
+    # every gate open the masked latent is the full one.
+    masked, full = result["factor_r2_masked"], result["factor_r2_full"]
+    assert result["kept_factors"] == [f for f, v in masked.items() if v >= 0.5]
+    kept, truth = set(result["kept_factors"]), set(result["mist_factors"])
+    f1 = 2 * len(kept & truth) / (len(kept) + len(truth)) if kept & truth else 0.0
+    assert result["mask_f1"] == pytest.approx(f1)
+    assert result["r2_rows"]["masked latent"] == masked
+    if result["mask_active_dims"] == result["latent_dims"]:
+        assert masked == pytest.approx(full, abs=1e-6)
+    else:
+        assert masked != full
     assert result["mist"]["enabled"] is True
     assert "mask F1" in proc.stdout
     for plot in ("r2_matrix.png", "active_gates.png", "eval_return.png"):

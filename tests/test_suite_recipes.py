@@ -1,6 +1,7 @@
 """The recipe on every simulator suite, as a user runs it (debug preset, CPU, subprocess)."""
 
 import json
+import math
 
 import pytest
 from test_recipe import run_recipe
@@ -23,7 +24,7 @@ def _check(result, suite, task, names_prefix=None):
     assert result["mist_factors"] is None and result["mask_f1"] is None
     assert result["instruction"] and result["sim_errors"] == 0
     r2 = result["factor_r2_full"]
-    assert r2 and all(v <= 1.0 for v in r2.values())
+    assert r2 and r2 == result["r2_rows"]["full latent"] and all(math.isfinite(v) for v in r2.values())
     if names_prefix:
         assert all(name.startswith(names_prefix) for name in r2)
 
@@ -38,10 +39,12 @@ def test_debug_run_per_suite(tmp_path, suite, task, extra):
     if suite == "dmc":
         assert result["success_rate"] is None
     else:
-        assert 0.0 <= result["success_rate"] <= 1.0
+        for key in ("success_rate", "random_success_rate"):  # a fraction of the 2 evaluation episodes
+            assert result[key] in (0.0, 0.5, 1.0), (key, result[key])
     if task == "mt1":
         assert list(result["subtask_success"]) == ["microwave", "kettle", "bottom burner", "light switch"]
-        assert result["mist"]["enabled"] is True and 0 <= result["mask_active_dims"] <= result["latent_dims"]
+        assert result["mist"]["enabled"] is True
+        assert result["kept_factors"] == [f for f, v in result["factor_r2_masked"].items() if v >= 0.5]
     assert (tmp_path / "run" / "eval_return.png").stat().st_size > 0
 
 
