@@ -63,3 +63,16 @@ def test_policy_recipe_bad_input_one_line_before_compute(tmp_path, recipe, overr
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], proc.stderr
+
+
+def test_ppo_learns_the_default_task_in_a_ci_budget(tmp_path):
+    """The learning check CI runs: PPO on raw observations, 20,480 env steps (about a minute on 2 cores),
+    must close at least 30% of the random-to-oracle gap. Measured at seeds 0, 1, 2 (RESULTS.md, "Policies
+    on MIST states"), every one well above the bar: a broken loss, advantage or normalisation stays near 0."""
+    out = tmp_path / "result.json"
+    proc = run("mist_ppo.py", tmp_path, "policy.input=observation", "collector.total_frames=20480", "eval.every=0",
+               f"eval.out={out}", "logger.backend=none", "logger.progress=false", timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["frames"] == 20480
+    assert result["normalized_return"] >= 0.3, result
