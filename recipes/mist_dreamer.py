@@ -23,7 +23,6 @@ import time
 from pathlib import Path
 
 import hydra
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
@@ -36,9 +35,11 @@ from mist_dreamer_utils import (
     build_env,
     build_logger,
     build_replay_buffer,
+    in_run_folder,
     resolve_checkpoint,
     resolve_device,
     run_cli,
+    run_job,
     task_descriptor_in_use,
     validate_config,
 )
@@ -51,7 +52,6 @@ from mist_torchrl.replay import replay_keys
 from mist_torchrl.report import plot_active_fraction, plot_curve, plot_r2_matrix, r2_table, structure_report
 from mist_torchrl.training import (
     CheckedOptimizationStepper,
-    NonFiniteLossError,
     closing_env,
     seed_everything,
     write_json,
@@ -62,22 +62,13 @@ EVAL_SEED_OFFSET = 10_000
 
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
 def main(cfg: DictConfig) -> None:
-    try:
-        validate_config(cfg)
-        train(cfg)
-    except (ConfigError, NonFiniteLossError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2 if isinstance(err, ConfigError) else 1)
+    run_job(cfg, validate=validate_config, train=train)
 
 
 def train(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     """One run (``run_dir``: default hydra's run folder); every env it builds is closed on the way out
-    (``ParallelEnv`` worker processes included), error or not, so runs in one process (a hydra sweep, a
-    notebook) leave nothing behind."""
-    run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with contextlib.ExitStack() as envs:
-        return _train(cfg, envs, run_dir)
+    (``ParallelEnv`` worker processes included), error or not."""
+    return in_run_folder(cfg, run_dir, _train)
 
 
 def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:

@@ -351,6 +351,33 @@ def run_cli(argv: list[str], **kwargs) -> None:
         sys.exit(2)
 
 
+def run_job(cfg: DictConfig, *, validate, train) -> None:
+    """One hydra job: ``validate(cfg)`` then ``train(cfg)``. A :class:`ConfigError` prints one line and exits
+    with status 2, a non-finite loss (``NonFiniteLossError``) with status 1."""
+    from mist_torchrl.training import NonFiniteLossError
+
+    try:
+        validate(cfg)
+        train(cfg)
+    except (ConfigError, NonFiniteLossError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2 if isinstance(err, ConfigError) else 1)
+
+
+def in_run_folder(cfg: DictConfig, run_dir, body) -> dict:
+    """``body(cfg, envs, run_dir)`` in ``run_dir`` (default: hydra's run folder), with an ``ExitStack`` that
+    closes every env the body enters into it (``ParallelEnv`` workers included) on the way out, error or
+    not, so runs in one process (a hydra sweep, a notebook) leave nothing behind."""
+    import contextlib
+
+    from hydra.core.hydra_config import HydraConfig
+
+    run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with contextlib.ExitStack() as envs:
+        return body(cfg, envs, run_dir)
+
+
 # --------------------------------------------------------------------------- builders
 def resolve_device(cfg: DictConfig) -> torch.device:
     if cfg.device == "auto":

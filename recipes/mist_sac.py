@@ -24,7 +24,6 @@ from pathlib import Path
 
 import hydra
 import torch
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 from tqdm import tqdm
 
@@ -32,13 +31,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from mist_dreamer_utils import (
     CONFIG_DIR,
-    ConfigError,
     build_logger,
+    in_run_folder,
     need,
     number,
     positive_int,
     resolve_device,
     run_cli,
+    run_job,
 )
 from policy_utils import POLICY_OBS, PolicyRun, load_world_model, validate_policy_config
 from torchrl.collectors import Collector
@@ -68,20 +68,12 @@ def validate_sac_config(cfg: DictConfig) -> None:
 
 @hydra.main(version_base="1.3", config_path="config/sac", config_name="config")
 def main(cfg: DictConfig) -> None:
-    try:
-        validate_sac_config(cfg)
-        train(cfg)
-    except ConfigError as err:
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    run_job(cfg, validate=validate_sac_config, train=train)
 
 
 def train(cfg: DictConfig, run_dir: Path | None = None) -> dict:
-    """One SAC run; every env it builds is closed on the way out."""
-    run_dir = Path(run_dir) if run_dir is not None else Path(HydraConfig.get().runtime.output_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with contextlib.ExitStack() as envs:
-        return _train(cfg, envs, run_dir)
+    """One SAC run (``run_dir``: default hydra's run folder); every env it builds is closed on the way out."""
+    return in_run_folder(cfg, run_dir, _train)
 
 
 def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
