@@ -280,3 +280,16 @@ def test_robosuite_accepts_its_own_task_names():
     validate_config(ok)
     with pytest.raises(ConfigError, match="env.task='Lifts' is out of range: valid robosuite tasks: lift"):
         validate_config(bad)
+
+
+@pytest.mark.dmc
+def test_rng_state_of_a_simulator_env_reseeds_instead_of_reading_a_generator():
+    from mist_torchrl.checkpoint import rng_state, set_rng_state
+
+    env = make_env("dmc", task="cartpole-swingup", num_envs=2, seed=0)
+    try:
+        state = rng_state(env)  # a SerialEnv forwards attribute lookups to its workers: none has a generator
+        assert state["env"] is None
+        set_rng_state(state, env, reseed=5)
+    finally:
+        env.close()

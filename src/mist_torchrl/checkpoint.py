@@ -93,8 +93,11 @@ def _numpy_state() -> dict:
 
 
 def _env_generator(env):
+    """The env's own ``torch.Generator`` (the factored POMDP's), read from the instance itself: a batched
+    simulator env (``SerialEnv``) forwards unknown attributes to its workers, which never hold one."""
     base = getattr(env, "base_env", env)
-    return getattr(base, "generator", None) if isinstance(getattr(base, "generator", None), torch.Generator) else None
+    generator = vars(base).get("generator")
+    return generator if isinstance(generator, torch.Generator) else None
 
 
 def rng_state(env=None) -> dict:
