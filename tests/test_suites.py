@@ -287,9 +287,7 @@ def test_rng_state_of_a_simulator_env_reseeds_instead_of_reading_a_generator():
     from mist_torchrl.checkpoint import rng_state, set_rng_state
 
     env = make_env("dmc", task="cartpole-swingup", num_envs=2, seed=0)
-    try:
-        state = rng_state(env)  # a SerialEnv forwards attribute lookups to its workers: none has a generator
-        assert state["env"] is None
-        set_rng_state(state, env, reseed=5)
-    finally:
-        env.close()
+    env.rollout(3)
+    set_rng_state(rng_state(env), env, reseed=5)  # no generator: re-seeded
+    env.close()  # the recipe's last checkpoint comes after the collector has closed the env: a closed
+    assert rng_state(env)["env"] is None  # SerialEnv's attribute forwarding recursed on a generator lookup
