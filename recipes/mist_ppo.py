@@ -108,8 +108,6 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     logger = build_logger(cfg, run_dir)
 
     frames, updates, metrics = 0, 0, {}
-    eval_every = cfg.eval.every or c.total_frames
-    next_eval = eval_every
     collector = Collector(train_env, actor, frames_per_batch=c.frames_per_batch, total_frames=c.total_frames,
                           policy_device=device, env_device="cpu", storing_device=device)
     pbar = tqdm(total=c.total_frames, unit="frame", disable=not cfg.logger.progress, dynamic_ncols=True)
@@ -131,23 +129,12 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                     updates += 1
             collector.update_policy_weights_()
             metrics = {k: v.item() for k, v in terms.items() if k.startswith("loss_") or k == "entropy"}
-            reward = data["next", keys.REWARD].mean().item()
-            if logger is not None:
-                logger.log_scalar("train/reward", reward, step=frames)
-                for k, v in metrics.items():
-                    logger.log_scalar(f"train/{k}", v, step=frames)
-            if frames >= next_eval or frames >= c.total_frames:
-                run.evaluate(actor, frames, logger)
-                next_eval += eval_every
-            history = run.history["eval_return"]
-            pbar.set_postfix({"upd": updates, "reward": f"{reward:.3f}",
-                              **({"eval": f"{history[-1]:.1f}"} if history else {})}, refresh=False)
-            pbar.update(data.numel())
+            run.after_batch(data, frames=frames, updates=updates, metrics=metrics, actor=actor, logger=logger,
+                            pbar=pbar)
     finally:
         collector.shutdown()
         pbar.close()
-    if not run.history["frames"] or run.history["frames"][-1] != frames:
-        run.evaluate(actor, frames, logger)
+    run.final_eval(actor, frames, logger)
     return run.finish(recipe="mist_ppo", run_dir=run_dir, frames=frames, updates=updates,
                       wall=time.perf_counter() - start, metrics=metrics)
 

@@ -45,7 +45,6 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SACLoss, SoftUpdate
 
-from mist_torchrl import keys
 from mist_torchrl.policies import mlp_actor, mlp_qvalue
 from mist_torchrl.training import seed_everything
 
@@ -96,8 +95,6 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     logger = build_logger(cfg, run_dir)
 
     frames, updates, owed, metrics = 0, 0, 0.0, {}
-    eval_every = cfg.eval.every or c.total_frames
-    next_eval = eval_every
     collector = Collector(train_env, actor, frames_per_batch=c.frames_per_batch, total_frames=c.total_frames,
                           init_random_frames=c.init_random_frames, policy_device=device, env_device="cpu",
                           storing_device=device)
@@ -119,23 +116,12 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 if updates:
                     metrics = {k: v.item() for k, v in terms.items() if k.startswith("loss_") or k == "alpha"}
                 collector.update_policy_weights_()
-            reward = data["next", keys.REWARD].mean().item()
-            if logger is not None:
-                logger.log_scalar("train/reward", reward, step=frames)
-                for k, v in metrics.items():
-                    logger.log_scalar(f"train/{k}", v, step=frames)
-            if frames >= next_eval or frames >= c.total_frames:
-                run.evaluate(actor, frames, logger)
-                next_eval += eval_every
-            history = run.history["eval_return"]
-            pbar.set_postfix({"upd": updates, "reward": f"{reward:.3f}",
-                              **({"eval": f"{history[-1]:.1f}"} if history else {})}, refresh=False)
-            pbar.update(data.numel())
+            run.after_batch(data, frames=frames, updates=updates, metrics=metrics, actor=actor, logger=logger,
+                            pbar=pbar)
     finally:
         collector.shutdown()
         pbar.close()
-    if not run.history["frames"] or run.history["frames"][-1] != frames:
-        run.evaluate(actor, frames, logger)
+    run.final_eval(actor, frames, logger)
     return run.finish(recipe="mist_sac", run_dir=run_dir, frames=frames, updates=updates,
                       wall=time.perf_counter() - start, metrics=metrics)
 

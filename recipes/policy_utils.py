@@ -11,13 +11,13 @@ from mist_dreamer_utils import (
     build_env,
     check_writable_file,
     need,
-    number,
     positive_int,
     validate_env,
 )
 from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import RenameTransform, VecNorm
 
+from mist_torchrl import keys
 from mist_torchrl.agent import load_agent
 from mist_torchrl.checkpoint import resolve_checkpoint
 from mist_torchrl.evaluation import OraclePolicy, average_return, evaluate_episodes
@@ -120,6 +120,8 @@ class PolicyRun:
                                       max_steps=self.info.episode_length, seed=self.eval_seed)
                        if self.info.suite == "factored" else None)
         self.history = {"frames": [], "eval_return": [], "eval_success_rate": []}
+        self.eval_every = cfg.eval.every or c.total_frames
+        self.next_eval = self.eval_every
 
     def _run(self, policy) -> dict:
         return evaluate_episodes(self.eval_env, policy, max_steps=self.info.episode_length, seed=self.eval_seed)
@@ -135,6 +137,26 @@ class PolicyRun:
             if result["success_rate"] is not None:
                 logger.log_scalar("eval/success_rate", result["success_rate"], step=frames)
         return result
+
+    def after_batch(self, data, *, frames: int, updates: int, metrics: dict, actor, logger, pbar) -> None:
+        """Log the batch's reward and the latest loss terms, evaluate when due, move the progress bar."""
+        reward = data["next", keys.REWARD].mean().item()
+        if logger is not None:
+            logger.log_scalar("train/reward", reward, step=frames)
+            for k, v in metrics.items():
+                logger.log_scalar(f"train/{k}", v, step=frames)
+        if frames >= self.next_eval or frames >= self.cfg.collector.total_frames:
+            self.evaluate(actor, frames, logger)
+            self.next_eval += self.eval_every
+        history = self.history["eval_return"]
+        pbar.set_postfix({"upd": updates, "reward": f"{reward:.3f}",
+                          **({"eval": f"{history[-1]:.1f}"} if history else {})}, refresh=False)
+        pbar.update(data.numel())
+
+    def final_eval(self, actor, frames: int, logger=None) -> None:
+        """Evaluate at ``frames`` unless the last batch already did."""
+        if not self.history["frames"] or self.history["frames"][-1] != frames:
+            self.evaluate(actor, frames, logger)
 
     def finish(self, *, recipe: str, run_dir: Path, frames: int, updates: int, wall: float, metrics: dict) -> dict:
         """Write the result JSON (``eval.out``) and the curve, print the summary; return the result."""
@@ -185,5 +207,5 @@ class PolicyRun:
         return result
 
 
-__all__ = ["EVAL_SEED_OFFSET", "INPUTS", "POLICY_OBS", "PolicyRun", "load_world_model", "number", "policy_env",
+__all__ = ["EVAL_SEED_OFFSET", "INPUTS", "POLICY_OBS", "PolicyRun", "load_world_model", "policy_env",
            "validate_policy_config"]
