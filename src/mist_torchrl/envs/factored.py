@@ -14,6 +14,10 @@ TorchRL): ``distance`` gives ``-sqrt(sum_pairs (a - b)^2)``, ``target`` gives
 Observations mix all factors: a fixed random two-layer tanh network
 (``obs.kind: vector``) or one coloured Gaussian blob per factor, moving along a
 fixed random track of a ``size x size`` RGB image (``obs.kind: pixels``).
+A hidden factor (``observed: false``) enters that map as 0 (its blob is not drawn)
+except while all of its ``reveal`` conditions hold on the current factors and the
+step's action (see :attr:`FactoredPOMDPEnv.revealed`): the probing scaffolds
+``probe_mass`` and ``probe_switch``, where random actions rarely show it.
 
 Ground truth is written under ``"state_factors"`` (the agent never reads it);
 :attr:`FactoredPOMDPEnv.mist_factors` is the true MIST set (Definition 1).
@@ -46,7 +50,7 @@ class FactoredPOMDPEnv(EnvBase):
         spec (str, Path, dict or FactoredSpec): the spec (see
             :mod:`mist_torchrl.envs.spec`); a string is a YAML path or a
             built-in name (``"default"``, ``"pixels"``, ``"pair_reach"``,
-            ``"pair_lamp"``).
+            ``"pair_lamp"``, the probing scaffolds ``"probe_mass"``, ``"probe_switch"``, ...).
 
     Keyword Args:
         num_envs (int): batch size ``N``. Default: 1.
@@ -161,6 +165,18 @@ class FactoredPOMDPEnv(EnvBase):
             pair_b=pair_b,
             targets=targets,
         )
+        # Reveal gates of hidden factors: condition c reads column source[c] of [factors, action] and belongs to
+        # factor owner[c]; a hidden factor shows while all of its conditions hold (never without conditions).
+        conditions = [(j, spec.index(src) if not src.startswith("action:") else F + int(src[7:]), lo, hi)
+                      for j, f in enumerate(spec.factors) for src, lo, hi in f.reveal]
+        maps["observed"] = torch.tensor([f.observed for f in spec.factors])
+        maps["reveal_owner"] = torch.zeros(len(conditions), F)
+        for c, (j, _, _, _) in enumerate(conditions):
+            maps["reveal_owner"][c, j] = 1.0
+        maps["reveal_source"] = torch.tensor([c[1] for c in conditions], dtype=torch.long)
+        maps["reveal_low"] = torch.tensor([c[2] for c in conditions])
+        maps["reveal_high"] = torch.tensor([c[3] for c in conditions])
+        maps["has_reveal"] = maps["reveal_owner"].sum(0) > 0
         if spec.obs_kind == "vector":
             maps["obs_w1"] = torch.randn(F, _HIDDEN, generator=g) * (2.0 / math.sqrt(F))
             maps["obs_b1"] = torch.randn(_HIDDEN, generator=g) * 0.5
@@ -214,9 +230,29 @@ class FactoredPOMDPEnv(EnvBase):
             diff = factors[..., m["reward_index"]] - m["targets"]
         return -diff.square().sum(-1, keepdim=True).add(1e-12).sqrt()
 
-    def observe(self, factors: torch.Tensor) -> torch.Tensor:
-        """Observation of factors ``[..., F]`` (no observation noise)."""
+    def revealed(self, factors: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        """Boolean ``[..., F]``: which factors show in the observation of ``factors`` reached by ``action``
+        (``None``, as at reset: no action condition holds). Observed factors always show; a hidden one
+        while all of its ``reveal`` conditions hold."""
         m = self._maps
+        shown = m["observed"].expand(factors.shape)
+        if m["reveal_source"].numel() == 0:
+            return shown
+        if action is None:
+            action = torch.full((*factors.shape[:-1], self.spec_.action_dim), float("nan"), device=factors.device)
+        value = torch.cat([factors, action.to(factors.dtype).clamp(-1, 1)], -1)[..., m["reveal_source"]]
+        failed = ~((value >= m["reveal_low"]) & (value <= m["reveal_high"]))  # NaN (no action) fails
+        return shown | (m["has_reveal"] & (failed.to(factors.dtype) @ m["reveal_owner"] == 0))
+
+    def observe(self, factors: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        """Observation of factors ``[..., F]`` reached by ``action`` (no observation noise); hidden factors
+        enter as 0 unless :meth:`revealed`."""
+        m = self._maps
+        gate = None
+        if self.spec_.hidden_factors:
+            gate = self.revealed(factors, action).to(factors.dtype)
+            if self.spec_.obs_kind == "vector":
+                factors = factors * gate
         if self.spec_.obs_kind == "vector":
             return torch.tanh(factors @ m["obs_w1"] + m["obs_b1"]) @ m["obs_w2"]
         position = (factors + 1.0) / 2.0
@@ -224,11 +260,13 @@ class FactoredPOMDPEnv(EnvBase):
         grid = m["grid"]
         bump_y = torch.exp(-(grid - centre[..., 1:2]).square() / (2 * _BLOB_SIGMA**2))  # [..., F, S]
         bump_x = torch.exp(-(grid - centre[..., 0:1]).square() / (2 * _BLOB_SIGMA**2))
+        if gate is not None:
+            bump_y = bump_y * gate.unsqueeze(-1)
         image = torch.einsum("...fy,...fx,fc->...cyx", bump_y, bump_x, m["colour"]).clamp(0.0, 1.0)
         return image
 
-    def _observation(self, factors: torch.Tensor) -> torch.Tensor:
-        obs = self.observe(factors)
+    def _observation(self, factors: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        obs = self.observe(factors, action)
         if self.spec_.obs_noise_std > 0:
             obs = obs + self.spec_.obs_noise_std * torch.randn(obs.shape, generator=self.generator, device=self.device)
         if self.spec_.obs_kind == "pixels":
@@ -278,7 +316,7 @@ class FactoredPOMDPEnv(EnvBase):
         truncated = (self._steps >= self.spec_.episode_length).unsqueeze(-1)
         return TensorDict(
             {
-                self.obs_key: self._observation(self._factors),
+                self.obs_key: self._observation(self._factors, action),
                 keys.STATE_FACTORS: self._factors.clone(),
                 keys.REWARD: self.reward_fn(self._factors),
                 "done": truncated,
@@ -288,6 +326,20 @@ class FactoredPOMDPEnv(EnvBase):
             batch_size=self.batch_size,
             device=self.device,
         )
+
+    def sim_state(self) -> dict:
+        """The hidden state of the episodes in flight (factor values, step counts, the generator), for a
+        checkpoint that continues them exactly (:func:`mist_torchrl.checkpoint.collector_state`)."""
+        return {"factors": self._factors.clone(), "steps": self._steps.clone(), "generator": self.generator.get_state()}
+
+    def load_sim_state(self, state: Mapping) -> None:
+        """Restore :meth:`sim_state`; the batch size must match the one it was taken at."""
+        if tuple(state["factors"].shape) != tuple(self._factors.shape):
+            raise ValueError(f"sim_state holds factors of shape {tuple(state['factors'].shape)}; this env has "
+                             f"{tuple(self._factors.shape)} (num_envs x factors)")
+        self._factors = state["factors"].to(self.device).clone()
+        self._steps = state["steps"].to(self.device).clone()
+        self.generator.set_state(state["generator"])
 
     def _set_seed(self, seed: int | None) -> None:
         self.generator.manual_seed(0 if seed is None else int(seed))

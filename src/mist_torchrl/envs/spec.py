@@ -22,6 +22,20 @@ Optional per-factor fields: ``static`` (constant within an episode, redrawn at
 reset), ``noise_std`` (transition noise, default 0.01), ``step`` (largest move
 per step for factors that are their own parent, default 0.1), ``init``
 (``[low, high]`` range drawn at reset, inside ``[-1, 1]``, default ``[-1, 1]``).
+
+Hidden factors (probing scaffolds): ``observed: false`` leaves a factor out of the
+observation (its input to the observation map is 0); ``reveal`` then lets it show
+only while every listed condition holds, each a ``[low, high]`` interval on another
+factor's current value or on one action dimension of the step (action conditions
+never hold at reset)::
+
+    mass_a: {parents: [mass_a], static: true, observed: false,
+             reveal: {lift: [0.0, 1.0], agent_x: [0.0, 1.0]}}   # shows while lifted on the right
+    wiring: {parents: [wiring], static: true, observed: false,
+             reveal: {switch: [0.0, 1.0], "action:2": [0.5, 1.0]}}
+
+A hidden factor without ``reveal`` never shows. Both fields default to today's
+behaviour (observed, no gate), so specs without them are unchanged.
 """
 
 from __future__ import annotations
@@ -47,7 +61,7 @@ __all__ = [
 _OBS_KINDS = ("vector", "pixels")
 _REWARD_KINDS = ("distance", "target")
 _TOP_FIELDS = ("action_dim", "obs", "episode_length", "factors", "reward_parents", "reward", "seed", "name")
-_FACTOR_FIELDS = ("parents", "static", "noise_std", "step", "init")
+_FACTOR_FIELDS = ("parents", "static", "noise_std", "step", "init", "observed", "reveal")
 
 
 class SpecError(ValueError):
@@ -65,6 +79,10 @@ class FactorSpec:
     noise_std: float = 0.01
     step: float = 0.1
     init: tuple[float, float] = (-1.0, 1.0)
+    observed: bool = True
+    reveal: tuple[tuple[str, float, float], ...] = ()
+    """Conditions ``(parent, low, high)`` that must all hold for a hidden factor to show; ``parent`` is a
+    factor name or ``"action:<i>"``."""
 
 
 @dataclass(frozen=True)
@@ -99,6 +117,11 @@ class FactoredSpec:
     def parents_of(self, name: str) -> tuple[str, ...]:
         """Factor parents of ``name`` (actions left out)."""
         return self.factors[self.index(name)].factor_parents
+
+    @property
+    def hidden_factors(self) -> tuple[str, ...]:
+        """Factors left out of the observation (``observed: false``), in factor order."""
+        return tuple(f.name for f in self.factors if not f.observed)
 
     @property
     def mist_factors(self) -> tuple[str, ...]:
@@ -145,6 +168,30 @@ def _as_float(value: Any, field_name: str, minimum: float, *, strict: bool = Fal
     if value < minimum or (strict and value == minimum):
         _fail(field_name, f"expected a number {'>' if strict else '>='} {minimum}, got {value}")
     return value
+
+
+def _reveal(raw: Any, where: str, name: str, observed: bool, names: list[str],
+            action_dim: int) -> tuple[tuple[str, float, float], ...]:
+    """The ``reveal`` conditions of factor ``name`` as ``((parent, low, high), ...)``."""
+    if raw is None:
+        return ()
+    if observed:
+        _fail(where, "only a hidden factor (observed: false) can have reveal conditions; an observed factor always shows")
+    valid = [n for n in names if n != name] + [f"action:{i}" for i in range(action_dim)]
+    if not isinstance(raw, Mapping) or not raw:
+        _fail(where, f"expected a non-empty mapping like {{switch: [0.5, 1.0]}} over {', '.join(valid)}, got {raw!r}")
+    out = []
+    for key, interval in raw.items():
+        if key not in valid:
+            _fail(f"{where}.{key}", f"unknown condition; valid: {', '.join(valid)} (a factor cannot reveal itself)")
+        if not isinstance(interval, (list, tuple)) or len(interval) != 2:
+            _fail(f"{where}.{key}", f"expected [low, high], got {interval!r}")
+        lo = _as_float(interval[0], f"{where}.{key}[0]", -1.0)
+        hi = _as_float(interval[1], f"{where}.{key}[1]", -1.0)
+        if not lo <= hi <= 1.0:
+            _fail(f"{where}.{key}", f"expected -1 <= low <= high <= 1, got {list(interval)}")
+        out.append((str(key), lo, hi))
+    return tuple(out)
 
 
 def _read(spec: str | Path | Mapping) -> tuple[dict, str]:
@@ -253,9 +300,15 @@ def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
         hi = _as_float(init[1], f"{where}.init[1]", -1.0)
         if not lo <= hi <= 1.0:
             _fail(f"{where}.init", f"expected -1 <= low <= high <= 1, got {list(init)}")
+        observed = entry.get("observed", True)
+        if not isinstance(observed, bool):
+            _fail(f"{where}.observed", f"expected true or false, got {observed!r}")
+        reveal = _reveal(entry.get("reveal"), f"{where}.reveal", n, observed, names, action_dim)
         factors.append(
             FactorSpec(
                 name=n,
+                observed=observed,
+                reveal=reveal,
                 factor_parents=tuple(factor_parents),
                 action_parents=tuple(action_parents),
                 static=static,
