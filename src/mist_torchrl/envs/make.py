@@ -106,6 +106,7 @@ def make_env(
     render: Mapping | None = None,
     max_episode_steps: int | None = None,
     parallel: bool = False,
+    batched: bool = False,
     suite_kwargs: Mapping | None = None,
     transforms: list | tuple = (),
 ) -> TransformedEnv:
@@ -127,6 +128,9 @@ def make_env(
             ``fast`` turns shadows and multisampling off (3-6x faster dm_control pixels on software EGL).
         max_episode_steps: cap episodes (``StepCounter`` truncation) below the suite's own length.
         parallel: simulator suites: one process per env (``ParallelEnv``) instead of ``SerialEnv``.
+        batched: dmc only: one env that steps every simulator per call
+            (:class:`~mist_torchrl.envs.dmc_batched.BatchedDMControlEnv`) instead of ``SerialEnv``; the
+            same values for the same seeds, less TorchRL bookkeeping per env.
         suite_kwargs: extra keyword arguments of the suite's worker factory (e.g. robosuite's
             ``probe_variant``).
         transforms: more TorchRL transforms (e.g. :class:`DistractorTransform`), applied before
@@ -170,10 +174,19 @@ def make_env(
         for key, name in (("width", "width"), ("height", "height"), ("fast", "fast_render"), ("camera", "camera")):
             if render.get(key) is not None:
                 options[name] = render[key]
-        creator = _WorkerCreator(factory, canonical_task(suite, task), options)
-        batched = (ParallelEnv if parallel else SerialEnv)(num_envs, creator, device=device)
-        info = creator.info  # the batched env built one worker in this process for its metadata
-        env = TransformedEnv(batched)
+        if batched:
+            if suite != "dmc":
+                raise ValueError(f"batched=True is for suite 'dmc' only, got {suite!r}")
+            if parallel:
+                raise ValueError("batched=True and parallel=True exclude each other: pick one")
+            from mist_torchrl.envs.dmc_batched import make_dmc_batched
+
+            base, info = make_dmc_batched(task, num_envs=num_envs, **{**options, "device": device})
+        else:
+            creator = _WorkerCreator(factory, canonical_task(suite, task), options)
+            base = (ParallelEnv if parallel else SerialEnv)(num_envs, creator, device=device)
+            info = creator.info  # the batched env built one worker in this process for its metadata
+        env = TransformedEnv(base)
         length = info.episode_length
         if max_episode_steps is not None:
             if max_episode_steps < 1:

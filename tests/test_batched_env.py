@@ -1,0 +1,145 @@
+"""``env.batched=true`` for ``env=dmc``: :class:`BatchedDMControlEnv` against the default path.
+
+The default path is ``SerialEnv`` over one ``DMControlWrapper`` per env. The batched env must give
+the same specs and, for the same seeds and actions, the same values of every key: through
+``rollout``, partial resets, simulator errors and the recipe's collector with its policy.
+"""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from mist_torchrl import keys
+from mist_torchrl.envs import make_env
+
+pytestmark = pytest.mark.dmc
+
+
+def _pair(**kwargs):
+    opts = {"task": "cheetah-run", "num_envs": 3, "seed": 3, **kwargs}
+    return make_env("dmc", batched=False, **opts), make_env("dmc", batched=True, **opts)
+
+
+def _assert_same(a, b):
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        assert a[key].dtype == b[key].dtype, key
+        assert torch.equal(a[key], b[key]), key
+
+
+@pytest.mark.parametrize("from_pixels", [False, True], ids=["states", "pixels"])
+def test_specs_and_values_match_the_serial_path(from_pixels):
+    serial, batched = _pair(from_pixels=from_pixels, max_episode_steps=6)
+    check_env_specs(batched)
+    for name in ("observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec", "full_state_spec"):
+        assert getattr(serial, name) == getattr(batched, name), name
+    assert serial.suite_info == batched.suite_info
+    out = []
+    for env in (serial, batched):
+        env.set_seed(3)  # check_env_specs moved the batched env's tasks on
+        torch.manual_seed(1)
+        out.append(env.rollout(14 if not from_pixels else 7, break_when_any_done=False))  # crosses episode ends
+    _assert_same(*out)
+    assert out[1]["next", "done"].any() and out[1]["next", keys.REWARD].abs().sum() > 0
+    assert out[1]["next", keys.STATE_FACTORS].shape[-1] == len(batched.suite_info.factor_names)
+    serial.close(), batched.close()
+
+
+@pytest.mark.parametrize("action_repeat", [1, 3])
+def test_action_repeat_and_seed_chain_match(action_repeat):
+    serial, batched = _pair(action_repeat=action_repeat)
+    assert serial.set_seed(11) == batched.set_seed(11)  # the same next seed of TorchRL's chain
+    out = []
+    for env in (serial, batched):
+        torch.manual_seed(2)
+        out.append(env.rollout(5))
+    _assert_same(*out)
+    # Different envs of the batch got different seeds: their first observations differ.
+    first = out[1][keys.OBSERVATION][:, 0]
+    assert not torch.equal(first[0], first[1])
+
+
+def test_partial_reset_resets_only_the_flagged_envs():
+    serial, batched = _pair()
+    outs = []
+    for env in (serial, batched):
+        torch.manual_seed(4)
+        td = env.reset()
+        td = env.rand_step(td)
+        td = env.step_mdp(td)
+        before = td[keys.STATE_FACTORS].clone()
+        reset = TensorDict({"_reset": torch.tensor([[True], [False], [True]])}, [3])
+        after = env.reset(reset.update(td.exclude("_reset")))
+        assert torch.equal(after[keys.STATE_FACTORS][1], before[1])  # env 1 kept its episode
+        assert not torch.equal(after[keys.STATE_FACTORS][0], before[0])
+        outs.append(after)
+    _assert_same(*outs)
+
+
+def test_physics_error_ends_only_that_episode(monkeypatch):
+    from dm_control.rl.control import PhysicsError
+
+    serial, batched = _pair()
+    sims = {"serial": serial.base_env._envs[1]._env, "batched": batched.base_env._envs[1]}
+    outs = []
+    for name, env in (("serial", serial), ("batched", batched)):
+        torch.manual_seed(5)
+        td = env.reset()
+        td = env.step_mdp(env.rand_step(td))
+        monkeypatch.setattr(sims[name], "step", lambda action: (_ for _ in ()).throw(PhysicsError("bad qacc")))
+        out = env.rand_step(td)
+        monkeypatch.undo()
+        nxt = out["next"]
+        assert nxt[keys.SIM_ERROR].squeeze(-1).tolist() == [False, True, False]
+        assert nxt["done"][1] and nxt["truncated"][1] and not nxt["terminated"][1] and nxt[keys.REWARD][1] == 0
+        assert torch.equal(nxt[keys.STATE_FACTORS][1], td[keys.STATE_FACTORS][1])  # the previous observation
+        outs.append(out)
+    _assert_same(*outs)
+    assert batched.base_env.sim_errors == 1
+
+
+def test_recipe_collector_with_its_policy_matches():
+    """The recipe's env (primer included) and DreamerV3 policy through TorchRL's Collector."""
+    from hydra import compose, initialize_config_dir
+    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_collector, build_env
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        base = ["env=dmc", "device=cpu", "collector.num_envs=2", "collector.frames_per_batch=40",
+                "collector.init_random_frames=40", "collector.total_frames=80", "env.max_episode_steps=15"]
+        cfgs = {b: compose("config", overrides=[*base, f"env.batched={str(b).lower()}"]) for b in (False, True)}
+    batches = []
+    for cfg in cfgs.values():
+        torch.manual_seed(0)
+        parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
+        env = build_env(cfg, num_envs=2, seed=0, parts=parts)
+        collector = build_collector(cfg, env, parts.policy, torch.device("cpu"), frames_done=0)
+        batches.append(torch.cat(list(collector), dim=1))  # random frames, then the policy
+        collector.shutdown()
+    _assert_same(*batches)
+    assert batches[0]["next", "done"].any()
+
+
+def test_refusals():
+    with pytest.raises(ValueError, match="batched=True is for suite 'dmc' only"):
+        make_env("metaworld", task="door-open", batched=True)
+    with pytest.raises(ValueError, match="exclude each other"):
+        make_env("dmc", task="cheetah-run", batched=True, parallel=True)
+
+
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("env.batched=maybe", "env.batched='maybe' is out of range: valid choices: true, false"),
+        ("env.batched=true env.parallel=true", "env.batched=True is out of range: env.parallel=true runs one process"),
+    ],
+)
+def test_bad_switch_named_before_compute(override, expected):
+    from hydra import compose, initialize_config_dir
+    from mist_dreamer_utils import CONFIG_DIR, ConfigError, validate_config
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=["env=dmc", *override.split()])
+    with pytest.raises(ConfigError) as err:
+        validate_config(cfg)
+    assert expected in str(err.value)
