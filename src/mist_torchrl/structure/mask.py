@@ -183,10 +183,14 @@ class GatedMask(nn.Module):
         into ``scale`` and ``shift``.
         """
         tracked = (self.b_gate, self.r_mag, self.b_mag, self.active, self.closed)
-        stamp = tuple((p._version, p.data_ptr()) for p in tracked + ((self.weight,) if self.projected else ()))
+        tracked += (self.weight,) if self.projected else ()
+        # Keyed on the weights' values, not their version counters: a weight sync into shared memory (TorchRL's
+        # SharedMemWeightSyncScheme, a collector worker reading the learner's weights) writes them from another
+        # process, which bumps no version counter here.
         cached = self.__dict__.get("_coefficients")
-        if cached is not None and cached[0] == stamp:
+        if cached is not None and all(torch.equal(p, seen) for p, seen in zip(tracked, cached[0])):
             return cached[1]
+        stamp = tuple(p.detach().clone() for p in tracked)
         with torch.no_grad():
             bias = self._folded_bias()
             scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
