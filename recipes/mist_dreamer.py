@@ -103,7 +103,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     if cfg.optim.compile:
         compile_workarounds()
     schedule = DreamerV3UpdateRatio(cfg.optim.train_ratio / (B * T))
-    replay_buffer = build_replay_buffer(cfg)
+    replay_buffer = build_replay_buffer(cfg, obs_key=info.obs_key, episode_length=episode_length, run_dir=run_dir)
     counters = {"frames": 0, "updates": 0, "wall_time_s": 0.0, "sim_errors": 0}
     history: dict = {"frames": [], "eval_return": []}
     logger_state = None

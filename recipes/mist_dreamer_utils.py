@@ -315,6 +315,8 @@ def validate_config(cfg: DictConfig) -> None:
             need(OmegaConf.select(cfg, key) % cfg.networks.num_blocks == 0, key, OmegaConf.select(cfg, key),
                   f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks} with independent blocks")
     rb, c = cfg.replay_buffer, cfg.collector
+    for key in ("replay_buffer.memmap", "replay_buffer.pixels_once"):
+        need(isinstance(OmegaConf.select(cfg, key), bool), key, OmegaConf.select(cfg, key), "valid choices: true, false")
     need(rb.size >= rb.batch_size * rb.seq_len, "replay_buffer.size", rb.size,
           "must hold at least batch_size * seq_len transitions")
     need(rb.size >= c.num_envs * rb.seq_len, "replay_buffer.size", rb.size,
@@ -554,9 +556,18 @@ def build_optimizer(cfg: DictConfig, parts, optimizer_class=None) -> torch.optim
     return optimizer_class(groups, lr=cfg.optim.lr, agc=cfg.optim.agc, warmup_steps=cfg.optim.warmup_steps)
 
 
-def build_replay_buffer(cfg: DictConfig) -> ReplayBuffer:
+def build_replay_buffer(cfg: DictConfig, *, obs_key: str | None = None, episode_length: int | None = None,
+                        run_dir: Path | None = None) -> ReplayBuffer:
+    """The ``[num_envs, time]`` sequence buffer; pixel frames stored once (``replay_buffer.pixels_once``, when
+    ``obs_key`` is ``"pixels"``), in memmap files under ``<run_dir>/replay_memmap`` (``replay_buffer.memmap``)."""
     rb = cfg.replay_buffer
-    return sequence_replay_buffer(size=rb.size, batch_size=rb.batch_size, seq_len=rb.seq_len)
+    memmap = rb.get("memmap", False)
+    if memmap and run_dir is None:
+        raise ValueError("replay_buffer.memmap=true needs the run folder (run_dir) to write its files in")
+    shared = keys.PIXELS if rb.get("pixels_once", False) and obs_key == keys.PIXELS else None
+    return sequence_replay_buffer(size=rb.size, batch_size=rb.batch_size, seq_len=rb.seq_len, shared_obs_key=shared,
+                                  episode_length=episode_length,
+                                  memmap_dir=Path(run_dir) / "replay_memmap" if memmap else None)
 
 
 def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frames_done: int) -> Collector:

@@ -55,6 +55,8 @@ replay_buffer:
   size: 200000          # transitions kept
   batch_size: 16        # sequences per update
   seq_len: 16           # steps per sequence
+  pixels_once: true     # pixel runs: each frame stored once, not as pixels and next pixels (samples are unchanged)
+  memmap: false         # true: storage and frames in memory-mapped files under <run dir>/replay_memmap, not RAM
 
 optim:
   model_lr: 3.0e-3      # world model (encoder, RSSM, decoder, reward and continuation heads)
