@@ -64,7 +64,13 @@ def _spec(cfg: DictConfig):
 
 
 def _probe_factors(cfg: DictConfig, spec) -> list[str]:
-    return list(spec.factor_names) if cfg.mist.factors == "all" else list(cfg.mist.factors)
+    """The factors mist intervenes on to score skills: ``all``, ``hidden`` (the spec's hidden factors, what a
+    probing scaffold is built to show) or a list."""
+    if cfg.mist.factors == "all":
+        return list(spec.factor_names)
+    if cfg.mist.factors == "hidden":
+        return list(spec.hidden_factors)
+    return list(cfg.mist.factors)
 
 
 def budget_split(cfg: DictConfig, spec) -> dict[str, int]:
@@ -127,13 +133,21 @@ def validate_probing_config(cfg: DictConfig) -> None:
          f"no env row would reach world_model.seq_len={seq_len} steps: at least {b.num_envs * seq_len}")
     need(cfg.probe.steps <= spec.episode_length, "probe.steps", cfg.probe.steps,
          f"valid 1..{spec.episode_length} (one episode of factored/{spec.name})")
+    need(cfg.probe.init in probing.PROBE_INITS, "probe.init", cfg.probe.init,
+         f"valid choices: {', '.join(probing.PROBE_INITS)}")
     need(cfg.mist.library in probing.SKILL_LIBRARIES, "mist.library", cfg.mist.library,
          f"valid choices: {', '.join(probing.SKILL_LIBRARIES)}")
     number(cfg, "mist.probing_fraction", 0.0, 1.0, open_low=True)
+    need(cfg.mist.segment_at in probing.SEGMENT_AT, "mist.segment_at", cfg.mist.segment_at,
+         f"valid choices: {', '.join(probing.SEGMENT_AT)}")
     factors = cfg.mist.factors
-    if factors != "all":
+    if factors == "hidden":
+        need(len(spec.hidden_factors) > 0, "mist.factors", factors,
+             f"factored/{spec.name} has no hidden factors (observed: false); use all or a list of "
+             f"{', '.join(spec.factor_names)}")
+    elif factors != "all":
         need(isinstance(factors, ListConfig) and len(factors) > 0, "mist.factors", factors,
-             f"all, or a list of factors of factored/{spec.name}: {', '.join(spec.factor_names)}")
+             f"all, hidden, or a list of factors of factored/{spec.name}: {', '.join(spec.factor_names)}")
         for f in factors:
             need(f in spec.factor_names, "mist.factors", f,
                  f"unknown factor; valid factors of factored/{spec.name}: {', '.join(spec.factor_names)}")
@@ -269,19 +283,25 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             segments = probing.intervention_segments(
                 train_env, library.actor, lambda z: library.make_env(train_env, z), candidates, factors,
                 factor_names=names, ranges=ranges, length=m.rollout_length, segment_length=m.segment_length,
-                data=data, keep=keep, progress=pbar)
+                segment_at=m.segment_at, data=data, keep=keep, progress=pbar)
             scores, sep = probing.score_skills(segments, encoder_dim=m.encoder_dim, hidden=m.encoder_hidden,
                                                updates=m.encoder_updates, lr=m.encoder_lr, seed=cfg.seed)
             order = torch.argsort(scores)
             skills = candidates[order[:m.keep]]
             probing.collect(library.make_env(train_env, skills), library.actor, split["probing"],
                             frames_per_batch=b.frames_per_batch, data=data, keep=keep, progress=pbar)
+            scored = len(first_data.batches) + len(candidates) * len(factors)  # one batch per scoring rollout set
+            for part, batches in (("scoring", data.batches[len(first_data.batches):scored]),
+                                  ("kept_skills", data.batches[scored:])):
+                stats[f"revealed_fraction_{part}"] = probing.revealed_fraction(probe_env.base_env,
+                                                                               probing.ExplorationData(batches))
             stats.update(sep, candidate_scores=[round(float(x), 4) for x in scores],
                          kept=[int(i) for i in order[:m.keep]], phase_frames=split)
         pbar.close()
         if data.frames != b.frames:
             raise RuntimeError(f"{method} collected {data.frames} env steps, not budget.frames={b.frames}")
         explore_s = time.perf_counter() - t0
+        stats["revealed_fraction"] = probing.revealed_fraction(probe_env.base_env, data)
         if library is not None:
             cover_skill_env = library.make_env(cover_env, skills)
             roll = probing.rollout_policy(cover_skill_env, library.actor, spec.episode_length)
@@ -299,7 +319,8 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         pbar.close()
         wm_s = time.perf_counter() - t0 - explore_s
         results[method] = probing.probe_world_model(parts, probe_env, steps=cfg.probe.steps, seed=cfg.seed,
-                                                    probe_steps=cfg.probe.fit_steps, device=device)
+                                                    probe_steps=cfg.probe.fit_steps, init=cfg.probe.init,
+                                                    device=device)
         skill_stats[method] = stats
         phases[method] = {"explore_s": round(explore_s, 1), "world_model_s": round(wm_s, 1),
                           "probe_s": round(time.perf_counter() - t0 - explore_s - wm_s, 1),
@@ -308,7 +329,8 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     payload = {**results, "skill_stats": skill_stats, "timing": phases,
                "setup": {"env": f"factored/{spec.name}", "seed": cfg.seed, "frames_per_method": b.frames,
                          "world_model_updates": w.updates, "controllable_factors": list(controllable),
-                         "probe": {"episodes": cfg.probe.episodes, "steps": cfg.probe.steps},
+                         "probe": {"episodes": cfg.probe.episodes, "steps": cfg.probe.steps,
+                                   "init": cfg.probe.init, "hidden_factors": list(spec.hidden_factors)},
                          "wall_time_s": round(time.perf_counter() - start, 1)}}
     if cfg.out is not None:
         write_json(cfg.out, payload)

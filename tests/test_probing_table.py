@@ -37,7 +37,9 @@ def debug_table(tmp_path_factory):
 
 def test_debug_table_has_every_method_and_factor(debug_table):
     table, stdout = debug_table
-    names = list(load_spec("default").factor_names)
+    assert table["setup"]["env"] == "factored/probe_mass" and table["setup"]["probe"]["init"] == "uniform"
+    assert table["setup"]["probe"]["hidden_factors"] == ["mass_a", "mass_b"]
+    names = list(load_spec("probe_mass").factor_names)  # the default scaffold
     for method in METHODS:
         row = table[method]
         assert sorted(row) == sorted([*names, "average"])
@@ -70,6 +72,9 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
     ("budget.frames=2500", "budget.frames=2500 is out of range: must be a multiple of budget.frames_per_batch=200"),
     ("budget.num_envs=3 budget.frames_per_batch=201 budget.frames=2412", "budget.num_envs=3 is out of range: mist needs"),
     ("budget.framez=10", "unknown config key 'budget.framez'"),
+    ("probe.init=box", "probe.init='box' is out of range: valid choices: env, uniform"),
+    ("mist.segment_at=middle", "mist.segment_at='middle' is out of range: valid choices: start, end"),
+    ("env.task=default", "mist.factors='lift' is out of range: unknown factor; valid factors of factored/default"),
     ("preset=huge", "unknown preset 'huge'; valid choices for preset: debug, default"),
 ])
 def test_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
@@ -115,7 +120,7 @@ def test_debug_table_writes_the_generic_exploration_baselines(tmp_path):
                "budget.frames=1600", "world_model.updates=30", "probe.fit_steps=50")
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = json.loads(out.read_text())
-    names = list(load_spec("default").factor_names)
+    names = list(load_spec("probe_mass").factor_names)  # the default scaffold
     for method in methods:
         assert sorted(table[method]) == sorted([*names, "average"])
         assert all(math.isfinite(v) for v in table[method].values())
@@ -124,3 +129,35 @@ def test_debug_table_writes_the_generic_exploration_baselines(tmp_path):
     p2e = table["skill_stats"]["plan2explore"]
     assert p2e["sac_updates"] > 0 and p2e["plan2explore_disagreement"] > 0 and p2e["coverage"] > 0
     assert set(table["timing"]) == set(methods)
+
+
+def test_segments_cut_at_the_rollouts_end_and_probe_starts_uniform():
+    """``segment_at="end"`` takes the last k + 1 observations of each intervention rollout; ``init="uniform"``
+    probe resets set every factor on [-1, 1] (lift too, which the scaffold's own reset keeps below -0.8)."""
+    from mist_torchrl.exploration import probing
+
+    env = FactoredPOMDPEnv("probe_mass", num_envs=4, seed=0)
+    names = env.factor_names
+    def reseed():
+        torch.manual_seed(0)
+        env.set_seed(0)
+
+    reseed()
+    kwargs = dict(factor_names=names, ranges={"lift": (-1.0, 1.0)}, length=6, segment_length=2)
+    skills = torch.eye(2)[:1]
+    starts = probing.intervention_segments(env, None, lambda z: env, skills, ["lift"], **kwargs)
+    reseed()
+    ends = probing.intervention_segments(env, None, lambda z: env, skills, ["lift"], segment_at="end", **kwargs)
+    reseed()
+    values = torch.tensor([-0.5, 0.5, -0.5, 0.5])
+    reset = env.reset_with({"lift": values})
+    roll = env.rollout(6, tensordict=reset, auto_reset=False)
+    obs = torch.cat([roll["observation"][:, :1], roll["next", "observation"]], 1)
+    assert torch.allclose(starts["segments", "anchor"][0, 0], obs[:, :3])
+    assert torch.allclose(ends["segments", "anchor"][0, 0], obs[:, -3:])
+    with pytest.raises(ValueError, match="segment_at"):
+        probing.intervention_segments(env, None, lambda z: env, skills, ["lift"], segment_at="middle", **kwargs)
+    many = FactoredPOMDPEnv("probe_mass", num_envs=256, seed=0)
+    td = many.reset(probing.uniform_factor_reset(256, many.spec_.num_factors))
+    lift = td["state_factors"][:, names.index("lift")]
+    assert lift.min() < -0.8 and lift.max() > 0.8 and (many.reset()["state_factors"][:, 1] <= -0.8).all()

@@ -8,6 +8,8 @@ defaults:
   - _self_
   - preset: default
 
+env:
+  task: probe_mass      # the probing scaffold (hidden masses shown only when lifted); default / probe_switch / ...
 seed: 0
 device: auto            # auto | cpu | cuda
 methods: [random, diayn, metra, mist]  # any of random, diayn, metra, mist, plan2explore, curious_replay
@@ -37,9 +39,10 @@ mist:
   probing_fraction: 0.1 # share of budget.frames for the probing phase (paper: 10%); the library trains on the rest
   candidates: 3         # skills drawn from the prior and scored by segment separability
   keep: 1               # best-scoring skills that collect the rest of the probing phase
-  factors: all          # factors intervened on for the score: all | a list of factor names
-  rollout_length: 16    # steps of each intervention rollout (stored for the world model too)
+  factors: hidden       # factors intervened on for the score: all | hidden (the spec's hidden ones) | a list
+  rollout_length: 48    # steps of each intervention rollout (stored for the world model too)
   segment_length: 8     # k of o_{t:t+k}
+  segment_at: end       # cut o_{t:t+k} at the rollout's start (t = 0) | end (t = rollout_length - k)
   encoder_dim: 32
   encoder_hidden: 256
   encoder_updates: 200
@@ -84,7 +87,9 @@ loss:                   # DreamerV3 loss settings the world model is built with 
   slow_critic_tau: 0.02
 
 probe:
-  episodes: 64          # fresh random-action episodes from random factor configurations
+  init: uniform         # probe episodes start from every factor uniform on [-1, 1] | env (the spec's own reset draw)
+  episodes: 256         # fresh random-action episodes from random factor configurations (static hidden
+                        # factors: one value per episode, so 64 gave probes that swing by +-0.5)
   steps: 200            # steps per probe episode
   fit_steps: 1500       # probe MLP (2 layers, 128 hidden) Adam steps; 40% of episodes fit, 60% held out
 

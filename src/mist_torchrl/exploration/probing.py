@@ -30,7 +30,8 @@ loss scores skills but does not update the skill policy; Plan2Explore's ensemble
 and predicts the next one (not the world model's ``[state, belief]``).
 
 Probing: fresh rollouts under uniform random actions from random factor configurations (the env's own
-reset draw), the trained world model's posterior over each whole rollout (``[posterior class
+reset draw, or every factor uniform on ``[-1, 1]``: the probing scaffolds ``probe_mass`` / ``probe_switch``
+start their gate factor away from where the hidden factor shows, so only the second probes it), the trained world model's posterior over each whole rollout (``[posterior class
 probabilities, belief]``, as :func:`~mist_torchrl.report.structure_report`), and
 :func:`~mist_torchrl.probes.probe_r2` (two-layer MLP, 128 hidden, 40% of the episodes fitted, 60% held out).
 """
@@ -64,6 +65,8 @@ from mist_torchrl.replay import TRAJ_KEY, replay_keys
 
 __all__ = [
     "METHODS",
+    "PROBE_INITS",
+    "SEGMENT_AT",
     "SKILL_INPUT",
     "SKILL_LIBRARIES",
     "DisagreementExplorer",
@@ -77,9 +80,11 @@ __all__ = [
     "posterior_features",
     "prior_skills",
     "probe_world_model",
+    "revealed_fraction",
     "rollout_policy",
     "score_skills",
     "train_world_model",
+    "uniform_factor_reset",
 ]
 
 METHODS = ("random", "diayn", "metra", "mist", "plan2explore", "curious_replay")
@@ -350,18 +355,22 @@ def _with_traj_ids(rollout: TensorDictBase) -> TensorDictBase:
 
 def intervention_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tensor], EnvBase], skills: torch.Tensor,
                           factors: Sequence[str], *, factor_names: Sequence[str], ranges: dict,
-                          length: int, segment_length: int, data: ExplorationData | None = None,
-                          keep: Sequence | None = None, progress=None) -> TensorDict:
+                          length: int, segment_length: int, segment_at: str = "start",
+                          data: ExplorationData | None = None, keep: Sequence | None = None,
+                          progress=None) -> TensorDict:
     """Eq. 5's segment sets for every (skill, factor): ``[C, F, 2V]`` anchors with their positives and
     negatives, under ``("segments", ...)``.
 
     For skill ``z`` and factor ``n``, the ``N = 2V`` envs of ``env`` reset with factor ``n`` at ``V`` evenly
     spaced values of its range (twice each: rows ``j`` and ``V + j``), the other factors drawn as usual, and
-    roll ``length`` steps under ``z``. The segment is ``o_{t:t+k}`` (``k + 1`` observations). Each row is an
+    roll ``length`` steps under ``z``. The segment is ``o_{t:t+k}`` (``k + 1`` observations), from the
+    rollout's start (``segment_at="start"``, ``t = 0``) or its end (``"end"``, ``t = length - k``: what a skill
+    shows only after it has acted for a while, such as a mass once the cube is lifted). Each row is an
     anchor; its positive is the other rollout at the same value, its negatives the other rollout's segments
     at the ``V - 1`` other values. The rollouts are appended to ``data`` (each row one trajectory).
     """
     n = env.batch_size[0]
+    check_choice("segment_at", segment_at, SEGMENT_AT)
     if n < 4 or n % 2:
         raise ValueError(f"intervention segments need an even number of envs >= 4, got {n}")
     v = n // 2
@@ -379,7 +388,8 @@ def intervention_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tenso
             mask[:, list(factor_names).index(name)] = True
             reset = TensorDict({(keys.INTERVENTION, "values"): column, (keys.INTERVENTION, "mask"): mask}, [n])
             roll = rollout_policy(tenv, policy, length, reset)
-            obs = torch.cat([roll[keys.OBSERVATION][:, :1], roll["next", keys.OBSERVATION][:, :segment_length]], 1)
+            obs = torch.cat([roll[keys.OBSERVATION][:, :1], roll["next", keys.OBSERVATION]], 1)
+            obs = obs[:, :segment_length + 1] if segment_at == "start" else obs[:, -(segment_length + 1):]
             first, second = obs[:v], obs[v:]
             per_factor[0].append(torch.cat([first, second]))
             per_factor[1].append(torch.cat([second, first]))
@@ -460,12 +470,35 @@ def posterior_features(parts, rollout: TensorDictBase, device: torch.device | st
     return torch.cat([probs, belief], -1).reshape(n * t, -1).cpu()
 
 
+SEGMENT_AT = ("start", "end")
+"""Where :func:`intervention_segments` cuts the segment from each rollout."""
+PROBE_INITS = ("env", "uniform")
+"""Where probe episodes start: the env's own reset draw, or every factor uniform on ``[-1, 1]``."""
+
+
+def uniform_factor_reset(num_envs: int, num_factors: int) -> TensorDict:
+    """A reset tensordict setting every factor of every env uniformly on ``[-1, 1]`` (an intervention on all
+    factors, through ``("intervention", ...)``), from the global RNG."""
+    values = torch.rand(num_envs, num_factors) * 2 - 1
+    mask = torch.ones(num_envs, num_factors, dtype=torch.bool)
+    return TensorDict({(keys.INTERVENTION, "values"): values, (keys.INTERVENTION, "mask"): mask}, [num_envs])
+
+
 def probe_world_model(parts, env: EnvBase, *, steps: int, seed: int = 0, probe_steps: int = 1500,
-                      device: torch.device | str = "cpu") -> dict[str, float]:
+                      init: str = "env", device: torch.device | str = "cpu") -> dict[str, float]:
     """R^2 per factor of the trained world model on fresh random-action rollouts of ``env`` (each row one
-    episode from a random factor configuration), plus ``"average"`` (their mean)."""
+    episode from a random factor configuration: the env's reset draw, ``init="env"``, or every factor
+    uniform on ``[-1, 1]``, ``init="uniform"``, which reaches the states a scaffold's spec starts away
+    from), plus ``"average"`` (their mean)."""
+    check_choice("init", init, PROBE_INITS)
     torch.manual_seed(seed)
-    rollout = rollout_policy(env, None, steps)
+    reset = None
+    if init == "uniform":
+        base = getattr(env, "base_env", env)  # the factored POMDP under the suite's transforms
+        if not hasattr(base, "reset_with"):
+            raise ValueError(f"init='uniform' needs a factored POMDP (reset_with), got {type(base).__name__}")
+        reset = uniform_factor_reset(env.batch_size[0], base.spec_.num_factors)
+    rollout = rollout_policy(env, None, steps, reset)
     features = posterior_features(parts, rollout, device)
     factors = rollout.get(("next", keys.STATE_FACTORS)).reshape(features.shape[0], -1)
     episode = torch.arange(rollout.shape[0]).unsqueeze(-1).expand(rollout.shape[:2]).reshape(-1)
@@ -473,6 +506,24 @@ def probe_world_model(parts, env: EnvBase, *, steps: int, seed: int = 0, probe_s
     r2 = probe_r2(features, factors, names=names, seed=seed, groups=episode, steps=probe_steps)
     r2["average"] = sum(r2[n] for n in names) / len(names)
     return r2
+
+
+@torch.no_grad()
+def revealed_fraction(env, data: ExplorationData) -> dict[str, float]:
+    """Share of the env steps in ``data`` after which each hidden factor of the factored POMDP ``env`` showed
+    in the observation (:meth:`~mist_torchrl.envs.FactoredPOMDPEnv.revealed` on the stored
+    ``("next", "state_factors")`` and ``"action"``): whether a method's data performs the revealing actions.
+    ``{}`` for a spec without hidden factors."""
+    hidden = list(env.spec_.hidden_factors)
+    if not hidden:
+        return {}
+    index = [env.factor_names.index(h) for h in hidden]
+    shown = torch.zeros(len(hidden))
+    for batch in data.batches:
+        factors = batch.get(("next", keys.STATE_FACTORS))[..., :env.spec_.num_factors]
+        shown += env.revealed(factors.to(env.device), batch.get(keys.ACTION).to(env.device))[..., index].reshape(
+            -1, len(hidden)).sum(0).float().cpu()
+    return {h: round(float(v) / max(data.frames, 1), 5) for h, v in zip(hidden, shown)}
 
 
 @torch.no_grad()

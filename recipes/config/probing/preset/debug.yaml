@@ -14,7 +14,7 @@ skills:
 mist:
   probing_fraction: 0.25
   candidates: 2
-  factors: [agent_x, lamp]
+  factors: [lift, mass_a]  # of the default probe_mass scaffold
   rollout_length: 16
   segment_length: 4
   encoder_dim: 8
