@@ -36,6 +36,7 @@ from mist_dreamer_utils import (
     build_logger,
     build_optimizer,
     build_replay_buffer,
+    distributed_collection,
     in_run_folder,
     resolve_checkpoint,
     resolve_device,
@@ -82,9 +83,10 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         return envs.enter_context(closing_env(build_env(cfg, num_envs=num_envs, seed=seed, parts=parts)))
 
     parts = build_agent(cfg, env(1, cfg.seed), device)
-    train_env = env(cfg.collector.num_envs, cfg.seed, parts)
+    # collector.workers > 1 or backend=ray: every worker builds its own envs (build_collector), none here
+    train_env = None if distributed_collection(cfg) else env(cfg.collector.num_envs, cfg.seed, parts)
     eval_env = env(cfg.eval.episodes, cfg.seed + EVAL_SEED_OFFSET, parts)
-    info = train_env.suite_info
+    info = eval_env.suite_info
     episode_length = info.episode_length
     if cfg.replay_buffer.seq_len > episode_length:  # the sampler keeps sequences within one episode
         raise ConfigError(f"replay_buffer.seq_len={cfg.replay_buffer.seq_len} is longer than an episode of "
@@ -177,7 +179,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     metrics = None
     pbar = tqdm(total=total, initial=min(counters["frames"], total), unit="frame", disable=not cfg.logger.progress,
                 dynamic_ncols=True)
-    collector = build_collector(cfg, train_env, parts.policy, device, frames_done=counters["frames"])
+    collector = build_collector(cfg, train_env, parts.policy, device, frames_done=counters["frames"], parts=parts)
     try:
         for data in collector if counters["frames"] < total else []:
             # A resumed collector numbers its trajectories from 0 again: shift them past every stored one, or

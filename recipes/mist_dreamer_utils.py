@@ -123,7 +123,7 @@ def _check_concrete_overrides(overrides, config_dir: Path, config_name: str, val
         base = compose(config_name, overrides=group_overrides)
         for o in overrides:
             key = o.key_or_group
-            if key in groups or key.startswith("hydra."):
+            if key in groups or key.startswith(("hydra.", "hydra/")):  # hydra/launcher=joblib: hydra checks its own
                 continue
             parent, _, leaf = key.rpartition(".")
             node = OmegaConf.select(base, parent) if parent else base
@@ -136,7 +136,7 @@ def _check_concrete_overrides(overrides, config_dir: Path, config_name: str, val
                 added = " (a '+' key is one the recipe never reads)" if o.is_add() or o.is_force_add() else ""
                 raise ConfigError(f"unknown config key {key!r}{added}; valid keys at {where}: {valid}")
         cfg = compose(config_name, overrides=[o.input_line.lstrip("+") for o in overrides
-                                              if not o.key_or_group.startswith("hydra.")])
+                                              if not o.key_or_group.startswith(("hydra.", "hydra/"))])
     GlobalHydra.instance().clear()
     validate(cfg)
     return cfg
@@ -306,6 +306,7 @@ def validate_config(cfg: DictConfig) -> None:
         positive_int(cfg, key)
     need(cfg.collector.frames_per_batch % cfg.collector.num_envs == 0, "collector.frames_per_batch",
           cfg.collector.frames_per_batch, f"must be a multiple of collector.num_envs={cfg.collector.num_envs}")
+    validate_collector(cfg)
     need(cfg.networks.rnn_hidden_dim % cfg.networks.num_blocks == 0, "networks.rnn_hidden_dim",
           cfg.networks.rnn_hidden_dim, f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks}")
     need(isinstance(cfg.networks.independent_blocks, bool), "networks.independent_blocks",
@@ -353,6 +354,46 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.resume is not None:
         if not Path(str(cfg.resume)).exists():
             raise ConfigError(f"resume={str(cfg.resume)!r}: no such checkpoint folder")
+
+
+COLLECTOR_BACKENDS = ("local", "ray")
+
+
+def distributed_collection(cfg: DictConfig) -> bool:
+    """Whether the recipe collects in worker processes (``collector.workers > 1`` or ``collector.backend=ray``)
+    rather than with one ``Collector`` in the learner's process (the default)."""
+    return cfg.collector.workers > 1 or cfg.collector.backend == "ray"
+
+
+def validate_collector(cfg: DictConfig) -> None:
+    """Check ``collector.workers``, ``backend``, ``sync`` and ``ray_address``; raise :class:`ConfigError`."""
+    c = cfg.collector
+    positive_int(cfg, "collector.workers")
+    need(c.num_envs % c.workers == 0, "collector.workers", c.workers,
+         f"each worker steps collector.num_envs / workers envs: it must divide collector.num_envs={c.num_envs}")
+    need(c.backend in COLLECTOR_BACKENDS, "collector.backend", c.backend,
+         f"valid choices: {', '.join(COLLECTOR_BACKENDS)}")
+    need(isinstance(c.sync, bool), "collector.sync", c.sync, "valid choices: true, false")
+    if not c.sync:
+        # An async collector hands over one worker's [num_envs / workers, time] batch at a time, in arrival
+        # order; the replay storage is one [env row, time] ring with a single time cursor, so each batch would
+        # be written after another worker's in the same rows and every trajectory cut at every batch boundary.
+        raise ConfigError("collector.sync=false is not supported: an async collector yields one worker's batch "
+                          "at a time, and the [num_envs, time] replay storage would interleave the workers' "
+                          "batches along time, cutting every trajectory at each batch (no sequence could span "
+                          "two batches); valid choices: true")
+    if c.ray_address is not None:
+        need(isinstance(c.ray_address, str) and c.ray_address.strip() != "", "collector.ray_address",
+             c.ray_address, "null (start a local Ray cluster) or a Ray address (auto, host:port, ray://host:port)")
+        need(c.backend == "ray", "collector.ray_address", c.ray_address, "applies to collector.backend=ray only")
+    if c.backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ConfigError("collector.backend=ray needs the package ray: pip install -e '.[scale]'") from None
+    if distributed_collection(cfg) and OmegaConf.select(cfg, "env.parallel", default=False):
+        raise ConfigError("env.parallel=true with collector.workers > 1 or collector.backend=ray: the workers "
+                          "already run in processes of their own; use one or the other")
 
 
 def run_cli(argv: list[str], **kwargs) -> None:
@@ -570,20 +611,93 @@ def build_replay_buffer(cfg: DictConfig, *, obs_key: str | None = None, episode_
                                   memmap_dir=Path(run_dir) / "replay_memmap" if memmap else None)
 
 
-def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frames_done: int) -> Collector:
+class WorkerEnv:
+    """Picklable constructor of one collector worker's env: :func:`build_env` with ``num_envs`` envs from
+    ``seed`` (env ``i`` gets ``seed + i``) and the policy's recurrent-state primer (``state_dim`` /
+    ``belief_dim``). Each worker of a ``MultiSyncCollector`` or a ``RayCollector`` calls it in its own
+    process, so no env crosses a process boundary."""
+
+    def __init__(self, cfg: DictConfig, *, num_envs: int, seed: int, state_dim: int, belief_dim: int):
+        self.cfg, self.num_envs, self.seed = cfg, num_envs, seed
+        self.state_dim, self.belief_dim = state_dim, belief_dim
+
+    def __call__(self):
+        from types import SimpleNamespace
+
+        # Called in the worker's own process: seed its torch RNG (the policy's exploration noise). A spawned
+        # worker starts from torch's default seed, so without this every worker would draw the same noise.
+        torch.manual_seed(self.seed)
+        dims = SimpleNamespace(state_dim=self.state_dim, belief_dim=self.belief_dim)
+        return build_env(self.cfg, num_envs=self.num_envs, seed=self.seed, parts=dims)
+
+
+def worker_envs(cfg: DictConfig, *, seed: int, state_dim: int, belief_dim: int) -> list[WorkerEnv]:
+    """One :class:`WorkerEnv` per ``collector.workers``; worker ``w`` steps envs ``w * k .. (w + 1) * k - 1``
+    of the single-process run (``k = num_envs / workers``, same seeds)."""
+    k = cfg.collector.num_envs // cfg.collector.workers
+    return [WorkerEnv(cfg, num_envs=k, seed=seed + w * k, state_dim=state_dim, belief_dim=belief_dim)
+            for w in range(cfg.collector.workers)]
+
+
+def merge_worker_rows(data):
+    """A ``RayCollector`` batch ``[workers, k, time]`` as ``[workers * k, time]`` env rows (what the replay
+    storage takes). Each remote collector numbers its trajectories from 0, so worker ``w``'s id ``i``
+    becomes ``i * workers + w``: unique across workers, increasing within each."""
+    workers = data.shape[0]
+    traj = data.get(("collector", "traj_ids"))
+    offset = torch.arange(workers, device=traj.device).view(workers, *([1] * (traj.ndim - 1)))
+    data.set(("collector", "traj_ids"), traj * workers + offset)
+    if any(name is not None for name in data.names):  # the remote batches carry a "time" dim name
+        data = data.rename(*([None] * data.batch_dims))
+    return data.reshape(-1, *data.shape[2:])
+
+
+def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frames_done: int, parts=None):
+    """The recipe's collector over ``policy``.
+
+    ``collector.workers=1``, ``backend=local`` (the default): one TorchRL ``Collector`` over ``env`` in this
+    process. Otherwise (``parts``: the agent, for the recurrent-state sizes; ``env`` is unused):
+    ``collector.workers`` processes, each building its own env of ``num_envs / workers`` envs
+    (:class:`WorkerEnv`): TorchRL's ``MultiSyncCollector`` (``backend=local``, batches concatenated along the
+    env dim) or ``RayCollector`` (``backend=ray``; a local Ray cluster is started when
+    ``collector.ray_address`` is null). Either yields ``[num_envs, time]`` batches with unique trajectory ids
+    and syncs ``policy``'s weights (the MIST mask, a registered submodule of the actor, included) to every
+    worker before each batch, so each batch is collected with the weights of the updates before it.
+    A resumed run (``frames_done > 0``) re-seeds the workers' envs with ``seed + frames_done``.
+    """
     c = cfg.collector
     remaining = c.total_frames - frames_done
-    return Collector(
-        env,
-        policy,
+    common = dict(
         frames_per_batch=c.frames_per_batch,
         total_frames=max(remaining, c.frames_per_batch),
         init_random_frames=max(0, c.init_random_frames - frames_done),
-        policy_device=device,
-        env_device="cpu",
-        storing_device="cpu",
         exploration_type=ExplorationType.RANDOM,
     )
+    if not distributed_collection(cfg):
+        return Collector(env, policy, policy_device=device, env_device="cpu", storing_device="cpu", **common)
+    seed = cfg.seed + frames_done if frames_done else cfg.seed
+    env_fns = worker_envs(cfg, seed=seed, state_dim=parts.state_dim, belief_dim=parts.belief_dim)
+    if c.backend == "local":
+        from torchrl.collectors import MultiSyncCollector
+
+        return MultiSyncCollector(env_fns, policy, policy_device=device, env_device="cpu", storing_device="cpu",
+                                  cat_results=0, update_at_each_batch=True, use_buffers=True, **common)
+    import ray.cloudpickle
+    from torchrl.collectors.distributed import RayCollector
+
+    # The env constructors live in this recipe module, which a Ray worker cannot import (it is not a package):
+    # pickle it by value so that a worker needs only the installed package, on any node.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray_init = {"address": c.ray_address, "ignore_reinit_error": True}
+    if c.ray_address is None:
+        # A local cluster with a CPU slot per worker on any machine. Worker logs stay in Ray's log folder (each
+        # remote collector prints its whole policy at start); a worker's error still reaches this process.
+        ray_init.update(num_cpus=max(c.workers, os.cpu_count() or 1), include_dashboard=False, log_to_driver=False)
+    collector = RayCollector(env_fns, policy, sync=True, update_after_each_batch=True, postproc=merge_worker_rows,
+                             ray_init_config=ray_init, remote_configs={"num_cpus": 1, "num_gpus": 0},
+                             policy_device="cpu", env_device="cpu", storing_device="cpu", **common)
+    collector.update_policy_weights_()  # the first sync (RayWeightSyncScheme connects lazily)
+    return collector
 
 
 def build_logger(cfg: DictConfig, run_dir: Path, state_dict=None):

@@ -50,6 +50,11 @@ collector:
   num_envs: 8           # parallel envs in the (batched) training env
   frames_per_batch: 400 # env steps per collector batch
   init_random_frames: 2000
+  workers: 1            # collector processes; 1: one Collector in the learner's process (default); N > 1: N workers,
+                        # each building its own env of num_envs / N envs (TorchRL MultiSyncCollector or RayCollector)
+  backend: local        # local: MultiSyncCollector (processes on this machine) | ray: TorchRL's RayCollector
+  sync: true            # true only: every batch holds one [num_envs / N, time] block per worker (see README, Scale-out)
+  ray_address: null     # backend=ray: null starts a local Ray cluster; else an existing one's address (auto, ray://host:10001)
 
 replay_buffer:
   size: 200000          # transitions kept

@@ -1,0 +1,108 @@
+"""Env steps/s of the recipe's collector with 1, 2 and 4 workers, in processes and on Ray.
+
+For each env (``--envs``: the built-in factored POMDP and DMControl cheetah-run states by default) and
+each worker count (``--workers``), the collector ``mist_dreamer.py`` builds (``build_collector``) at the
+recipe's default sizes (``collector.num_envs=8``, ``frames_per_batch=400``) runs the recipe's DreamerV3
+policy (MIST on, random exploration, CPU) with
+
+* ``local``: one TorchRL ``Collector`` in this process for 1 worker (the recipe's default), a
+  ``MultiSyncCollector`` of N processes for N > 1;
+* ``ray``: TorchRL's ``RayCollector`` with N remote collectors on a local Ray cluster (started once).
+
+Each worker steps ``num_envs / N`` envs. ``steps_per_s`` is env steps over the wall time of
+``--batches`` batches after one warm-up batch (worker start-up and the first batch are in
+``startup_s``), with no learner updates in between. One JSON object, with ``cpu_count``
+(``os.cpu_count()``): with fewer cores than workers the workers share them.
+
+    MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/collector_scaling.py [--envs factored,dmc]
+        [--workers 1,2,4] [--backends local,ray] [--batches 10] [overrides ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+from hydra import compose, initialize_config_dir  # noqa: E402
+from mist_dreamer_utils import CONFIG_DIR, build_agent, build_collector, build_env, validate_config  # noqa: E402
+
+ENVS = {"factored": ["env=factored"], "dmc": ["env=dmc", "env.task=cheetah-run"]}
+
+
+def measure(cfg, batches: int) -> dict:
+    device = torch.device("cpu")
+    torch.manual_seed(0)
+    probe = build_env(cfg, num_envs=1, seed=cfg.seed)
+    parts = build_agent(cfg, probe, device)
+    probe.close()
+    local = cfg.collector.workers == 1 and cfg.collector.backend == "local"
+    env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=cfg.seed, parts=parts) if local else None
+    start = time.perf_counter()
+    collector = build_collector(cfg, env, parts.policy, device, frames_done=0, parts=parts)
+    frames, shape = 0, None
+    try:
+        it = iter(collector)
+        shape = list(next(it).shape)  # start-up and the first batch
+        startup = time.perf_counter() - start
+        start = time.perf_counter()
+        for _ in range(batches):
+            frames += next(it).numel()
+        elapsed = time.perf_counter() - start
+    finally:
+        collector.shutdown()
+        if env is not None:
+            env.close()
+    return {"steps_per_s": round(frames / elapsed, 1), "frames": frames, "seconds": round(elapsed, 3),
+            "startup_s": round(startup, 2), "batch_shape": shape}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", default="factored,dmc")
+    parser.add_argument("--workers", default="1,2,4")
+    parser.add_argument("--backends", default="local,ray")
+    parser.add_argument("--batches", type=int, default=10)
+    parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. collector.num_envs=16")
+    args = parser.parse_args()
+    backends = args.backends.split(",")
+    if "ray" in backends:
+        import ray
+
+        # One local cluster for every Ray measurement, with a CPU slot per worker even on a small machine.
+        ray.init(num_cpus=max(max(int(w) for w in args.workers.split(",")), os.cpu_count() or 1),
+                 include_dashboard=False, log_to_driver=False)
+    rows = []
+    for name in args.envs.split(","):
+        for backend in backends:
+            for workers in (int(w) for w in args.workers.split(",")):
+                with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+                    cfg = compose("config", overrides=[*ENVS[name], *args.overrides, f"collector.workers={workers}",
+                                                       f"collector.backend={backend}",
+                                                       "collector.init_random_frames=0", "device=cpu"])
+                validate_config(cfg)
+                row = {"env": name, "task": cfg.env.task, "backend": backend, "workers": workers,
+                       "num_envs": cfg.collector.num_envs, "frames_per_batch": cfg.collector.frames_per_batch,
+                       **measure(cfg, args.batches)}
+                print(json.dumps(row), file=sys.stderr, flush=True)
+                rows.append(row)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    by_key = {(r["env"], r["backend"], r["workers"]): r["steps_per_s"] for r in rows}
+    speedup = {f"{env}/{backend}/{workers}": round(rate / by_key[(env, backend, 1)], 3)
+               for (env, backend, workers), rate in by_key.items() if (env, backend, 1) in by_key}
+    print(json.dumps({"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+                      "commit": commit.stdout.strip() or None, "batches": args.batches, "results": rows,
+                      "speedup_vs_1_worker": speedup}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
