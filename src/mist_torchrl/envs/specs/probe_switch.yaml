@@ -1,7 +1,7 @@
 # Probing scaffold: a lamp whose hidden wiring (left out of the observation) shows only while the switch is
 # up (switch >= -0.4) and the press button is held (action:2 >= 0, half of uniform random steps).
 # The switch starts down and moves slowly: uniform random actions random-walk it and rarely get it up
-# within an episode, while a skill that holds the switch action gets there in about 25 steps and then
+# within an episode, while a skill that holds the switch action gets there in about 33 steps and then
 # presses. True MIST set: agent_x, agent_y.
 action_dim: 3
 obs: {kind: vector, dim: 32}
