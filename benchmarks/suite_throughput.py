@@ -15,13 +15,17 @@ DMControl adds ``torchrl_dmcontrolenv_states``: TorchRL's own ``DMControlEnv`` (
 the number the issue compares with raw dm_control.
 
 ``collector``: a TorchRL ``Collector`` at the recipe's default settings (``env=<suite>``:
-``collector.num_envs`` envs in a ``SerialEnv``, ``frames_per_batch``, the suite's action repeat)
-driven by the recipe's DreamerV3 policy (``dreamer_policy``) and by random actions
-(``random_policy``), in agent steps/s and simulator steps/s (x action repeat), next to the raw
-simulator rate (``fraction_of_raw`` = simulator steps/s through the collector / raw steps/s).
+``collector.num_envs`` envs, ``frames_per_batch``, the suite's action repeat) driven by the recipe's
+DreamerV3 policy (``dreamer_policy``) and by random actions (``random_policy``), in agent steps/s and
+simulator steps/s (x action repeat), next to the raw simulator rate (``fraction_of_raw`` = simulator
+steps/s through the collector / raw steps/s); medians of ``--repeats`` interleaved rounds, one per
+variant of the env (DMControl: ``serial``, the ``SerialEnv`` path, and ``batched``, ``env.batched=true``).
 
     MUJOCO_GL=egl python benchmarks/suite_throughput.py [--suites dmc,metaworld,kitchen,robosuite]
-        [--seconds 3] [--no-collector] [--profile]
+        [--seconds 3] [--repeats 3] [--no-collector] [--profile] [--profile-collector]
+
+``--profile-collector`` adds ``collector_profile``: cProfile of the recipe's collector with its policy
+(policy / env step / collector shares, own time by package, top functions), per env variant.
 
 ``--profile`` adds ``profile``: where a TorchRL step on DMControl states goes (cProfile of TorchRL's
 ``DMControlEnv``, the project's worker and ``make_env``: microseconds per step by call site, own
@@ -35,6 +39,7 @@ import cProfile
 import json
 import os
 import pstats
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -198,8 +203,20 @@ def measure_suite(suite: str, seconds: float) -> dict:
     return {k: (round(v, 1) if isinstance(v, float) else v) for k, v in out.items()}
 
 
-def measure_collector(suite: str, batches: int, raw_states: float) -> dict:
-    """The recipe's Collector at its default settings for ``env=<suite>``."""
+#: Env variants measured per suite: name -> recipe overrides.
+VARIANTS = {"dmc": {"serial": ["env.batched=false"], "batched": ["env.batched=true"]}}
+
+
+def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3) -> dict:
+    """The recipe's Collector at its default settings for ``env=<suite>``, medians of ``repeats`` rounds.
+
+    Each round measures the raw simulator, then every env variant (``VARIANTS``: DMControl's
+    ``SerialEnv`` path and ``env.batched=true``) with the recipe's policy (``dreamer_policy``: the
+    one-module :class:`DreamerCollectionPolicy`), with the same networks as TorchRL's
+    ``TensorDictSequential`` (``dreamer_policy_sequence``, the policy before it) and with random actions,
+    interleaved, so slow phases of a shared machine touch all of them alike. ``fraction_of_raw`` is the
+    median over rounds of (simulator steps/s through the collector) / (raw steps/s of the same round).
+    """
     sys.path.insert(0, str(ROOT / "recipes"))
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -207,29 +224,54 @@ def measure_collector(suite: str, batches: int, raw_states: float) -> dict:
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
 
+    from mist_torchrl.world_model.dreamer import policy_sequence
+
+    variants = VARIANTS.get(suite, {"default": []})
+    cfgs = {}
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose("config", overrides=[f"env={suite}", f"env.task={TASKS[suite]}", "device=cpu"])
+        for name, overrides in variants.items():
+            cfgs[name] = compose("config", overrides=[f"env={suite}", f"env.task={TASKS[suite]}", "device=cpu",
+                                                      *overrides])
     GlobalHydra.instance().clear()
     device = torch.device("cpu")
-    parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), device)
-    env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts)
-    fpb = cfg.collector.frames_per_batch
-    result = {"num_envs": cfg.collector.num_envs, "frames_per_batch": fpb, "action_repeat": cfg.env.action_repeat}
-    for name, random_frames in (("dreamer_policy", 0), ("random_policy", fpb * (batches + 1))):
-        collector = Collector(env, parts.policy, frames_per_batch=fpb, total_frames=fpb * (batches + 1),
-                              init_random_frames=random_frames, exploration_type=ExplorationType.RANDOM,
-                              policy_device=device, env_device="cpu", storing_device="cpu")
-        it = iter(collector)
-        next(it)  # warm-up batch
-        start = time.perf_counter()
-        for _ in range(batches):
-            next(it)
-        frames_per_s = batches * fpb / (time.perf_counter() - start)
-        collector.shutdown()
-        sim = frames_per_s * cfg.env.action_repeat
-        result[name] = {"agent_steps_per_s": round(frames_per_s, 1), "sim_steps_per_s": round(sim, 1),
-                        "fraction_of_raw": round(sim / raw_states, 3)}
+    first = next(iter(cfgs.values()))
+    torch.manual_seed(0)
+    parts = build_agent(first, build_env(first, num_envs=1, seed=0), device)  # one agent for every variant
+    policies = {"dreamer_policy": (parts.policy, 0),
+                "dreamer_policy_sequence": (policy_sequence(encoder=parts.encoder, posterior=parts.posterior_net,
+                                                            actor=parts.actor, prior=parts.prior_net,
+                                                            obs_key=parts.obs_key), 0)}
+    envs = {name: build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts) for name, cfg in cfgs.items()}
+    fpb, repeat = first.collector.frames_per_batch, first.env.action_repeat
+    policies["random_policy"] = (parts.policy, fpb * (batches + 1))  # init_random_frames: random actions throughout
+    result = {"num_envs": first.collector.num_envs, "frames_per_batch": fpb, "action_repeat": repeat,
+              "repeats": repeats, "raw_states_runs": []}
+    runs: dict = {}
+    for _ in range(repeats):
+        raw = _rate(RAW[suite](False), seconds)
+        result["raw_states_runs"].append(round(raw, 1))
+        for name, env in envs.items():
+            for label, (policy, random_frames) in policies.items():
+                collector = Collector(env, policy, frames_per_batch=fpb, total_frames=fpb * (batches + 1),
+                                      init_random_frames=random_frames, exploration_type=ExplorationType.RANDOM,
+                                      policy_device=device, env_device="cpu", storing_device="cpu")
+                it = iter(collector)
+                next(it)  # warm-up batch
+                start = time.perf_counter()
+                for _ in range(batches):
+                    next(it)
+                rate = batches * fpb / (time.perf_counter() - start)
+                collector.shutdown()
+                runs.setdefault(name, {}).setdefault(label, []).append((rate, rate * repeat / raw))
+    result["raw_states"] = round(statistics.median(result["raw_states_runs"]), 1)
+    for name, by_policy in runs.items():
+        for label, pairs in by_policy.items():
+            agent = statistics.median(r for r, _ in pairs)
+            result.setdefault(name, {})[label] = {
+                "agent_steps_per_s": round(agent, 1), "sim_steps_per_s": round(agent * repeat, 1),
+                "fraction_of_raw": round(statistics.median(f for _, f in pairs), 3),
+                "fraction_of_raw_runs": [round(f, 3) for _, f in pairs]}
     return result
 
 
@@ -305,13 +347,79 @@ def profile_dmc(steps: int = 3000) -> dict:
     return out
 
 
+def profile_collector(suite: str, overrides: list[str], batches: int = 4) -> dict:
+    """Where the recipe's collector (its default settings, the recipe's policy) spends a batch: cProfile.
+
+    ``us_per_agent_step``: unprofiled; ``profiled_share``: cumulative time of the policy's forward, of the
+    env's step (``step_and_maybe_reset``: simulators, the TorchRL wrapper, the transforms) and the rest
+    (the collector's own bookkeeping), as shares of the profiled total; ``own_time_share_by_package``.
+    """
+    import inspect
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from mist_dreamer_utils import build_agent, build_env
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+
+    from mist_torchrl.world_model.dreamer import DreamerCollectionPolicy
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose("config", overrides=[f"env={suite}", f"env.task={TASKS[suite]}", "device=cpu", *overrides])
+    GlobalHydra.instance().clear()
+    device = torch.device("cpu")
+    torch.manual_seed(0)
+    parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), device)
+    env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts)
+    fpb = cfg.collector.frames_per_batch
+    collector = Collector(env, parts.policy, frames_per_batch=fpb, total_frames=fpb * (2 * batches + 1),
+                          exploration_type=ExplorationType.RANDOM, policy_device=device, env_device="cpu",
+                          storing_device="cpu")
+    it = iter(collector)
+    next(it)
+    start = time.perf_counter()
+    for _ in range(batches):
+        next(it)
+    us = (time.perf_counter() - start) / (batches * fpb) * 1e6
+    profiler = cProfile.Profile()
+    profiler.enable()
+    for _ in range(batches):
+        next(it)
+    profiler.disable()
+    collector.shutdown()
+    stats = pstats.Stats(profiler).stats
+    total = sum(v[2] for v in stats.values())
+    line = inspect.getsourcelines(DreamerCollectionPolicy.forward)[1]
+    policy = sum(v[3] for k, v in stats.items() if k[0].endswith("dreamer.py") and k[1] == line)
+    env_step = sum(v[3] for k, v in stats.items() if k[0].endswith(os.path.join("envs", "common.py"))
+                   and k[2] == "step_and_maybe_reset")
+    own = {}
+    for label, pkgs in (("simulator (mujoco, dm_control, dm_env, numpy, metaworld, gymnasium)",
+                         ("dm_control", "mujoco", "dm_env", "numpy", "metaworld", "gymnasium")),
+                        ("torch (python)", ("torch",)), ("tensordict", ("tensordict",)), ("torchrl", ("torchrl",)),
+                        ("mist_torchrl", ("mist_torchrl",))):
+        own[label] = round(sum(v[2] for k, v in stats.items() if any(f"{os.sep}{p}{os.sep}" in k[0] for p in pkgs))
+                           / total, 3)
+    own["other (builtins, torch C calls, importlib)"] = round(1 - sum(own.values()), 3)
+    top = sorted(stats.items(), key=lambda kv: kv[1][2], reverse=True)[:8]
+    return {"overrides": overrides, "us_per_agent_step": round(us, 1),
+            "profiled_share": {"policy": round(policy / total, 3), "env_step": round(env_step / total, 3),
+                               "collector_rest": round(1 - (policy + env_step) / total, 3)},
+            "own_time_share_by_package": own,
+            "top_functions_by_own_time": [f"{Path(k[0]).name}:{k[2]} {v[2] / total:.1%}" for k, v in top]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suites", default="dmc,metaworld,kitchen,robosuite")
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per rate")
     parser.add_argument("--batches", type=int, default=3, help="collector batches measured (after one warm-up)")
+    parser.add_argument("--repeats", type=int, default=3, help="collector rounds (the medians are reported)")
     parser.add_argument("--no-collector", action="store_true")
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--profile-collector", action="store_true", help="cProfile of the recipe's collector per suite")
     args = parser.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     report = {
@@ -326,9 +434,13 @@ def main() -> None:
     for suite in [s for s in args.suites.split(",") if s]:
         report["suites"][suite] = measure_suite(suite, args.seconds)
         if not args.no_collector:
-            report["collector"][suite] = measure_collector(suite, args.batches, report["suites"][suite]["raw_states"])
+            report["collector"][suite] = measure_collector(suite, args.batches, args.seconds, args.repeats)
     if args.profile:
         report["profile"] = profile_dmc()
+    if args.profile_collector:
+        report["collector_profile"] = {
+            suite: [profile_collector(suite, overrides) for overrides in VARIANTS.get(suite, {"default": []}).values()]
+            for suite in args.suites.split(",") if suite}
     print(json.dumps(report, indent=2))
 
 

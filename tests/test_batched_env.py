@@ -5,6 +5,7 @@ the same specs and, for the same seeds and actions, the same values of every key
 ``rollout``, partial resets, simulator errors and the recipe's collector with its policy.
 """
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -143,3 +144,52 @@ def test_bad_switch_named_before_compute(override, expected):
     with pytest.raises(ConfigError) as err:
         validate_config(cfg)
     assert expected in str(err.value)
+
+
+@pytest.mark.parametrize("overrides", [["env=dmc"], ["env=dmc", "mist.enabled=false"], ["env=factored"],
+                                       ["env=factored", "env.task=pixels"]], ids=["dmc-mist", "dmc-plain",
+                                                                                  "factored", "factored-pixels"])
+def test_collection_policy_equals_the_module_sequence(overrides):
+    """DreamerCollectionPolicy (one module) against TorchRL's TensorDictSequential of the same networks."""
+    from hydra import compose, initialize_config_dir
+    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from mist_torchrl.world_model.dreamer import policy_sequence
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[*overrides, "device=cpu"])
+    parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
+    reference = policy_sequence(encoder=parts.encoder, posterior=parts.posterior_net, actor=parts.actor,
+                                prior=parts.prior_net, obs_key=parts.obs_key)
+    # The same keys less "action_log_prob" (the collection policy does not compute it; nothing reads it).
+    assert set(map(str, parts.policy.out_keys)) == set(map(str, reference.out_keys)) - {"_", "action_log_prob"}
+    assert set(parts.policy.in_keys) <= set(reference.in_keys)
+    env = build_env(cfg, num_envs=3, seed=0, parts=parts)
+    td = env.reset()
+    for mode in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+        for step in range(3):
+            outs = []
+            for policy in (reference, parts.policy):
+                torch.manual_seed(step)
+                with torch.no_grad(), set_exploration_type(mode):
+                    outs.append(policy(td.clone()))
+            assert "action_log_prob" in outs[0].keys() and "action_log_prob" not in outs[1].keys()  # noqa: SIM118
+            _assert_same(outs[0].exclude("action_log_prob"), outs[1])
+            td = env.step_mdp(env.step(outs[1]))
+
+
+@pytest.mark.metaworld
+@pytest.mark.parametrize("task", ["door-open", "assembly", "pick-place"])
+def test_metaworld_state_factors_equal_the_simulators_own(task):
+    """Meta-World's state factors, read from the vector its step already built, equal a fresh read."""
+    env = make_env("metaworld", task=task, num_envs=1, seed=0, max_episode_steps=30)
+    worker = env.base_env._envs[0]
+    sim = worker._env.env.unwrapped
+    n = (len(env.suite_info.factor_names) - 7)  # hand xyz + gripper + 7 per object, then the goal
+    td = env.reset()
+    for _ in range(70):  # crosses two resets
+        fresh = np.concatenate([sim._get_curr_obs_combined_no_goal()[: 4 + n], sim._target_pos]).astype(np.float32)
+        assert np.array_equal(td[keys.STATE_FACTORS][0].numpy(), fresh)
+        out, td = env.step_and_maybe_reset(env.rand_action(td))
+    env.close()

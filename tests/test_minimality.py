@@ -100,12 +100,12 @@ def test_a_copied_policy_picks_up_a_mask_update():
     assert any(name.endswith("mask.b_gate") for name in names)  # the policy owns the mask's weights
     worker = copy.deepcopy(parts.policy)  # what a multi-process collector does
     td = TensorDict({"state": torch.rand(5, 16), "belief": torch.rand(5, 16) + 0.5}, [5])
-    before = worker[2].module[0](td.clone())["mist_belief"]
+    before = worker.actor.module[0](td.clone())["mist_belief"]  # the mask module, first in the actor
     assert before.abs().sum() > 0
     with torch.no_grad():
         structure.mask.b_gate.fill_(-10.0)  # close every gate in the learner's mask
     TensorDict.from_module(parts.policy).data.to_module(worker)  # TorchRL's weight sync
-    after = worker[2].module[0](td.clone())["mist_belief"]
+    after = worker.actor.module[0](td.clone())["mist_belief"]
     assert after.abs().sum() == 0
     assert any(k.endswith("mask.b_gate") for k in parts.policy.state_dict())
 

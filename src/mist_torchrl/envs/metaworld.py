@@ -102,8 +102,11 @@ def make_metaworld_worker(
     names += ["goal_x", "goal_y", "goal_z"]
 
     def factors(raw) -> np.ndarray:
-        # Read from the simulator without side effects (``_get_obs`` would advance the frame stack).
-        current = sim._get_curr_obs_combined_no_goal()
+        # Read without side effects (``_get_obs`` would advance the frame stack): Meta-World keeps the unclipped
+        # hand / gripper / object vector it just built for the observation in ``_prev_obs`` (step and reset);
+        # building it again costs about as much as the simulator step (scipy quaternions). After a simulator
+        # exception the step returns an old observation, so the simulator is read then.
+        current = sim._get_curr_obs_combined_no_goal() if sim._did_see_sim_exception else sim._prev_obs
         return np.concatenate([current[: 4 + 7 * num_objects], sim._target_pos])
 
     adapter = SuiteObservation(

@@ -68,8 +68,8 @@ from mist_torchrl.world_model.blocks import (
     split_dependencies,
 )
 
-__all__ = ["DreamerActorNet", "DreamerV3Parts", "FirstObservationPosterior", "LatentPart", "SplitModelLoss",
-           "VectorEncoder", "make_dreamer_v3"]
+__all__ = ["DreamerActorNet", "DreamerCollectionPolicy", "DreamerV3Parts", "FirstObservationPosterior", "KeyedModule",
+           "LatentPart", "SplitModelLoss", "VectorEncoder", "make_dreamer_v3", "policy_sequence"]
 
 
 class LatentPart(nn.Module):
@@ -138,6 +138,89 @@ class DreamerActorNet(nn.Module):
     def forward(self, state: torch.Tensor, belief: torch.Tensor):
         loc, scale = self.backbone(state, belief).split(self.action_dim, -1)
         return loc, (self.max_std - self.min_std) * torch.sigmoid(scale + 2.0) + self.min_std
+
+
+class KeyedModule(TensorDictModuleBase):
+    """``TensorDictModule`` for a network of tensors in, tensors out: reads ``in_keys``, writes ``out_keys``.
+
+    Writes its outputs with ``tensordict.set`` directly: ``TensorDictModule`` passes every output through
+    ``TensorDict.from_any``, which in tensordict 0.14 looks the ``pandas`` package up on the import path
+    (``importlib.util.find_spec``) for each plain tensor when pandas is not installed: 35-65 us per
+    output measured on 2 CPU cores, as much as the actor head itself on 8 envs.
+    """
+
+    def __init__(self, module: nn.Module, *, in_keys: list, out_keys: list):
+        super().__init__()
+        self.module, self.in_keys, self.out_keys = module, list(in_keys), list(out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        outputs = self.module(*(tensordict.get(k) for k in self.in_keys))
+        if isinstance(outputs, torch.Tensor):
+            outputs = (outputs,)
+        for key, value in zip(self.out_keys, outputs, strict=True):
+            tensordict.set(key, value)
+        return tensordict
+
+
+def policy_sequence(*, encoder: nn.Module, posterior: RSSMPosteriorV3, actor: ProbabilisticTensorDictSequential,
+                    prior: RSSMPriorV3, obs_key: str) -> TensorDictSequential:
+    """The collection policy as a ``TensorDictSequential`` of TorchRL modules (one ``TensorDictModule`` per network).
+
+    :class:`DreamerCollectionPolicy` computes the same in one module; this form is kept as its reference
+    (tests compare the two) and as the baseline of ``benchmarks/suite_throughput.py``. It runs the same
+    networks (``actor``'s :class:`KeyedModule` entries become ``TensorDictModule``\ s of their network)
+    and writes ``"action_log_prob"`` when ``actor`` does.
+    """
+    actor = ProbabilisticTensorDictSequential(*(
+        TensorDictModule(m.module, in_keys=m.in_keys, out_keys=m.out_keys) if isinstance(m, KeyedModule) else m
+        for m in actor.module))
+    return TensorDictSequential(
+        TensorDictModule(encoder, in_keys=[obs_key], out_keys=[keys.ENCODED]),
+        TensorDictModule(posterior, in_keys=[keys.BELIEF, keys.ENCODED], out_keys=["_", keys.STATE]),
+        actor,
+        TensorDictModule(prior, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", "_", ("next", keys.BELIEF)]),
+    )
+
+
+class DreamerCollectionPolicy(TensorDictModuleBase):
+    """The recurrent policy that collects and evaluates: ``(obs, belief) -> action, ("next", belief)``.
+
+    ``e = encoder(obs)``, ``z ~ q(belief, e)`` (``"state"``), ``a ~ actor(z, belief)``, then the prior's
+    belief update ``h' = f(z, belief, a)`` (``("next", "belief")``; the prior's own sample is drawn and
+    dropped, as TorchRL's ``RSSMPriorV3`` forward does). The same networks, calls, random draws and output
+    keys as :func:`policy_sequence`, the ``TensorDictSequential`` of one ``TensorDictModule`` per network,
+    in one module: at collection batch sizes (8 envs) those wrappers' key handling cost more than the
+    networks. The actor is a TorchRL ``ProbabilisticTensorDictSequential`` (its modules shared with the
+    actor loss's), run as is, so the exploration type (``set_exploration_type``) decides the action as
+    before; :func:`make_dreamer_v3` gives it one that skips ``"action_log_prob"``.
+
+    Keyword Args:
+        encoder: observation -> embedding.
+        posterior: ``RSSMPosteriorV3``, ``(belief, embedding) -> (logits, state)``.
+        actor: the actor, reading ``"state"`` / ``"belief"`` and writing ``"action"``.
+        prior: ``RSSMPriorV3``, ``(state, belief, action) -> (logits, state, belief)``.
+        obs_key: the observation key.
+    """
+
+    def __init__(self, *, encoder: nn.Module, posterior: RSSMPosteriorV3, actor: ProbabilisticTensorDictSequential,
+                 prior: RSSMPriorV3, obs_key: str):
+        super().__init__()
+        self.encoder, self.posterior, self.actor, self.prior = encoder, posterior, actor, prior
+        self.obs_key = obs_key
+        self.in_keys = [obs_key, keys.BELIEF]
+        self.out_keys = [keys.ENCODED, keys.STATE, *[k for k in actor.out_keys if k != keys.STATE],
+                         ("next", keys.BELIEF)]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        belief = tensordict.get(keys.BELIEF)
+        encoded = self.encoder(tensordict.get(self.obs_key))
+        _, state = self.posterior(belief, encoded)
+        tensordict.set(keys.ENCODED, encoded)
+        tensordict.set(keys.STATE, state)
+        tensordict = self.actor(tensordict)
+        _, _, next_belief = self.prior(state, belief, tensordict.get(keys.ACTION))
+        tensordict.set(("next", keys.BELIEF), next_belief)
+        return tensordict
 
 
 FIRST_POSTERIOR_LOGITS = "first_posterior_logits"
@@ -245,7 +328,7 @@ class DreamerV3Parts:
     """Everything :func:`make_dreamer_v3` builds, by role."""
 
     world_model: TensorDictSequential  # replay slice -> posterior, reconstructions, reward logits
-    policy: TensorDictSequential  # collection/eval policy on real observations (recurrent)
+    policy: DreamerCollectionPolicy  # collection/eval policy on real observations (recurrent)
     actor: ProbabilisticTensorDictSequential  # (state, belief) -> action
     value: TensorDictSequential  # (state, belief) -> state_value
     imagination_env: DreamerEnv
@@ -483,23 +566,27 @@ def make_dreamer_v3(
         value_prefix = [masked_features_module(structure, register=False)]
     else:
         head_keys, actor_prefix, value_prefix = [keys.STATE, keys.BELIEF], [], []
-    actor = ProbabilisticTensorDictSequential(
-        *actor_prefix,
-        TensorDictModule(
-            DreamerActorNet(feat_dim, action_dim, min_std=policy_min_std, max_std=policy_max_std, **mlp),
-            in_keys=head_keys,
-            out_keys=["loc", "scale"],
-        ),
-        ProbabilisticTensorDictModule(
+    actor_params = KeyedModule(
+        DreamerActorNet(feat_dim, action_dim, min_std=policy_min_std, max_std=policy_max_std, **mlp),
+        in_keys=head_keys,
+        out_keys=["loc", "scale"],
+    )
+
+    def action_sampler(log_prob: bool) -> ProbabilisticTensorDictModule:
+        return ProbabilisticTensorDictModule(
             in_keys=["loc", "scale"],
             out_keys=[keys.ACTION],
             default_interaction_type=InteractionType.RANDOM,
             distribution_class=TanhNormal,
             distribution_kwargs={"low": low, "high": high},
-            return_log_prob=True,
-            log_prob_key="action_log_prob",
-        ),
-    )
+            return_log_prob=log_prob,
+            **({"log_prob_key": "action_log_prob"} if log_prob else {}),
+        )
+
+    actor = ProbabilisticTensorDictSequential(*actor_prefix, actor_params, action_sampler(True))
+    # The collection policy's actor: the same modules, without the log-probability nothing reads from
+    # collected data (the actor loss computes its own from the distribution).
+    acting_actor = ProbabilisticTensorDictSequential(*actor_prefix, actor_params, action_sampler(False))
     value = TensorDictSequential(
         *value_prefix,
         TensorDictModule(
@@ -510,12 +597,8 @@ def make_dreamer_v3(
         TensorDictModule(SymExpTwoHot(num_value_bins), in_keys=["state_value_logits"], out_keys=["state_value"]),
     )
 
-    policy = TensorDictSequential(
-        TensorDictModule(encoder, in_keys=[obs_key], out_keys=[keys.ENCODED]),
-        TensorDictModule(posterior_net, in_keys=[keys.BELIEF, keys.ENCODED], out_keys=["_", keys.STATE]),
-        actor,
-        TensorDictModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", "_", nxt(keys.BELIEF)]),
-    )
+    policy = DreamerCollectionPolicy(encoder=encoder, posterior=posterior_net, actor=acting_actor, prior=prior_net,
+                                     obs_key=obs_key)
 
     imagination = WorldModelWrapper(
         TensorDictModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", keys.STATE, keys.BELIEF]),
