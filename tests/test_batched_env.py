@@ -191,5 +191,5 @@ def test_metaworld_state_factors_equal_the_simulators_own(task):
     for _ in range(70):  # crosses two resets
         fresh = np.concatenate([sim._get_curr_obs_combined_no_goal()[: 4 + n], sim._target_pos]).astype(np.float32)
         assert np.array_equal(td[keys.STATE_FACTORS][0].numpy(), fresh)
-        out, td = env.step_and_maybe_reset(env.rand_action(td))
+        _, td = env.step_and_maybe_reset(env.rand_action(td))
     env.close()
