@@ -1,6 +1,7 @@
 """Env steps/s of the recipe's collector with 1, 2 and 4 workers, in processes and on Ray.
 
-For each env (``--envs``: the built-in factored POMDP and DMControl cheetah-run states by default) and
+For each env (``--envs``: the built-in factored POMDP and DMControl cheetah-run states by default; also
+``metaworld``, ``robosuite``, ``kitchen`` at their env group's default task) and
 each worker count (``--workers``), the collector ``mist_dreamer.py`` builds (``build_collector``) at the
 recipe's default sizes (``collector.num_envs=8``, ``frames_per_batch=400``) runs the recipe's DreamerV3
 policy (MIST on, random exploration, CPU) with
@@ -9,13 +10,13 @@ policy (MIST on, random exploration, CPU) with
   ``MultiSyncCollector`` of N processes for N > 1;
 * ``ray``: TorchRL's ``RayCollector`` with N remote collectors on a local Ray cluster (started once).
 
-Each worker steps ``num_envs / N`` envs. ``steps_per_s`` is env steps over the wall time of
-``--batches`` batches after one warm-up batch (worker start-up and the first batch are in
-``startup_s``), with no learner updates in between. One JSON object, with ``cpu_count``
+Each worker steps ``num_envs / N`` envs (``--envs-per-worker K``: ``num_envs = K x N`` instead, weak
+scaling). ``steps_per_s`` is env steps over the wall time of ``--batches`` batches after one warm-up
+batch (worker start-up and the first batch are in ``startup_s``), with no learner updates in between. One JSON object, with ``cpu_count``
 (``os.cpu_count()``): with fewer cores than workers the workers share them.
 
     MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/collector_scaling.py [--envs factored,dmc]
-        [--workers 1,2,4] [--backends local,ray] [--batches 10] [overrides ...]
+        [--workers 1,2,4] [--backends local,ray] [--batches 10] [--envs-per-worker K] [overrides ...]
 """
 
 from __future__ import annotations
@@ -36,7 +37,9 @@ sys.path.insert(0, str(ROOT / "recipes"))
 from hydra import compose, initialize_config_dir  # noqa: E402
 from mist_dreamer_utils import CONFIG_DIR, build_agent, build_collector, build_env, validate_config  # noqa: E402
 
-ENVS = {"factored": ["env=factored"], "dmc": ["env=dmc", "env.task=cheetah-run"]}
+# Each suite at its env group's default task (recipes/config/env/*.yaml), states.
+ENVS = {"factored": ["env=factored"], "dmc": ["env=dmc", "env.task=cheetah-run"], "metaworld": ["env=metaworld"],
+        "robosuite": ["env=robosuite"], "kitchen": ["env=kitchen"]}
 
 
 def measure(cfg, batches: int) -> dict:
@@ -60,7 +63,7 @@ def measure(cfg, batches: int) -> dict:
         elapsed = time.perf_counter() - start
     finally:
         collector.shutdown()
-        if env is not None:
+        if env is not None and not env.is_closed:  # the collector may have closed it
             env.close()
     return {"steps_per_s": round(frames / elapsed, 1), "frames": frames, "seconds": round(elapsed, 3),
             "startup_s": round(startup, 2), "batch_shape": shape}
@@ -72,6 +75,9 @@ def main() -> None:
     parser.add_argument("--workers", default="1,2,4")
     parser.add_argument("--backends", default="local,ray")
     parser.add_argument("--batches", type=int, default=10)
+    parser.add_argument("--envs-per-worker", type=int, default=None,
+                        help="weak scaling: collector.num_envs = this x workers (50 steps per env per batch) "
+                             "instead of the recipe's fixed num_envs split across the workers")
     parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. collector.num_envs=16")
     args = parser.parse_args()
     backends = args.backends.split(",")
@@ -85,8 +91,13 @@ def main() -> None:
     for name in args.envs.split(","):
         for backend in backends:
             for workers in (int(w) for w in args.workers.split(",")):
+                sizes = []
+                if args.envs_per_worker:
+                    n = args.envs_per_worker * workers
+                    sizes = [f"collector.num_envs={n}", f"collector.frames_per_batch={50 * n}"]
                 with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-                    cfg = compose("config", overrides=[*ENVS[name], *args.overrides, f"collector.workers={workers}",
+                    cfg = compose("config", overrides=[*ENVS[name], *args.overrides, *sizes,
+                                                       f"collector.workers={workers}",
                                                        f"collector.backend={backend}",
                                                        "collector.init_random_frames=0", "device=cpu"])
                 validate_config(cfg)
