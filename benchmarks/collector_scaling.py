@@ -34,8 +34,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
-from hydra import compose, initialize_config_dir  # noqa: E402
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_collector, build_env, validate_config  # noqa: E402
+from hydra import compose, initialize_config_dir
+from mist_dreamer_utils import CONFIG_DIR, build_agent, build_collector, build_env, validate_config
 
 # Each suite at its env group's default task (recipes/config/env/*.yaml), states.
 ENVS = {"factored": ["env=factored"], "dmc": ["env=dmc", "env.task=cheetah-run"], "metaworld": ["env=metaworld"],
@@ -106,7 +106,8 @@ def main() -> None:
                        **measure(cfg, args.batches)}
                 print(json.dumps(row), file=sys.stderr, flush=True)
                 rows.append(row)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                            check=False)
     by_key = {(r["env"], r["backend"], r["workers"]): r["steps_per_s"] for r in rows}
     speedup = {f"{env}/{backend}/{workers}": round(rate / by_key[(env, backend, 1)], 3)
                for (env, backend, workers), rate in by_key.items() if (env, backend, 1) in by_key}

@@ -3,6 +3,7 @@ hydra's multirun launchers (joblib locally, submitit for SLURM). Tests needing R
 skip without the ``scale`` extra."""
 
 import json
+import math
 
 import pytest
 import torch
@@ -71,7 +72,7 @@ def test_debug_run_with_two_workers_trains_and_writes_its_result(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out.read_text())
     assert result["frames"] == 800 and result["updates"] > 0
-    assert all(v == v and abs(v) < 1e6 for v in result["final_losses"].values())  # finite losses
+    assert all(math.isfinite(v) for v in result["final_losses"].values())
     assert (tmp_path / "run" / "eval_return.png").stat().st_size > 0
 
 
@@ -79,12 +80,12 @@ def test_debug_run_with_two_workers_trains_and_writes_its_result(tmp_path):
     "override, expected",
     [
         ("collector.workers=0", "collector.workers=0 is out of range: must be an integer >= 1"),
-        ("collector.workers=3", "collector.workers=3 is out of range: each worker steps collector.num_envs / "
-                                "workers envs: it must divide collector.num_envs=4"),
+        ("collector.workers=3", ("collector.workers=3 is out of range: each worker steps collector.num_envs / "
+                                 "workers envs: it must divide collector.num_envs=4")),
         ("collector.backend=nope", "collector.backend='nope' is out of range: valid choices: local, ray"),
         ("collector.workers=2 collector.sync=false", "collector.sync=false is not supported"),
-        ("collector.ray_address=auto", "collector.ray_address='auto' is out of range: applies to "
-                                       "collector.backend=ray only"),
+        ("collector.ray_address=auto", ("collector.ray_address='auto' is out of range: applies to "
+                                        "collector.backend=ray only")),
         pytest.param("env=dmc env.parallel=true collector.workers=2", "env.parallel=true with collector.workers > 1",
                      marks=pytest.mark.dmc),
     ],
