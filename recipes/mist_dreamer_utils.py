@@ -196,10 +196,8 @@ def validate_env(cfg: DictConfig) -> None:
               f"valid {cfg.env.name} tasks: {', '.join(tasks)}{also}")
         need(isinstance(cfg.env.from_pixels, bool), "env.from_pixels", cfg.env.from_pixels, "valid choices: true, false")
         need(isinstance(cfg.env.parallel, bool), "env.parallel", cfg.env.parallel, "valid choices: true, false")
-        if "batched" in cfg.env:  # env=dmc: BatchedDMControlEnv instead of SerialEnv
+        if "batched" in cfg.env:  # env=dmc: BatchedDMControlEnv instead of SerialEnv (env.parallel=true wins)
             need(isinstance(cfg.env.batched, bool), "env.batched", cfg.env.batched, "valid choices: true, false")
-            need(not (cfg.env.batched and cfg.env.parallel), "env.batched", cfg.env.batched,
-                 "env.parallel=true runs one process per env; valid with it: false")
         positive_int(cfg, "env.action_repeat")
         if cfg.env.max_episode_steps is not None:
             positive_int(cfg, "env.max_episode_steps")
@@ -467,7 +465,8 @@ def build_env(cfg: DictConfig, *, num_envs: int, seed: int, parts=None):
         suite_kwargs = {k: v for k, v in OmegaConf.to_container(e).items() if k not in _COMMON_ENV_KEYS}
         env = make_env(e.name, task=e.task, num_envs=num_envs, seed=seed, from_pixels=e.from_pixels,
                        action_repeat=e.action_repeat, render=render, max_episode_steps=e.max_episode_steps,
-                       parallel=e.parallel, batched=e.get("batched", False), suite_kwargs=suite_kwargs,
+                       parallel=e.parallel, batched=e.get("batched", False) and not e.parallel,
+                       suite_kwargs=suite_kwargs,
                        transforms=transforms)
         if e.task_descriptor != "none":
             from mist_torchrl.text import TaskDescriptor, make_text_encoder

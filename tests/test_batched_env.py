@@ -132,7 +132,6 @@ def test_refusals():
     "override, expected",
     [
         ("env.batched=maybe", "env.batched='maybe' is out of range: valid choices: true, false"),
-        ("env.batched=true env.parallel=true", "env.batched=True is out of range: env.parallel=true runs one process"),
     ],
 )
 def test_bad_switch_named_before_compute(override, expected):
