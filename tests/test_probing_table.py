@@ -143,7 +143,7 @@ def test_segments_cut_at_the_rollouts_end_and_probe_starts_uniform():
         env.set_seed(0)
 
     reseed()
-    kwargs = dict(factor_names=names, ranges={"lift": (-1.0, 1.0)}, length=6, segment_length=2)
+    kwargs = {"factor_names": names, "ranges": {"lift": (-1.0, 1.0)}, "length": 6, "segment_length": 2}
     skills = torch.eye(2)[:1]
     starts = probing.intervention_segments(env, None, lambda z: env, skills, ["lift"], **kwargs)
     reseed()
