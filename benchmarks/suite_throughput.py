@@ -22,7 +22,8 @@ steps/s through the collector / raw steps/s); medians of ``--repeats`` interleav
 variant of the env (DMControl: ``serial``, the ``SerialEnv`` path, and ``batched``, ``env.batched=true``).
 
     MUJOCO_GL=egl python benchmarks/suite_throughput.py [--suites dmc,metaworld,kitchen,robosuite]
-        [--seconds 3] [--repeats 3] [--no-collector] [--profile] [--profile-collector]
+        [--seconds 3] [--repeats 3] [--no-collector | --only-collector] [--profile]
+        [--profile-collector]
 
 ``--profile-collector`` adds ``collector_profile``: cProfile of the recipe's collector with its policy
 (policy / env step / collector shares, own time by package, top functions), per env variant.
@@ -210,12 +211,13 @@ VARIANTS = {"dmc": {"serial": ["env.batched=false"], "batched": ["env.batched=tr
 def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3) -> dict:
     """The recipe's Collector at its default settings for ``env=<suite>``, medians of ``repeats`` rounds.
 
-    Each round measures the raw simulator, then every env variant (``VARIANTS``: DMControl's
+    Each round measures every env variant (``VARIANTS``: DMControl's
     ``SerialEnv`` path and ``env.batched=true``) with the recipe's policy (``dreamer_policy``: the
     one-module :class:`DreamerCollectionPolicy`), with the same networks as TorchRL's
     ``TensorDictSequential`` (``dreamer_policy_sequence``, the policy before it) and with random actions,
-    interleaved, so slow phases of a shared machine touch all of them alike. ``fraction_of_raw`` is the
-    median over rounds of (simulator steps/s through the collector) / (raw steps/s of the same round).
+    interleaved, each right after a raw-simulator measurement (``seconds`` long); ``fraction_of_raw`` is the
+    median over rounds of (simulator steps/s through the collector) / (the raw steps/s measured just before),
+    so a shared machine's load, which moves within a round, touches both alike.
     """
     sys.path.insert(0, str(ROOT / "recipes"))
     from hydra import compose, initialize_config_dir
@@ -248,11 +250,12 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
     result = {"num_envs": first.collector.num_envs, "frames_per_batch": fpb, "action_repeat": repeat,
               "repeats": repeats, "raw_states_runs": []}
     runs: dict = {}
+    raw_step = RAW[suite](False)
     for _ in range(repeats):
-        raw = _rate(RAW[suite](False), seconds)
-        result["raw_states_runs"].append(round(raw, 1))
         for name, env in envs.items():
             for label, (policy, random_frames) in policies.items():
+                raw = _rate(raw_step, seconds)  # right before each measurement: the load of a shared machine moves
+                result["raw_states_runs"].append(round(raw, 1))
                 collector = Collector(env, policy, frames_per_batch=fpb, total_frames=fpb * (batches + 1),
                                       init_random_frames=random_frames, exploration_type=ExplorationType.RANDOM,
                                       policy_device=device, env_device="cpu", storing_device="cpu")
@@ -418,6 +421,7 @@ def main() -> None:
     parser.add_argument("--batches", type=int, default=3, help="collector batches measured (after one warm-up)")
     parser.add_argument("--repeats", type=int, default=3, help="collector rounds (the medians are reported)")
     parser.add_argument("--no-collector", action="store_true")
+    parser.add_argument("--only-collector", action="store_true", help="skip the per-suite env rates")
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--profile-collector", action="store_true", help="cProfile of the recipe's collector per suite")
     args = parser.parse_args()
@@ -432,7 +436,8 @@ def main() -> None:
         "collector": {},
     }
     for suite in [s for s in args.suites.split(",") if s]:
-        report["suites"][suite] = measure_suite(suite, args.seconds)
+        if not args.only_collector:
+            report["suites"][suite] = measure_suite(suite, args.seconds)
         if not args.no_collector:
             report["collector"][suite] = measure_collector(suite, args.batches, args.seconds, args.repeats)
     if args.profile:
