@@ -12,7 +12,7 @@ tasks_per_node: 1
 gpus_per_node: 1
 cpus_per_task: 8         # the learner plus collector.workers env workers (8 covers workers=4 with room for the envs)
 mem_gb: 32
-timeout_min: 720         # the paper budget's longest run (RoboSuite Lift, 1M steps) needs ~12 h; see README
+timeout_min: 720         # 12 h; the paper budget's runs take ~0.3 h (Kitchen) to ~43 h (RoboSuite) on CPU (README)
 array_parallelism: 64    # at most this many runs of one sweep at once
 name: ${hydra.job.name}
 submitit_folder: ${hydra.sweep.dir}/.submitit/%j
