@@ -48,7 +48,8 @@ from mist_dreamer_utils import (
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3UpdateRatio
 
 from mist_torchrl import keys
-from mist_torchrl.checkpoint import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+from mist_torchrl.checkpoint import (collector_state, load_checkpoint, load_collector_state, rng_state, save_checkpoint,
+                                     set_rng_state)
 from mist_torchrl.evaluation import OraclePolicy, average_return, evaluate_episodes
 from mist_torchrl.replay import replay_keys
 from mist_torchrl.report import plot_active_fraction, plot_curve, plot_r2_matrix, r2_table, structure_report
@@ -110,6 +111,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     history: dict = {"frames": [], "eval_return": []}
     logger_state = None
     last_checkpoint = None
+    state = None
 
     if cfg.resume is not None:
         last_checkpoint = resolve_checkpoint(cfg.resume)
@@ -118,7 +120,8 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         stepper.load_state_dict(state["stepper"])
         schedule.load_state_dict(state["schedule"])
         counters, history, logger_state = state["counters"], state["history"], state.get("logger")
-        counters["traj_offset"] = counters.get("traj_next", 0)
+        if state.get("collector") is None:  # fresh episodes after the resume: new trajectory ids (below)
+            counters["traj_offset"] = counters.get("traj_next", 0)
         set_rng_state(state["rng"], train_env, reseed=cfg.seed + counters["frames"])
         stepper.updates, stepper.last_checkpoint = counters["updates"], last_checkpoint  # named by a NaN error
         print(f"resumed from {last_checkpoint} at {counters['frames']} frames, {counters['updates']} updates")
@@ -167,6 +170,9 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 "counters": dict(counters),
                 "history": history,
                 "rng": rng_state(train_env),
+                # The episodes in flight, when the env can hand them over (the factored POMDP): a resumed run
+                # then continues them and repeats the unbroken run's losses exactly.
+                "collector": collector_state(collector, train_env),
                 "logger": logger.state_dict() if logger is not None and hasattr(logger, "state_dict") else None,
                 "config": OmegaConf.to_container(cfg, resolve=True),
             },
@@ -180,10 +186,15 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     pbar = tqdm(total=total, initial=min(counters["frames"], total), unit="frame", disable=not cfg.logger.progress,
                 dynamic_ncols=True)
     collector = build_collector(cfg, train_env, parts.policy, device, frames_done=counters["frames"], parts=parts)
+    if state is not None and state.get("collector") is not None:
+        # Building the collector reset the envs: put back the random streams and the episodes in flight.
+        set_rng_state(state["rng"], train_env, reseed=cfg.seed + counters["frames"])
+        if not load_collector_state(collector, train_env, state["collector"]):
+            counters["traj_offset"] = counters.get("traj_next", 0)
     try:
         for data in collector if counters["frames"] < total else []:
-            # A resumed collector numbers its trajectories from 0 again: shift them past every stored one, or
-            # the sampler would join the first new episode of each env row to the last stored one.
+            # A collector resumed on fresh episodes numbers its trajectories from 0 again: shift them past every
+            # stored one, or the sampler would join the first new episode of each env row to the last stored one.
             traj = data.get(("collector", "traj_ids")) + counters.setdefault("traj_offset", 0)
             data.set(("collector", "traj_ids"), traj)
             counters["traj_next"] = max(counters.get("traj_next", 0), int(traj.max()) + 1)
@@ -208,6 +219,12 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             if metrics is not None and "mist_active_fraction" in metrics.keys():
                 history.setdefault("gate_frames", []).append(counters["frames"])
                 history.setdefault("active_fraction", []).append(metrics["mist_active_fraction"].item())
+            if metrics is not None:  # the last update's losses, once per collector batch (checkpointed with the run)
+                trace = history.setdefault("loss_trace", {"frames": []})
+                trace["frames"].append(counters["frames"])
+                for key, value in metrics.items():
+                    if isinstance(key, str) and key.startswith("loss_") and value.numel() == 1:
+                        trace.setdefault(key, []).append(value.item())
             if counters["frames"] >= next_eval or counters["frames"] >= total:
                 evaluate()
                 next_eval += eval_every
@@ -296,6 +313,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         "mist_descriptor": (("task" if task_descriptor_in_use(cfg) else "reward") if cfg.mist.enabled else None),
         "r2_rows": r2_rows,
         "eval_curve": {"frames": history["frames"], "eval_return": history["eval_return"]},
+        "loss_curve": history.get("loss_trace"),
         "checkpoint": str(last_checkpoint) if last_checkpoint else None,
     }
     plot_curve(run_dir / "eval_return.png", history, {"random": random_return, "oracle": oracle_return})

@@ -15,9 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from torchrl.data import ReplayBuffer
 
-__all__ = ["load_checkpoint", "resolve_checkpoint", "rng_state", "save_checkpoint", "set_rng_state"]
+__all__ = ["collector_state", "load_checkpoint", "load_collector_state", "resolve_checkpoint", "rng_state",
+           "save_checkpoint", "set_rng_state"]
 
 
 def save_checkpoint(directory: str | Path, *, state: dict, replay_buffer: ReplayBuffer | None = None,
@@ -136,3 +138,53 @@ def set_rng_state(state: dict, env=None, *, reseed: int = 0) -> None:
         generator.set_state(state["env"])
     else:
         env.set_seed(reseed)
+
+
+def _sim_state_holders(env) -> list | None:
+    """The base env and the transforms that keep hidden per-episode state, in order; ``None`` when the base
+    env cannot hand over its state (a simulator suite: MuJoCo's state is not all in its physics arrays)."""
+    base = getattr(env, "base_env", env)
+    if not callable(getattr(base, "sim_state", None)):
+        return None
+    transforms = list(env.transform) if getattr(env, "transform", None) is not None else []
+    return [base] + [t for t in transforms if callable(getattr(t, "sim_state", None))]
+
+
+def collector_state(collector, env) -> dict | None:
+    """What a single-process TorchRL ``Collector`` carries between batches, for a resume that continues the
+    episodes in flight: its carrier (the next step's input: observation, recurrent state, step counts,
+    trajectory ids), its trajectory-id counter, and the hidden state of ``env`` (the factored POMDP's
+    factors and any stateful transform's, through their ``sim_state()``).
+
+    ``None`` when ``env`` cannot hand over its state (the simulator suites): such a run resumes on fresh
+    episodes. TorchRL's own ``Collector.state_dict`` leaves the carrier out (runtime env state is not
+    serialisable in general), so this reads the collector's ``_carrier`` and ``_traj_pool``.
+    """
+    holders = _sim_state_holders(env)
+    carrier = getattr(collector, "_carrier", None)
+    if holders is None or carrier is None:
+        return None
+    return {
+        "carrier": carrier.to_dict(),
+        "batch_size": list(carrier.batch_size),
+        "device": None if carrier.device is None else str(carrier.device),
+        "traj_pool": collector._traj_pool.state_dict(),
+        "sim": [h.sim_state() for h in holders],
+    }
+
+
+def load_collector_state(collector, env, state: dict | None) -> bool:
+    """Put :func:`collector_state` back into a freshly built collector over an env built as the saved one
+    was. Call it after the collector is built (building resets the env) and after :func:`set_rng_state`.
+    Returns whether it did; ``False`` (nothing changed) when there is no state or the env cannot take it."""
+    holders = _sim_state_holders(env)
+    if state is None or holders is None or len(holders) != len(state["sim"]):
+        return False
+    if list(collector._carrier.batch_size) != list(state["batch_size"]):
+        raise ValueError(f"the checkpoint's collector ran {state['batch_size']} envs; this one runs "
+                         f"{list(collector._carrier.batch_size)}: resume with the same collector.num_envs")
+    for holder, sim in zip(holders, state["sim"]):
+        holder.load_sim_state(sim)
+    collector._carrier = TensorDict(state["carrier"], batch_size=state["batch_size"], device=state["device"])
+    collector._traj_pool.load_state_dict(state["traj_pool"])
+    return True

@@ -158,6 +158,19 @@ class DistractorTransform(Transform):
             pixels[..., mid:mid + 3, :] = torch.where(on[..., None, None, :], 255, pixels[..., mid:mid + 3, :])
         return pixels
 
+    # ------------------------------------------------------------------ checkpoints
+    def sim_state(self) -> dict:
+        """The distractors' state in flight and the generator (see ``FactoredPOMDPEnv.sim_state``)."""
+        held = {k: getattr(self, k) for k in ("_x", "_omega", "_phase", "_t")}
+        return {"generator": self.generator.get_state(),
+                **{k: v.clone() for k, v in held.items() if v is not None}}
+
+    def load_sim_state(self, state) -> None:
+        """Restore :meth:`sim_state`."""
+        self.generator.set_state(state["generator"])
+        for k in ("_x", "_omega", "_phase", "_t"):
+            setattr(self, k, state[k].clone() if k in state else None)
+
     # ------------------------------------------------------------------ TorchRL hooks
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         batch = tensordict_reset.batch_size
