@@ -125,9 +125,14 @@ def test_ray_batches_are_env_rows_with_unique_trajectories():
     assert (rows["t"] == torch.arange(3)).all()
 
 
-def test_ray_run_trains_and_workers_see_a_mask_update(tmp_path):
+def test_ray_workers_see_a_mask_update():
     pytest.importorskip("ray", reason=SCALE)
     _mask_reaches_workers("collector.workers=2", "collector.backend=ray")
+
+
+@pytest.mark.slow  # 40-140 s on 2 shared cores (a local Ray cluster starts and stops)
+def test_ray_recipe_run_trains_and_writes_its_result(tmp_path):
+    pytest.importorskip("ray", reason=SCALE)
     out = tmp_path / "result.json"
     proc = run_recipe(tmp_path, *TINY, "collector.workers=2", "collector.backend=ray", f"eval.out={out}",
                       timeout=400)
