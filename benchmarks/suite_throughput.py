@@ -19,7 +19,8 @@ the number the issue compares with raw dm_control.
 DreamerV3 policy (``dreamer_policy``) and by random actions (``random_policy``), in agent steps/s and
 simulator steps/s (x action repeat), next to the raw simulator rate (``fraction_of_raw`` = simulator
 steps/s through the collector / raw steps/s); medians of ``--repeats`` interleaved rounds, one per
-variant of the env (DMControl: ``serial``, the ``SerialEnv`` path, and ``batched``, ``env.batched=true``).
+variant of the env (DMControl and Meta-World: ``serial``, the ``SerialEnv`` path, and ``batched``,
+``env.batched=true``).
 
     MUJOCO_GL=egl python benchmarks/suite_throughput.py [--suites dmc,metaworld,kitchen,robosuite]
         [--seconds 3] [--repeats 3] [--no-collector | --only-collector] [--profile]
@@ -205,7 +206,7 @@ def measure_suite(suite: str, seconds: float) -> dict:
 
 
 #: Env variants measured per suite: name -> recipe overrides.
-VARIANTS = {"dmc": {"serial": ["env.batched=false"], "batched": ["env.batched=true"]}}
+VARIANTS = {suite: {"serial": ["env.batched=false"], "batched": ["env.batched=true"]} for suite in ("dmc", "metaworld")}
 
 
 def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3) -> dict:

@@ -100,13 +100,14 @@ def test_physics_error_ends_only_that_episode(monkeypatch):
     assert batched.base_env.sim_errors == 1
 
 
-def test_recipe_collector_with_its_policy_matches():
+@pytest.mark.parametrize("suite", ["dmc", pytest.param("metaworld", marks=pytest.mark.metaworld)])
+def test_recipe_collector_with_its_policy_matches(suite):
     """The recipe's env (primer included) and DreamerV3 policy through TorchRL's Collector."""
     from hydra import compose, initialize_config_dir
     from mist_dreamer_utils import CONFIG_DIR, build_agent, build_collector, build_env
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        base = ["env=dmc", "device=cpu", "collector.num_envs=2", "collector.frames_per_batch=40",
+        base = [f"env={suite}", "device=cpu", "collector.num_envs=2", "collector.frames_per_batch=40",
                 "collector.init_random_frames=40", "collector.total_frames=80", "env.max_episode_steps=15"]
         cfgs = {b: compose("config", overrides=[*base, f"env.batched={str(b).lower()}"]) for b in (False, True)}
     batches = []
@@ -122,8 +123,8 @@ def test_recipe_collector_with_its_policy_matches():
 
 
 def test_refusals():
-    with pytest.raises(ValueError, match="batched=True is for suite 'dmc' only"):
-        make_env("metaworld", task="door-open", batched=True)
+    with pytest.raises(ValueError, match="batched=True is for suites dmc, metaworld"):
+        make_env("kitchen", task="microwave", batched=True)
     with pytest.raises(ValueError, match="exclude each other"):
         make_env("dmc", task="cheetah-run", batched=True, parallel=True)
 
@@ -192,3 +193,47 @@ def test_metaworld_state_factors_equal_the_simulators_own(task):
         assert np.array_equal(td[keys.STATE_FACTORS][0].numpy(), fresh)
         _, td = env.step_and_maybe_reset(env.rand_action(td))
     env.close()
+
+
+def _mw_pair(**kwargs):
+    opts = {"task": "door-open", "num_envs": 3, "seed": 3, "max_episode_steps": 9, **kwargs}
+    return make_env("metaworld", batched=False, **opts), make_env("metaworld", batched=True, **opts)
+
+
+@pytest.mark.metaworld
+@pytest.mark.parametrize("from_pixels", [False, True], ids=["states", "pixels"])
+def test_metaworld_batched_matches_the_serial_path(from_pixels):
+    serial, batched = _mw_pair(from_pixels=from_pixels)
+    for env in (serial, batched):  # the same calls on both: Meta-World's reset(seed) keeps some history
+        check_env_specs(env)
+    for name in ("observation_spec", "full_action_spec", "full_reward_spec", "full_done_spec", "full_state_spec"):
+        assert getattr(serial, name) == getattr(batched, name), name
+    assert serial.suite_info == batched.suite_info
+    out = []
+    for env in (serial, batched):
+        env.set_seed(3)
+        torch.manual_seed(1)
+        out.append(env.rollout(20 if not from_pixels else 10, break_when_any_done=False))
+    _assert_same(*out)
+    assert out[1]["next", "done"].any() and keys.SUCCESS in out[1]["next"].keys()  # noqa: SIM118
+
+
+@pytest.mark.metaworld
+def test_metaworld_batched_partial_reset_and_simulator_error(monkeypatch):
+    from mist_torchrl.envs.common import SimulatorInstabilityError
+
+    serial, batched = _mw_pair()
+    adapters = {"serial": serial.base_env._envs[1]._env, "batched": batched.base_env._adapters[1]}
+    outs = []
+    for name, env in (("serial", serial), ("batched", batched)):
+        torch.manual_seed(5)
+        td = env.step_mdp(env.rand_step(env.reset()))
+        reset = TensorDict({"_reset": torch.tensor([[False], [True], [False]])}, [3])
+        after = env.reset(reset.update(td.exclude("_reset")))
+        assert torch.equal(after[keys.STATE_FACTORS][0], td[keys.STATE_FACTORS][0])
+        monkeypatch.setattr(adapters[name], "step", lambda action: (_ for _ in ()).throw(SimulatorInstabilityError("x")))
+        out = env.rand_step(after)
+        monkeypatch.undo()
+        assert out["next", keys.SIM_ERROR].squeeze(-1).tolist() == [False, True, False]
+        outs.append(TensorDict({"after": after, "out": out}, [3]))
+    _assert_same(*outs)

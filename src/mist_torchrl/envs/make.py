@@ -18,6 +18,8 @@ __all__ = ["SUITES", "SUITE_EXTRAS", "add_recurrent_primer", "make_env", "suite_
 
 #: Suites the recipe knows, by ``env=<suite>`` name.
 SUITES = ("factored", "dmc", "metaworld", "robosuite", "kitchen")
+#: Suites with a ``batched=True`` path (one env stepping every simulator).
+BATCHED_SUITES = ("dmc", "metaworld")
 #: The package extra that installs each simulator suite.
 SUITE_EXTRAS = {"dmc": "dmc", "metaworld": "metaworld", "robosuite": "robosuite", "kitchen": "kitchen"}
 
@@ -128,9 +130,10 @@ def make_env(
             ``fast`` turns shadows and multisampling off (3-6x faster dm_control pixels on software EGL).
         max_episode_steps: cap episodes (``StepCounter`` truncation) below the suite's own length.
         parallel: simulator suites: one process per env (``ParallelEnv``) instead of ``SerialEnv``.
-        batched: dmc only: one env that steps every simulator per call
-            (:class:`~mist_torchrl.envs.dmc_batched.BatchedDMControlEnv`) instead of ``SerialEnv``; the
-            same values for the same seeds, less TorchRL bookkeeping per env.
+        batched: dmc and metaworld: one env that steps every simulator per call
+            (:class:`~mist_torchrl.envs.dmc_batched.BatchedDMControlEnv`,
+            :class:`~mist_torchrl.envs.batched.BatchedAdapterEnv`) instead of ``SerialEnv``; the same
+            values for the same seeds, less TorchRL bookkeeping per env.
         suite_kwargs: extra keyword arguments of the suite's worker factory (e.g. robosuite's
             ``probe_variant``).
         transforms: more TorchRL transforms (e.g. :class:`DistractorTransform`), applied before
@@ -175,13 +178,19 @@ def make_env(
             if render.get(key) is not None:
                 options[name] = render[key]
         if batched:
-            if suite != "dmc":
-                raise ValueError(f"batched=True is for suite 'dmc' only, got {suite!r}")
+            if suite not in BATCHED_SUITES:
+                raise ValueError(f"batched=True is for suites {', '.join(BATCHED_SUITES)}, got {suite!r}")
             if parallel:
                 raise ValueError("batched=True and parallel=True exclude each other: pick one")
-            from mist_torchrl.envs.dmc_batched import make_dmc_batched
+            if suite == "dmc":
+                from mist_torchrl.envs.dmc_batched import make_dmc_batched
 
-            base, info = make_dmc_batched(task, num_envs=num_envs, **{**options, "device": device})
+                base, info = make_dmc_batched(task, num_envs=num_envs, **{**options, "device": device})
+            else:
+                from mist_torchrl.envs.batched import BatchedAdapterEnv
+
+                workers = [factory(canonical_task(suite, task), **options) for _ in range(num_envs)]
+                base, info = BatchedAdapterEnv([w for w, _ in workers], device=device), workers[0][1]
         else:
             creator = _WorkerCreator(factory, canonical_task(suite, task), options)
             base = (ParallelEnv if parallel else SerialEnv)(num_envs, creator, device=device)
