@@ -103,17 +103,20 @@ def test_resume_round_trip(tmp_path):
 
 def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
     """SIGKILL at a random moment after the first checkpoint, then resume: ``latest`` names a complete
-    checkpoint, the run finishes, only the ``checkpoint.keep`` newest checkpoints are left, and the
-    episodes collected after the resume are new trajectories (never joined to the stored ones).
-
-    A resumed run starts fresh episodes (the envs' mid-episode state is not checkpointed), so it is
-    not bitwise the unbroken run; resuming twice from one checkpoint is (``test_resume_round_trip``)."""
+    checkpoint, the run finishes, only the ``checkpoint.keep`` newest checkpoints are left, and the resumed
+    run repeats the unbroken run exactly (tolerance: none, on CPU): the same loss after every collector batch,
+    the same evaluations, the same final weights. The checkpoint carries the episodes in flight (the
+    factored POMDP's state and the collector's carrier), so the resumed run continues them."""
     import random
     import signal
     import time
 
-    common = ("preset=debug", "collector.total_frames=2400", "checkpoint.every=800", "checkpoint.keep=2",
-              "eval.probe_episodes=0", "eval.every=0", "logger.backend=none", "logger.progress=false")
+    common = ("preset=debug", "collector.total_frames=1600", "checkpoint.every=400", "checkpoint.keep=2",
+              "eval.probe_episodes=0", "eval.every=400", "logger.backend=none", "logger.progress=false")
+    unbroken = tmp_path / "unbroken"
+    proc = run_recipe(tmp_path, *common, f"checkpoint.dir={unbroken}", f"eval.out={unbroken}.json", timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
     killed = tmp_path / "killed"
     env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
     proc = subprocess.Popen([sys.executable, str(RECIPE), f"hydra.run.dir={tmp_path / 'k'}", *common,
@@ -122,17 +125,28 @@ def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
     deadline = time.time() + 600
     while not (killed / "latest").is_file() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
-    time.sleep(random.Random().uniform(0.0, 2.0))  # somewhere in the updates after the 800-frame checkpoint
+    # Somewhere in the updates after the 400-frame checkpoint, which falls 100 steps into each env's episode.
+    time.sleep(random.Random().uniform(0.0, 2.0))
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     first = (killed / "latest").read_text().strip()
     assert (killed / first / "state.pt").is_file()  # whatever the kill interrupted, latest is complete
-    resumed = run_recipe(tmp_path, *common, f"checkpoint.dir={killed}", f"resume={killed}")
+    resumed = run_recipe(tmp_path, *common, f"checkpoint.dir={killed}", f"resume={killed}",
+                         f"eval.out={killed}.json", timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    final = _state(killed / "frames_000002400")
-    assert final["counters"]["frames"] == 2400
-    assert sorted(p.name for p in killed.iterdir() if p.name.startswith("frames_")) == ["frames_000001600",
-                                                                                        "frames_000002400"]
+    final = _state(killed / "frames_000001600")
+    assert final["counters"]["frames"] == 1600
+    assert sorted(p.name for p in killed.iterdir() if p.name.startswith("frames_")) == ["frames_000001200",
+                                                                                        "frames_000001600"]
+    want, got = (json.loads(p.read_text()) for p in (unbroken.with_suffix(".json"), killed.with_suffix(".json")))
+    assert got["loss_curve"]["frames"] == list(range(400, 1601, 200))  # every batch from the first update on
+    assert got["loss_curve"] == want["loss_curve"]
+    assert got["eval_curve"] == want["eval_curve"]
+    expected = _state(unbroken / "frames_000001600")
+    assert final["counters"]["updates"] == expected["counters"]["updates"]
+    for key, value in expected["loss"].items():
+        assert torch.equal(value, final["loss"][key]), key
+
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from mist_dreamer_utils import build_replay_buffer
@@ -141,10 +155,10 @@ def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         rb = build_replay_buffer(compose("config", overrides=["preset=debug"]))
     GlobalHydra.instance().clear()
-    rb.loads(killed / "frames_000002400" / "replay")
+    rb.loads(killed / "frames_000001600" / "replay")
     rows = rb.storage.get(slice(None))  # [time, env]
     ids, init = rows["collector", "traj_ids"], rows["is_init"].squeeze(-1)
-    # Every episode start (is_init) opens a new trajectory id in its env row, across the resume too.
+    # Every episode start (is_init) opens a new trajectory id in its env row, and only there, across the resume.
     changed = torch.cat([torch.ones_like(ids[:1], dtype=torch.bool), ids[1:] != ids[:-1]])
     assert torch.equal(changed, init), (changed != init).nonzero()[:5]
 
