@@ -77,10 +77,9 @@ def budget_split(cfg: DictConfig, spec) -> dict[str, int]:
     """Env steps of mist's phases: ``library`` (skill training), ``scoring`` (intervention rollouts) and
     ``probing`` (the kept skills), summing to ``budget.frames``."""
     b, m = cfg.budget, cfg.mist
-    total = b.frames
-    library = int((1.0 - m.probing_fraction) * total) // b.frames_per_batch * b.frames_per_batch
     scoring = m.candidates * len(_probe_factors(cfg, spec)) * b.num_envs * m.rollout_length
-    return {"library": library, "scoring": scoring, "probing": total - library - scoring}
+    return probing.mist_phase_frames(b.frames, frames_per_batch=b.frames_per_batch,
+                                     probing_fraction=m.probing_fraction, scoring=scoring)
 
 
 def validate_probing_config(cfg: DictConfig) -> None:
@@ -277,20 +276,14 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         else:  # mist
             library, first_data = library_first_part(m.library, train_env, pbar)
             data = first_data.copy()
-            factors = _probe_factors(cfg, spec)
-            ranges = {f.name: f.init for f in spec.factors}
-            candidates = probing.prior_skills(m.candidates, s.dim, cfg.seed)
-            segments = probing.intervention_segments(
-                train_env, library.actor, lambda z: library.make_env(train_env, z), candidates, factors,
-                factor_names=names, ranges=ranges, length=m.rollout_length, segment_length=m.segment_length,
-                segment_at=m.segment_at, data=data, keep=keep, progress=pbar)
-            scores, sep = probing.score_skills(segments, encoder_dim=m.encoder_dim, hidden=m.encoder_hidden,
-                                               updates=m.encoder_updates, lr=m.encoder_lr, seed=cfg.seed)
-            order = torch.argsort(scores)
-            skills = candidates[order[:m.keep]]
-            probing.collect(library.make_env(train_env, skills), library.actor, split["probing"],
-                            frames_per_batch=b.frames_per_batch, data=data, keep=keep, progress=pbar)
-            scored = len(first_data.batches) + len(candidates) * len(factors)  # one batch per scoring rollout set
+            phase = probing.mist_probing(
+                library, train_env, split["probing"], data=data, candidates=m.candidates,
+                factors=_probe_factors(cfg, spec), rollout_length=m.rollout_length, segment_length=m.segment_length,
+                segment_at=m.segment_at, keep_skills=m.keep, encoder_dim=m.encoder_dim, encoder_hidden=m.encoder_hidden,
+                encoder_updates=m.encoder_updates, encoder_lr=m.encoder_lr, seed=cfg.seed,
+                frames_per_batch=b.frames_per_batch, keep=keep, progress=pbar)
+            skills, scores, order, sep = phase["skills"], phase["scores"], phase["order"], phase["separability"]
+            scored = len(first_data.batches) + phase["scoring_batches"]
             for part, batches in (("scoring", data.batches[len(first_data.batches):scored]),
                                   ("kept_skills", data.batches[scored:])):
                 stats[f"revealed_fraction_{part}"] = probing.revealed_fraction(probe_env.base_env,

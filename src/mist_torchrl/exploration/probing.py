@@ -76,7 +76,10 @@ __all__ = [
     "collect",
     "controllable_factors",
     "coverage",
+    "explore",
     "intervention_segments",
+    "mist_phase_frames",
+    "mist_probing",
     "posterior_features",
     "prior_skills",
     "probe_world_model",
@@ -430,6 +433,94 @@ def score_skills(segments: TensorDict, *, encoder_dim: int = 32, hidden: int = 2
              "separability_accuracy": float(out["separability_accuracy"]) if out is not None else float("nan"),
              "infonce_identical": math.log(1 + segments.get((SEGMENTS, "negatives")).shape[-3])}
     return scores.mean((-1, -2)), stats
+
+
+def mist_phase_frames(frames: int, *, frames_per_batch: int, probing_fraction: float, scoring: int) -> dict[str, int]:
+    """Env steps of mist's parts out of ``frames``: ``library`` (skill training: ``1 - probing_fraction`` of
+    them, in whole batches of ``frames_per_batch``), ``scoring`` (the intervention rollouts) and ``probing``
+    (the kept skills: the rest, negative when the scoring rollouts do not fit)."""
+    library = int((1.0 - probing_fraction) * frames) // frames_per_batch * frames_per_batch
+    return {"library": library, "scoring": scoring, "probing": frames - library - scoring}
+
+
+def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: ExplorationData, candidates: int,
+                 factors: Sequence[str], rollout_length: int, segment_length: int, segment_at: str = "end",
+                 keep_skills: int = 1, encoder_dim: int = 32, encoder_hidden: int = 256, encoder_updates: int = 200,
+                 encoder_lr: float = 1e-3, seed: int = 0, frames_per_batch: int, keep: Sequence | None = None,
+                 progress=None) -> dict:
+    """MIST's probing phase on a trained skill ``library`` (``env``: the factored POMDP, batched, even
+    ``num_envs >= 4``): ``candidates`` skills from the prior, rolled out from interventions on ``factors``
+    (:func:`intervention_segments`, stored in ``data``), scored by segment separability (:func:`score_skills`),
+    then ``frames`` more env steps under the best ``keep_skills`` of them (stored in ``data``).
+
+    Returns ``{"skills": [keep_skills, d_z], "scores": [candidates], "order": [candidates] (best first),
+    "separability": {...}, "scoring_batches": the batches of ``data`` the scoring rollouts added}``."""
+    base = getattr(env, "base_env", env)
+    spec = base.spec_
+    names = list(spec.factor_names)
+    ranges = {f.name: f.init for f in spec.factors}
+    pool = prior_skills(candidates, library.skill_dim, seed)
+    before = len(data.batches)
+    segments = intervention_segments(
+        env, library.actor, lambda z: library.make_env(env, z), pool, factors, factor_names=names, ranges=ranges,
+        length=rollout_length, segment_length=segment_length, segment_at=segment_at, data=data, keep=keep,
+        progress=progress)
+    scored = len(data.batches) - before
+    scores, sep = score_skills(segments, encoder_dim=encoder_dim, hidden=encoder_hidden, updates=encoder_updates,
+                               lr=encoder_lr, seed=seed)
+    order = torch.argsort(scores)
+    skills = pool[order[:keep_skills]]
+    collect(library.make_env(env, skills), library.actor, frames, frames_per_batch=frames_per_batch, data=data,
+            keep=keep, progress=progress)
+    return {"skills": skills, "scores": scores, "order": order, "separability": sep, "scoring_batches": scored}
+
+
+def explore(method: str, env: EnvBase, frames: int, *, frames_per_batch: int, library: SkillLibrary | None = None,
+            mist: dict | None = None, keep: Sequence | None = None, seed: int = 0,
+            progress=None) -> tuple[ExplorationData, dict]:
+    """``frames`` env steps of ``env`` collected by one exploration ``method`` of :data:`METHODS` (a probing
+    phase): ``random`` / ``curious_replay``: uniform random actions (Curious Replay acts on the world model's
+    replay, not on collection); ``diayn`` / ``metra`` / ``plan2explore``: ``library`` (a :class:`SkillLibrary`
+    or :class:`DisagreementExplorer`) acts and trains after every batch; ``mist``: the skill ``library``
+    trains on the first ``1 - mist["probing_fraction"]`` of the steps, then :func:`mist_probing` (``mist``:
+    its keyword arguments, ``scoring`` steps = ``candidates x factors x num_envs x rollout_length``) spends
+    the rest.
+
+    Returns the batches (``[num_envs, time]``, only the ``keep`` keys, trajectory ids distinct across parts)
+    and a stats dict."""
+    check_choice("method", method, METHODS)
+    data, stats = ExplorationData(), {"method": method}
+    if method in ("random", "curious_replay"):
+        collect(env, None, frames, frames_per_batch=frames_per_batch, data=data, keep=keep, progress=progress)
+    elif method != "mist":
+        if library is None:
+            raise ValueError(f"method={method!r} needs its library (SkillLibrary or DisagreementExplorer)")
+        collect(library.make_env(env), library.actor, frames, frames_per_batch=frames_per_batch, data=data,
+                on_batch=library.train_on, keep=keep, progress=progress)
+        stats["updates"] = library.updates
+    else:
+        if library is None or mist is None:
+            raise ValueError("method='mist' needs a skill library and the mist keyword arguments")
+        mist = dict(mist)
+        fraction = mist.pop("probing_fraction")
+        n = env.batch_size[0]
+        scoring = mist["candidates"] * len(mist["factors"]) * n * mist["rollout_length"]
+        split = mist_phase_frames(frames, frames_per_batch=frames_per_batch, probing_fraction=fraction,
+                                  scoring=scoring)
+        if split["library"] <= 0 or split["probing"] < 0:
+            raise ValueError(f"mist cannot split {frames} env steps: {split} (library > 0, probing >= 0)")
+        collect(library.make_env(env), library.actor, split["library"], frames_per_batch=frames_per_batch,
+                data=data, on_batch=library.train_on, keep=keep, progress=progress)
+        phase = mist_probing(library, env, split["probing"], data=data, seed=seed, frames_per_batch=frames_per_batch,
+                             keep=keep, progress=progress, **mist)
+        stats.update(split, updates=library.updates, candidate_scores=[round(float(x), 4) for x in phase["scores"]],
+                     kept=[int(i) for i in phase["order"][:len(phase["skills"])]], **phase["separability"])
+    if data.frames != frames:
+        raise RuntimeError(f"{method} collected {data.frames} env steps, not {frames}")
+    if library is not None and library.history["intrinsic_reward"]:
+        rewards = library.history["intrinsic_reward"]
+        stats["intrinsic_reward_last"] = rewards[-1]
+    return data, stats
 
 
 def train_world_model(parts, data: ExplorationData, *, updates: int, batch_size: int, seq_len: int,
