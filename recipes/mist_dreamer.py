@@ -37,7 +37,9 @@ from mist_dreamer_utils import (
     build_optimizer,
     build_replay_buffer,
     distributed_collection,
+    exploration_frames,
     in_run_folder,
+    mist_probe_factors,
     resolve_checkpoint,
     resolve_device,
     run_cli,
@@ -51,6 +53,7 @@ from mist_torchrl import keys
 from mist_torchrl.checkpoint import (collector_state, load_checkpoint, load_collector_state, rng_state, save_checkpoint,
                                      set_rng_state)
 from mist_torchrl.evaluation import OraclePolicy, average_return, evaluate_episodes
+from mist_torchrl.exploration import probing
 from mist_torchrl.replay import replay_keys
 from mist_torchrl.report import plot_active_fraction, plot_curve, plot_r2_matrix, r2_table, structure_report
 from mist_torchrl.training import (
@@ -62,6 +65,36 @@ from mist_torchrl.training import (
 )
 
 EVAL_SEED_OFFSET = 10_000
+PROBING_SEED_OFFSET = 20_000
+
+
+def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
+    """The probing phase of ``exploration.method`` on ``env`` (:func:`mist_torchrl.exploration.probing.explore`):
+    its batches and stats."""
+    e, s = cfg.exploration, cfg.exploration.skills
+    method = e.method
+    obs_dim = int(env.observation_spec[keys.OBSERVATION].shape[-1])
+    sac = {"num_cells": s.num_cells, "depth": s.depth, "lr": s.lr, "batch_size": s.batch_size,
+           "utd_ratio": s.utd_ratio, "device": device}
+    library, mist = None, None
+    if method in ("diayn", "metra", "mist"):
+        library = probing.SkillLibrary("metra" if method == "mist" else method, obs_dim, env.action_spec,
+                                       skill_dim=s.dim, every=s.every, **sac)
+    elif method == "plan2explore":
+        p = e.plan2explore
+        library = probing.DisagreementExplorer(obs_dim, env.action_spec, members=p.members, ensemble_hidden=p.hidden,
+                                               ensemble_depth=s.depth, **sac)
+    if method == "mist":
+        m = e.mist
+        mist = {"probing_fraction": m.probing_fraction, "candidates": m.candidates, "keep_skills": m.keep,
+                "factors": mist_probe_factors(cfg, env.base_env.spec_), "rollout_length": m.rollout_length,
+                "segment_length": m.segment_length, "encoder_updates": m.encoder_updates}
+    t0 = time.perf_counter()
+    data, stats = probing.explore(method, env, frames, frames_per_batch=cfg.collector.frames_per_batch,
+                                  library=library, mist=mist, keep=keep, seed=cfg.seed)
+    stats["seconds"] = round(time.perf_counter() - t0, 2)
+    stats["frames"] = data.frames
+    return data, stats
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="config")
@@ -180,9 +213,44 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             keep=cfg.checkpoint.keep,
         )
 
-    start_segment = [start]
+    probing_frames = exploration_frames(cfg)
+    if probing_frames and state is None:  # a resumed run has its probing phase in the replay buffer already
+        # The probing phase (exploration.method): its batches go to the same buffer, [num_envs, time] rows
+        # with trajectory ids numbered before every later one, and count in collector.total_frames.
+        if info.obs_key != keys.OBSERVATION:
+            raise ConfigError(f"exploration.method={cfg.exploration.method} reads the state observation; "
+                              f"{info.suite}/{info.task} gives {info.obs_key!r} only")
+        probe_env = env(cfg.collector.num_envs, cfg.seed + PROBING_SEED_OFFSET)
+        data, stats = explore_phase(cfg, probe_env, probing_frames, keep=stored_keys, device=device)
+        for batch in data.batches:
+            replay_buffer.extend(batch)
+        counters["frames"] = counters["probing_frames"] = data.frames
+        counters["traj_offset"] = counters["traj_next"] = data.next_traj
+        history["exploration"] = stats
     total = cfg.collector.total_frames
+
+    def learn(updates: int):
+        """``updates`` learner steps on replayed sequences; the last one's metrics (None for none)."""
+        nonlocal warmed
+        out = None
+        for _ in range(updates):
+            if parts.structure is not None:
+                parts.loss.structure_loss.set_progress(counters["frames"] / total)
+            sample = replay_buffer.sample().reshape(B, T).to(device)
+            sample.update(parts.sample_template(B, T, device))
+            if not warmed:
+                stepper.warmup(sample)  # optim.compile: compiles once, on the first real sample's schema
+                warmed = True
+            out = stepper.step(None, sample)
+            counters["updates"] += 1
+        return out
+
     metrics = None
+    if counters.get("probing_frames") and counters["updates"] == 0 and counters["frames"] >= warmup_frames:
+        # The updates a plain run takes from warmup_frames to here (the schedule's first call, then train_ratio):
+        # the same update count for every exploration.method at one collector.total_frames.
+        metrics = learn(schedule(warmup_frames) + schedule(counters["frames"]))
+    start_segment = [start]
     pbar = tqdm(total=total, initial=min(counters["frames"], total), unit="frame", disable=not cfg.logger.progress,
                 dynamic_ncols=True)
     collector = build_collector(cfg, train_env, parts.policy, device, frames_done=counters["frames"], parts=parts)
@@ -206,16 +274,8 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 if errors and logger is not None:
                     logger.log_scalar("train/sim_errors", counters["sim_errors"], step=counters["frames"])
             if counters["frames"] >= warmup_frames:
-                for _ in range(schedule(counters["frames"])):
-                    if parts.structure is not None:
-                        parts.loss.structure_loss.set_progress(counters["frames"] / total)
-                    sample = replay_buffer.sample().reshape(B, T).to(device)
-                    sample.update(parts.sample_template(B, T, device))
-                    if not warmed:
-                        stepper.warmup(sample)  # optim.compile: compiles once, on the first real sample's schema
-                        warmed = True
-                    metrics = stepper.step(None, sample)
-                    counters["updates"] += 1
+                step_metrics = learn(schedule(counters["frames"]))
+                metrics = step_metrics if step_metrics is not None else metrics
             if metrics is not None and "mist_active_fraction" in metrics.keys():
                 history.setdefault("gate_frames", []).append(counters["frames"])
                 history.setdefault("active_fraction", []).append(metrics["mist_active_fraction"].item())
@@ -315,6 +375,10 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         "eval_curve": {"frames": history["frames"], "eval_return": history["eval_return"]},
         "loss_curve": history.get("loss_trace"),
         "checkpoint": str(last_checkpoint) if last_checkpoint else None,
+        "exploration": cfg.exploration.method,
+        "probing_frames": counters.get("probing_frames", 0),
+        "probing_stats": history.get("exploration"),
+        "replay_frames": len(replay_buffer),
     }
     plot_curve(run_dir / "eval_return.png", history, {"random": random_return, "oracle": oracle_return})
     if cfg.eval.out:

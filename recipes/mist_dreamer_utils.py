@@ -9,7 +9,7 @@ import tempfile
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from torchrl.collectors import Collector
 from torchrl.data import ReplayBuffer
 from torchrl.envs.utils import ExplorationType
@@ -224,6 +224,85 @@ def validate_env(cfg: DictConfig) -> None:
           "must be an integer >= 0")
 
 
+EXPLORATION = ("none", "random", "diayn", "metra", "mist", "plan2explore", "curious_replay")
+
+
+def exploration_frames(cfg: DictConfig) -> int:
+    """Env steps of the probing phase: ``exploration.fraction`` of ``collector.total_frames`` in whole collector
+    batches (0 for ``exploration.method=none``)."""
+    c, e = cfg.collector, cfg.exploration
+    if e.method == "none":
+        return 0
+    return int(e.fraction * c.total_frames) // c.frames_per_batch * c.frames_per_batch
+
+
+def mist_probe_factors(cfg: DictConfig, spec) -> list[str]:
+    """``exploration.mist.factors`` as a list of the factored spec's factors."""
+    factors = cfg.exploration.mist.factors
+    if factors == "all":
+        return list(spec.factor_names)
+    if factors == "hidden":
+        return list(spec.hidden_factors)
+    return list(factors)
+
+
+def validate_exploration(cfg: DictConfig) -> None:
+    """Check ``exploration.*`` (the probing phase before DreamerV3's collection)."""
+    e, c = cfg.exploration, cfg.collector
+    need(e.method in EXPLORATION, "exploration.method", e.method, f"valid choices: {', '.join(EXPLORATION)}")
+    f = e.fraction
+    need(isinstance(f, (int, float)) and not isinstance(f, bool) and math.isfinite(f) and 0.0 <= f < 1.0,
+         "exploration.fraction", f, "must be a number in [0, 1)")
+    if e.method == "none":
+        return
+    need(exploration_frames(cfg) > 0, "exploration.fraction", f,
+         f"leaves no collector batch of collector.frames_per_batch={c.frames_per_batch} of "
+         f"collector.total_frames={c.total_frames} for exploration.method={e.method}")
+    for key in ("skills.num_cells", "skills.depth", "skills.batch_size", "skills.every", "plan2explore.hidden"):
+        positive_int(cfg, f"exploration.{key}")
+    positive_int(cfg, "exploration.skills.dim", minimum=2)
+    positive_int(cfg, "exploration.plan2explore.members", minimum=2)
+    number(cfg, "exploration.skills.lr", 0.0, 1.0, open_low=True)
+    number(cfg, "exploration.skills.utd_ratio", 0.0, open_low=True)
+    if e.method != "mist":
+        return
+    need(cfg.env.name == "factored", "exploration.method", e.method,
+         f"mist scores skills by interventions (FactoredPOMDPEnv.reset_with): env=factored only, got env={cfg.env.name}")
+    need(c.num_envs >= 4 and c.num_envs % 2 == 0 and c.workers == 1, "collector.num_envs", c.num_envs,
+         "exploration.method=mist needs an even number >= 4 in one process (two intervention rollouts at each of "
+         "num_envs / 2 values)")
+    m = e.mist
+    for key in ("candidates", "keep", "rollout_length", "segment_length", "encoder_updates"):
+        positive_int(cfg, f"exploration.mist.{key}")
+    number(cfg, "exploration.mist.probing_fraction", 0.0, 1.0, open_low=True)
+    need(m.keep <= m.candidates, "exploration.mist.keep", m.keep, f"at most exploration.mist.candidates={m.candidates}")
+    need(m.segment_length <= m.rollout_length, "exploration.mist.segment_length", m.segment_length,
+         f"at most exploration.mist.rollout_length={m.rollout_length}")
+    spec = load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)
+    need(m.rollout_length <= spec.episode_length, "exploration.mist.rollout_length", m.rollout_length,
+         f"valid 1..{spec.episode_length}")
+    if m.factors not in ("all", "hidden"):
+        need(isinstance(m.factors, ListConfig) and len(m.factors) > 0, "exploration.mist.factors", m.factors,
+             f"all, hidden, or a list of {', '.join(spec.factor_names)}")
+        for name in m.factors:
+            need(name in spec.factor_names, "exploration.mist.factors", name,
+                 f"unknown factor; valid factors: {', '.join(spec.factor_names)}")
+    factors = mist_probe_factors(cfg, spec)
+    need(len(factors) > 0, "exploration.mist.factors", m.factors, f"factored/{spec.name} has no hidden factors")
+    from mist_torchrl.exploration.probing import mist_phase_frames
+
+    frames = exploration_frames(cfg)
+    scoring = m.candidates * len(factors) * c.num_envs * m.rollout_length
+    split = mist_phase_frames(frames, frames_per_batch=c.frames_per_batch, probing_fraction=m.probing_fraction,
+                              scoring=scoring)
+    need(split["library"] > 0, "exploration.mist.probing_fraction", m.probing_fraction,
+         f"leaves no collector batch of the {frames}-step probing phase for the skill library")
+    need(split["probing"] >= 0, "exploration.mist.candidates", m.candidates,
+         f"the scoring rollouts ({scoring} steps) exceed mist's share of the {frames}-step probing phase "
+         f"({frames - split['library']}); lower exploration.mist.candidates / rollout_length or raise "
+         f"exploration.fraction")
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Check every value ``mist_dreamer.py`` reads; raise :class:`ConfigError` on the first bad one."""
     validate_env(cfg)
@@ -305,6 +384,7 @@ def validate_config(cfg: DictConfig) -> None:
     need(cfg.collector.frames_per_batch % cfg.collector.num_envs == 0, "collector.frames_per_batch",
           cfg.collector.frames_per_batch, f"must be a multiple of collector.num_envs={cfg.collector.num_envs}")
     validate_collector(cfg)
+    validate_exploration(cfg)
     need(cfg.networks.rnn_hidden_dim % cfg.networks.num_blocks == 0, "networks.rnn_hidden_dim",
           cfg.networks.rnn_hidden_dim, f"must be a multiple of networks.num_blocks={cfg.networks.num_blocks}")
     need(isinstance(cfg.networks.independent_blocks, bool), "networks.independent_blocks",

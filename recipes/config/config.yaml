@@ -63,6 +63,30 @@ replay_buffer:
   pixels_once: true     # pixel runs: each frame stored once, not as pixels and next pixels (samples are unchanged)
   memmap: false         # true: storage and frames in memory-mapped files under <run dir>/replay_memmap, not RAM
 
+exploration:            # a probing phase before DreamerV3's own collection (paper Section 3.2; README "Exploration")
+  method: none          # none (plain collection) | random | diayn | metra | mist | plan2explore | curious_replay
+  fraction: 0.1         # share of collector.total_frames collected first by the method (paper: 10%), in whole
+                        # collector batches, into the replay buffer; the probing steps count in total_frames
+  skills:               # diayn / metra / mist skill library (and plan2explore's SAC): recipes/config/probing sizes
+    dim: 8
+    every: 50
+    num_cells: 256
+    depth: 2
+    lr: 3.0e-4
+    batch_size: 256
+    utd_ratio: 0.25
+  mist:                 # mist: the metra library trains on 1 - probing_fraction of the phase, then skill scoring
+    probing_fraction: 0.25  # (interventions on the factored POMDP) and the best skills' rollouts spend the rest
+    candidates: 3
+    keep: 1
+    factors: all        # all | hidden | a list of factors
+    rollout_length: 48
+    segment_length: 8
+    encoder_updates: 200
+  plan2explore:
+    members: 5
+    hidden: 256
+
 optim:
   model_lr: 3.0e-3      # world model (encoder, RSSM, decoder, reward and continuation heads)
   lr: 1.0e-3            # actor and value

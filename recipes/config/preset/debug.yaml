@@ -27,3 +27,17 @@ eval:
   every: 600
   episodes: 4
   probe_episodes: 8
+exploration:
+  skills:
+    dim: 2
+    every: 25
+    num_cells: 32
+    batch_size: 64
+  mist:
+    candidates: 2
+    rollout_length: 16
+    segment_length: 4
+    encoder_updates: 20
+  plan2explore:
+    members: 3
+    hidden: 32
