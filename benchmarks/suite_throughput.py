@@ -266,7 +266,7 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
                 for _ in range(batches):
                     next(it)
                 rate = batches * fpb / (time.perf_counter() - start)
-                collector.shutdown()
+                collector.shutdown(close_env=False)  # the env is measured again in the next rounds
                 runs.setdefault(name, {}).setdefault(label, []).append((rate, rate * repeat / raw))
     result["raw_states"] = round(statistics.median(result["raw_states_runs"]), 1)
     for name, by_policy in runs.items():

@@ -237,3 +237,18 @@ def test_metaworld_batched_partial_reset_and_simulator_error(monkeypatch):
         assert out["next", keys.SIM_ERROR].squeeze(-1).tolist() == [False, True, False]
         outs.append(TensorDict({"after": after, "out": out}, [3]))
     _assert_same(*outs)
+
+
+@pytest.mark.parametrize("suite, task", [("dmc", "cheetah-run"),
+                                         pytest.param("metaworld", "door-open", marks=pytest.mark.metaworld)])
+def test_batched_env_runs_after_a_collector_closed_it(suite, task):
+    """A TorchRL collector's shutdown closes its env; the batched env keeps its simulators and runs on."""
+    from torchrl.collectors import Collector
+
+    env = make_env(suite, task=task, num_envs=2, seed=0, batched=True)
+    for _ in range(2):
+        collector = Collector(env, None, frames_per_batch=20, total_frames=20)
+        data = next(iter(collector))
+        collector.shutdown()
+        assert env.is_closed
+        assert data["next", keys.STATE_FACTORS].abs().sum() > 0 and data["next", keys.STATE_FACTORS].std() > 0

@@ -84,6 +84,7 @@ class BatchedAdapterEnv(EnvBase):
         self._write(i, obs, info, views)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self.is_closed = False  # a reset reopens a closed env (see close)
         n = self.batch_size[0]
         mask = tensordict.get("_reset", None) if tensordict is not None else None
         mask = np.ones(n, dtype=bool) if mask is None else mask.reshape(n).cpu().numpy()
@@ -151,7 +152,8 @@ class BatchedAdapterEnv(EnvBase):
         raise NotImplementedError("BatchedAdapterEnv seeds through set_seed")
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        for adapter in getattr(self, "_adapters", []):
-            adapter.close()
-        self._adapters = []
+        """Close the simulators' resources (renderers); the env stays usable, as a ``SerialEnv`` restarts
+        after ``close`` (a TorchRL collector's ``shutdown`` closes its env)."""
+        for sim in self._adapters:
+            sim.close()
         super().close(raise_if_closed=raise_if_closed)

@@ -190,6 +190,7 @@ class BatchedDMControlEnv(EnvBase):
 
     # ------------------------------------------------------------------ env api
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self.is_closed = False  # a reset reopens a closed env (see close)
         n = self.num_envs
         mask = tensordict.get("_reset", None) if tensordict is not None else None
         mask = np.ones(n, dtype=bool) if mask is None else mask.reshape(n).cpu().numpy()
@@ -265,9 +266,10 @@ class BatchedDMControlEnv(EnvBase):
         raise NotImplementedError("BatchedDMControlEnv seeds through set_seed")
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        for env in getattr(self, "_envs", []):
-            env.close()
-        self._envs = []
+        """Close the simulators' resources (renderers); the env stays usable, as a ``SerialEnv`` restarts
+        after ``close`` (a TorchRL collector's ``shutdown`` closes its env)."""
+        for sim in self._envs:
+            sim.close()
         super().close(raise_if_closed=raise_if_closed)
 
 
