@@ -255,6 +255,11 @@ def validate_exploration(cfg: DictConfig) -> None:
          "exploration.fraction", f, "must be a number in [0, 1)")
     if e.method == "none":
         return
+    pixels = bool(cfg.env.get("from_pixels")) or (cfg.env.name == "factored" and cfg.env.spec is None
+                                                   and cfg.env.task == "pixels")
+    need(not pixels, "exploration.method", e.method,
+         "the exploration networks read the state observation, and this env gives pixels; "
+         "use a state task or exploration.method=none")
     need(exploration_frames(cfg) > 0, "exploration.fraction", f,
          f"leaves no collector batch of collector.frames_per_batch={c.frames_per_batch} of "
          f"collector.total_frames={c.total_frames} for exploration.method={e.method}")

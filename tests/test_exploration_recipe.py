@@ -68,6 +68,8 @@ def test_none_leaves_the_run_unchanged(tmp_path, plain):
          "exploration.mist.factors='mass' is out of range: unknown factor"),
         ("exploration.method=diayn exploration.fraction=0.5 exploration.skills.dim=1",
          "exploration.skills.dim=1 is out of range"),
+        ("exploration.method=metra exploration.fraction=0.5 env.task=pixels",
+         "exploration.method='metra' is out of range: the exploration networks read the state observation"),
     ],
 )
 def test_bad_exploration_input_one_line_before_compute(tmp_path, override, expected):
