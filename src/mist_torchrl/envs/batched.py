@@ -20,68 +20,33 @@ from torchrl.envs import EnvBase
 from mist_torchrl import keys
 from mist_torchrl.envs.common import SimulatorInstabilityError, _mujoco_fatal_error
 
-__all__ = ["BatchedAdapterEnv"]
+__all__ = ["BatchedAdapterEnv", "BatchedSimulators"]
 
 log = logging.getLogger("mist_torchrl.envs")
 
 
-class BatchedAdapterEnv(EnvBase):
-    """``len(workers)`` gymnasium-adapter simulators stepped together; batch size ``[len(workers)]``.
+class BatchedSimulators(EnvBase):
+    """The shared part of the batched simulator envs: ``self._sims`` (one simulator per env row) stepped in
+    one call, with TorchRL's bookkeeping once per batch. A subclass gives ``_fresh`` (new output tensors and
+    numpy views of them), ``_reset_one(i, views)`` and ``_step_one(i, action, views) -> (reward, terminated,
+    truncated)``; a simulator error (``self._guarded``) ends that env's episode with its previous output,
+    ``reward = 0``, ``done = truncated = sim_error = True``."""
 
-    Per step and env, as the worker (``GymWrapper`` with :class:`~mist_torchrl.envs.common.SimulatorGuard`)
-    would: the float32 action repeated ``frame_skip`` times, rewards summed (a Python float) and stored as
-    float32, the loop broken when the episode ends; ``terminated`` / ``truncated`` from the adapter;
-    ``"success"`` / ``"subtask_success"`` from its info; a simulator error ends that env's episode with
-    its previous output, ``reward = 0``, ``done = truncated = sim_error = True``. Seeding follows
-    ``SerialEnv.set_seed`` over ``GymWrapper``: env ``i`` is reset with the ``i``-th seed of TorchRL's chain.
-
-    Args:
-        workers: the default path's worker envs (built, never stepped); their adapters are taken over.
-    """
-
-    def __init__(self, workers: list, *, device: str | torch.device = "cpu"):
-        if not workers:
-            raise ValueError("BatchedAdapterEnv needs at least one worker")
-        n = len(workers)
-        super().__init__(device=device, batch_size=torch.Size([n]))
-        first = workers[0]
-        self._adapters = [w._env for w in workers]
-        self.frame_skip = first.wrapper_frame_skip
-        self._guarded = (SimulatorInstabilityError, _mujoco_fatal_error())
-        spec_keys = list(first.observation_spec.keys())
-        self._info_keys = [k for k in (keys.SUCCESS, keys.SUBTASK_SUCCESS) if k in spec_keys]
-        self.action_spec = first.action_spec.expand(n, *first.action_spec.shape).to(self.device)
-        self.reward_spec = first.reward_spec.expand(n, *first.reward_spec.shape).to(self.device)
-        self.done_spec = first.done_spec.expand(n, *first.done_spec.shape).to(self.device)
-        self.observation_spec = first.observation_spec.expand(n, *first.observation_spec.shape).to(self.device)
-        self._obs_keys = [k for k in spec_keys if k not in (keys.SIM_ERROR, *self._info_keys)]
-        self._shapes = {k: first.observation_spec[k] for k in (*self._obs_keys, *self._info_keys)}
-        self._last: dict | None = None
-        self._sim_errors = 0
+    _sims: list
+    _guarded: tuple
+    _last: dict | None
+    _sim_errors: int
 
     @property
     def sim_errors(self) -> int:
+        """Simulator errors that ended an episode so far (as ``SimulatorGuard.sim_errors``, summed over envs)."""
         return self._sim_errors
-
-    def _fresh(self) -> tuple[dict, dict]:
-        n = self.batch_size[0]
-        tensors = {k: torch.zeros((n, *s.shape), dtype=s.dtype) for k, s in self._shapes.items()}
-        return tensors, {k: v.numpy() for k, v in tensors.items()}
-
-    def _write(self, i: int, obs: dict, info: dict, views: dict) -> None:
-        for k in self._obs_keys:
-            views[k][i] = obs[k]
-        for k in self._info_keys:
-            views[k][i] = info[k]
 
     def _wrap(self, tensors: dict, flags: dict) -> TensorDictBase:
         tensors.update(flags)
-        self._last = tensors
+        self._last = tensors  # CPU tensors, never written again: rows for partial resets and simulator errors
+        # On the env's device: a tensordict without one costs a ``.to`` when TorchRL nests it under "next".
         return TensorDict(tensors, batch_size=self.batch_size, device=self.device)
-
-    def _reset_one(self, i: int, views: dict, **kwargs) -> None:
-        obs, info = self._adapters[i].reset(**kwargs)
-        self._write(i, obs, info, views)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         self.is_closed = False  # a reset reopens a closed env (see close)
@@ -110,16 +75,9 @@ class BatchedAdapterEnv(EnvBase):
         terminated = np.zeros((n, 1), dtype=bool)
         truncated = np.zeros((n, 1), dtype=bool)
         error = np.zeros((n, 1), dtype=bool)
-        for i, adapter in enumerate(self._adapters):
-            total = 0
+        for i in range(n):
             try:
-                for _ in range(self.frame_skip):
-                    obs, r, term, trunc, info = adapter.step(action[i])
-                    total = total + r
-                    if term or trunc:
-                        break
-                self._write(i, obs, info, views)
-                reward[i], terminated[i], truncated[i] = total, term, trunc
+                reward[i], terminated[i], truncated[i] = self._step_one(i, action[i], views)
             except self._guarded as err:
                 self._sim_errors += 1
                 log.warning("simulator error in %s env %d (event %d), episode truncated and reset: %s",
@@ -137,6 +95,73 @@ class BatchedAdapterEnv(EnvBase):
         }
         return self._wrap(tensors, flags)
 
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Close the simulators' resources (renderers); the env stays usable, as a ``SerialEnv`` restarts
+        after ``close`` (a TorchRL collector's ``shutdown`` closes its env)."""
+        for sim in self._sims:
+            sim.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+class BatchedAdapterEnv(BatchedSimulators):
+    """``len(workers)`` gymnasium-adapter simulators stepped together; batch size ``[len(workers)]``.
+
+    Per step and env, as the worker (``GymWrapper`` with :class:`~mist_torchrl.envs.common.SimulatorGuard`)
+    would: the float32 action repeated ``frame_skip`` times, rewards summed (a Python float) and stored as
+    float32, the loop broken when the episode ends; ``terminated`` / ``truncated`` from the adapter;
+    ``"success"`` / ``"subtask_success"`` from its info; a simulator error ends that env's episode with
+    its previous output, ``reward = 0``, ``done = truncated = sim_error = True``. Seeding follows
+    ``SerialEnv.set_seed`` over ``GymWrapper``: env ``i`` is reset with the ``i``-th seed of TorchRL's chain.
+
+    Args:
+        workers: the default path's worker envs (built, never stepped); their adapters are taken over.
+    """
+
+    def __init__(self, workers: list, *, device: str | torch.device = "cpu"):
+        if not workers:
+            raise ValueError("BatchedAdapterEnv needs at least one worker")
+        n = len(workers)
+        super().__init__(device=device, batch_size=torch.Size([n]))
+        first = workers[0]
+        self._adapters = self._sims = [w._env for w in workers]
+        self.frame_skip = first.wrapper_frame_skip
+        self._guarded = (SimulatorInstabilityError, _mujoco_fatal_error())
+        spec_keys = list(first.observation_spec.keys())
+        self._info_keys = [k for k in (keys.SUCCESS, keys.SUBTASK_SUCCESS) if k in spec_keys]
+        self.action_spec = first.action_spec.expand(n, *first.action_spec.shape).to(self.device)
+        self.reward_spec = first.reward_spec.expand(n, *first.reward_spec.shape).to(self.device)
+        self.done_spec = first.done_spec.expand(n, *first.done_spec.shape).to(self.device)
+        self.observation_spec = first.observation_spec.expand(n, *first.observation_spec.shape).to(self.device)
+        self._obs_keys = [k for k in spec_keys if k not in (keys.SIM_ERROR, *self._info_keys)]
+        self._shapes = {k: first.observation_spec[k] for k in (*self._obs_keys, *self._info_keys)}
+        self._last: dict | None = None
+        self._sim_errors = 0
+
+    def _fresh(self) -> tuple[dict, dict]:
+        n = self.batch_size[0]
+        tensors = {k: torch.zeros((n, *s.shape), dtype=s.dtype) for k, s in self._shapes.items()}
+        return tensors, {k: v.numpy() for k, v in tensors.items()}
+
+    def _write(self, i: int, obs: dict, info: dict, views: dict) -> None:
+        for k in self._obs_keys:
+            views[k][i] = obs[k]
+        for k in self._info_keys:
+            views[k][i] = info[k]
+
+    def _reset_one(self, i: int, views: dict, **kwargs) -> None:
+        obs, info = self._adapters[i].reset(**kwargs)
+        self._write(i, obs, info, views)
+
+    def _step_one(self, i: int, action, views: dict) -> tuple:
+        adapter, total = self._adapters[i], 0
+        for _ in range(self.frame_skip):
+            obs, r, term, trunc, info = adapter.step(action)
+            total = total + r
+            if term or trunc:
+                break
+        self._write(i, obs, info, views)
+        return total, term, trunc
+
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
         """Reset env ``i`` with the ``i``-th seed of TorchRL's chain (``SerialEnv.set_seed`` over ``GymWrapper``,
         whose seeding is a reset); returns the next seed of the chain."""
@@ -150,10 +175,3 @@ class BatchedAdapterEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         raise NotImplementedError("BatchedAdapterEnv seeds through set_seed")
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        """Close the simulators' resources (renderers); the env stays usable, as a ``SerialEnv`` restarts
-        after ``close`` (a TorchRL collector's ``shutdown`` closes its env)."""
-        for sim in self._adapters:
-            sim.close()
-        super().close(raise_if_closed=raise_if_closed)

@@ -15,17 +15,15 @@ seed episodes with their own generator (no run would match the default path's va
 
 from __future__ import annotations
 
-import logging
 import math
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
 from torchrl._utils import seed_generator
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
 
 from mist_torchrl import keys
+from mist_torchrl.envs.batched import BatchedSimulators
 from mist_torchrl.envs.common import (
     SimulatorInstabilityError,
     SuiteInfo,
@@ -38,10 +36,9 @@ from mist_torchrl.envs.dmc import DMC_INSTRUCTIONS, SUITE, dmc_tasks
 
 __all__ = ["BatchedDMControlEnv", "make_dmc_batched"]
 
-log = logging.getLogger("mist_torchrl.envs")
 
 
-class BatchedDMControlEnv(EnvBase):
+class BatchedDMControlEnv(BatchedSimulators):
     """``num_envs`` copies of one dm_control task, stepped together; batch size ``[num_envs]``.
 
     The simulators are stepped one after the other in this process (dm_control is Python above
@@ -100,7 +97,7 @@ class BatchedDMControlEnv(EnvBase):
         self.task, self.from_pixels, self.action_repeat = task, from_pixels, action_repeat
         self._render = {"width": width, "height": height, "camera_id": camera}
         self._guarded = (PhysicsError, SimulatorInstabilityError)
-        self._envs = []
+        self._envs = self._sims = []
         for _ in range(num_envs):
             env = suite.load(domain, name, task_kwargs={"random": seed})
             if from_pixels and fast_render:
@@ -133,11 +130,6 @@ class BatchedDMControlEnv(EnvBase):
     @property
     def num_envs(self) -> int:
         return self.batch_size[0]
-
-    @property
-    def sim_errors(self) -> int:
-        """Simulator errors that ended an episode so far (as ``SimulatorGuard.sim_errors``, summed over envs)."""
-        return self._sim_errors
 
     def _make_specs(self, env, n: int) -> None:
         a = env.action_spec()
@@ -182,73 +174,27 @@ class BatchedDMControlEnv(EnvBase):
             for k, start, stop in self._obs_slices:
                 row[start:stop] = np.asarray(observation[k]).reshape(-1)
 
-    def _wrap(self, tensors: dict, flags: dict) -> TensorDictBase:
-        tensors.update(flags)
-        self._last = tensors  # CPU tensors, never written again: rows for partial resets and simulator errors
-        # On the env's device: a tensordict without one costs a ``.to`` when TorchRL nests it under "next".
-        return TensorDict(tensors, batch_size=self.batch_size, device=self.device)
-
     # ------------------------------------------------------------------ env api
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        self.is_closed = False  # a reset reopens a closed env (see close)
-        n = self.num_envs
-        mask = tensordict.get("_reset", None) if tensordict is not None else None
-        mask = np.ones(n, dtype=bool) if mask is None else mask.reshape(n).cpu().numpy()
-        tensors, views = self._fresh()
-        last = self._last
-        for i, env in enumerate(self._envs):
-            if mask[i]:
-                self._write(i, env, env.reset().observation, views)
-            elif last is not None:
-                for k, view in views.items():
-                    view[i] = last[k][i].numpy()
-        false = torch.zeros(n, 1, dtype=torch.bool)
-        flags = {"done": false, "terminated": false.clone(), "truncated": false.clone(), keys.SIM_ERROR: false.clone()}
-        if last is not None and not mask.all():
-            flags[keys.SIM_ERROR] = torch.where(torch.from_numpy(mask).unsqueeze(-1), false, last[keys.SIM_ERROR])
-        return self._wrap(tensors, flags)
+    def _reset_one(self, i: int, views: dict) -> None:
+        env = self._envs[i]
+        self._write(i, env, env.reset().observation, views)
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _step_one(self, i: int, action, views: dict) -> tuple:
         from dm_env import StepType
 
-        n = self.num_envs
-        action = tensordict.get(keys.ACTION).detach().to("cpu", torch.float32).numpy()
-        tensors, views = self._fresh()
-        reward = np.zeros((n, 1), dtype=np.float64)
-        terminated = np.zeros((n, 1), dtype=bool)
-        truncated = np.zeros((n, 1), dtype=bool)
-        error = np.zeros((n, 1), dtype=bool)
-        for i, env in enumerate(self._envs):
-            total = 0
-            try:
-                for _ in range(self.action_repeat):
-                    ts = env.step(action[i])
-                    if ts.reward is not None:
-                        total = total + ts.reward
-                    if ts.step_type == StepType.LAST:
-                        if np.isclose(ts.discount, 1):
-                            truncated[i] = True
-                        else:
-                            terminated[i] = True
-                        break
-                self._write(i, env, ts.observation, views)
-                reward[i] = total
-            except self._guarded as err:
-                self._sim_errors += 1
-                log.warning("simulator error in %s env %d (event %d), episode truncated and reset: %s",
-                            type(self).__name__, i, self._sim_errors,
-                            str(err).splitlines()[0] if str(err) else repr(err))
-                for k, view in views.items():
-                    view[i] = self._last[k][i].numpy()
-                reward[i], terminated[i], truncated[i], error[i] = 0.0, False, True, True
-        flags = {
-            keys.REWARD: torch.from_numpy(reward.astype(np.float32)),
-            "done": torch.from_numpy(terminated | truncated),
-            "terminated": torch.from_numpy(terminated),
-            "truncated": torch.from_numpy(truncated),
-            keys.SIM_ERROR: torch.from_numpy(error),
-        }
-        return self._wrap(tensors, flags)
+        env, total, terminated, truncated = self._envs[i], 0, False, False
+        for _ in range(self.action_repeat):
+            ts = env.step(action)
+            if ts.reward is not None:
+                total = total + ts.reward
+            if ts.step_type == StepType.LAST:
+                if np.isclose(ts.discount, 1):
+                    truncated = True
+                else:
+                    terminated = True
+                break
+        self._write(i, env, ts.observation, views)
+        return total, terminated, truncated
 
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
         """Seed env ``i`` with the ``i``-th seed of TorchRL's chain (as ``SerialEnv.set_seed`` seeds its
@@ -264,13 +210,6 @@ class BatchedDMControlEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:  # set_seed seeds each simulator itself
         raise NotImplementedError("BatchedDMControlEnv seeds through set_seed")
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        """Close the simulators' resources (renderers); the env stays usable, as a ``SerialEnv`` restarts
-        after ``close`` (a TorchRL collector's ``shutdown`` closes its env)."""
-        for sim in self._envs:
-            sim.close()
-        super().close(raise_if_closed=raise_if_closed)
 
 
 def make_dmc_batched(task: str, *, num_envs: int, **kwargs) -> tuple[BatchedDMControlEnv, SuiteInfo]:
