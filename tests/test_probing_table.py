@@ -161,3 +161,26 @@ def test_segments_cut_at_the_rollouts_end_and_probe_starts_uniform():
     td = many.reset(probing.uniform_factor_reset(256, many.spec_.num_factors))
     lift = td["state_factors"][:, names.index("lift")]
     assert lift.min() < -0.8 and lift.max() > 0.8 and (many.reset()["state_factors"][:, 1] <= -0.8).all()
+
+
+def test_interventions_reach_the_env_under_transforms():
+    """The recipe's envs are ``TransformedEnv``s (InitTracker; the skill library's transforms on top): the probe's
+    uniform reset and mist's intervention rollouts must set the factors there too (``TransformedEnv`` drops an
+    intervention inside the reset tensordict; ``rollout_policy`` passes it as the reset keyword)."""
+    from torchrl.envs import InitTracker
+
+    from mist_torchrl.exploration import probing
+
+    env = TransformedEnv(FactoredPOMDPEnv("probe_mass", num_envs=8, seed=0), InitTracker())
+    names = list(env.base_env.factor_names)
+    torch.manual_seed(0)
+    reset = probing.uniform_factor_reset(8, len(names))
+    roll = probing.rollout_policy(env, None, 3, reset)
+    assert torch.allclose(roll["state_factors"][:, 0], reset["intervention", "values"])
+    library = probing.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1)
+    data = ExplorationData()
+    probing.intervention_segments(env, library.actor, lambda z: library.make_env(env, z), probing.prior_skills(1, 4, 0),
+                                  ["mass_a"], factor_names=names, ranges={"mass_a": (-1.0, 1.0)}, length=4,
+                                  segment_length=2, data=data)
+    mass = data.batches[0]["state_factors"][:, 0, names.index("mass_a")]
+    assert torch.allclose(mass, torch.tensor([-0.75, -0.25, 0.25, 0.75]).repeat(2))

@@ -61,7 +61,10 @@ class FactoredPOMDPEnv(EnvBase):
 
     Interventions: reset with chosen factor values through :meth:`reset_with`,
     or pass ``("intervention", "values")`` / ``("intervention", "mask")``
-    (``[N, F]`` float / bool) in the reset tensordict.
+    (``[N, F]`` float / bool) in the reset tensordict. Through a ``TransformedEnv`` pass them as the
+    ``intervention=`` keyword of ``reset`` (a tensordict with ``"values"`` / ``"mask"``): TorchRL's
+    ``TransformedEnv`` forwards reset keywords to its base env but keeps only the reset and state keys of
+    the reset tensordict, so an intervention inside it would be dropped.
 
     Examples:
         >>> env = FactoredPOMDPEnv("default", num_envs=4)
@@ -274,7 +277,8 @@ class FactoredPOMDPEnv(EnvBase):
         return obs
 
     # -------------------------------------------------------------- env api
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None = None, *, intervention: TensorDictBase | None = None,
+               **kwargs) -> TensorDictBase:
         N, F = self._factors.shape
         reset = None
         if tensordict is not None:
@@ -284,9 +288,11 @@ class FactoredPOMDPEnv(EnvBase):
         fresh = m["init_low"] + (m["init_high"] - m["init_low"]) * torch.rand(
             N, F, generator=self.generator, device=self.device
         )
-        if tensordict is not None and (keys.INTERVENTION, "values") in tensordict.keys(True):
-            values = tensordict.get((keys.INTERVENTION, "values")).to(self.device).reshape(N, F)
-            mask = tensordict.get((keys.INTERVENTION, "mask"), None)
+        if intervention is None and tensordict is not None and (keys.INTERVENTION, "values") in tensordict.keys(True):
+            intervention = tensordict.get(keys.INTERVENTION)
+        if intervention is not None:
+            values = intervention.get("values").to(self.device).reshape(N, F)
+            mask = intervention.get("mask", None)
             mask = torch.ones_like(values, dtype=torch.bool) if mask is None else mask.to(self.device).reshape(N, F)
             if ((values.abs() > 1) & mask).any():
                 raise ValueError("intervention values must lie in [-1, 1]")

@@ -344,10 +344,17 @@ class DisagreementExplorer(SkillLibrary):
 
 
 def rollout_policy(env: EnvBase, policy, steps: int, reset: TensorDictBase | None = None) -> TensorDictBase:
+    """``steps`` steps of ``policy`` (``None``: uniform random actions) in ``env`` from a reset; ``reset``: a reset
+    tensordict whose ``("intervention", ...)`` entries (if any) reach the factored POMDP under any transforms
+    (passed as its ``intervention=`` reset keyword, which ``TransformedEnv`` forwards; inside the tensordict
+    ``TransformedEnv`` would drop them)."""
     with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
         if reset is None:
             return env.rollout(steps, policy, break_when_any_done=False)
-        return env.rollout(steps, policy, tensordict=env.reset(reset), auto_reset=False, break_when_any_done=False)
+        intervention = reset.get(keys.INTERVENTION, None)
+        start = env.reset(reset) if intervention is None else env.reset(reset.exclude(keys.INTERVENTION),
+                                                                          intervention=intervention)
+        return env.rollout(steps, policy, tensordict=start, auto_reset=False, break_when_any_done=False)
 
 
 def _with_traj_ids(rollout: TensorDictBase) -> TensorDictBase:
