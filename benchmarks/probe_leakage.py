@@ -11,7 +11,15 @@ recurrent belief remembers such a history, and a distractor driven by the same a
 factor (the default spec's lamp moves with ``action:0``, like ``agent_x``) can be reconstructed
 from it: what a "minimal" belief can still be made to carry.
 
+``--sufficient`` adds the other side: a latent that holds a *minimal sufficient statistic* of the reward
+and nothing else. For a ``distance`` reward that is the vector of pair differences (on the default spec
+``agent - goal``, 2 numbers): the reward is a function of it, and so are its next values under any action
+away from the walls. The line reports what a probe finds of each MIST factor in it: what a latent that is
+minimal in the information sense would score on the per-factor targets. (A ``target`` reward's statistic
+is the reward parents themselves, so the line is only printed for ``distance`` rewards.)
+
     python benchmarks/probe_leakage.py [--specs default distractors chain] [--episodes 64] [--history 8]
+    python benchmarks/probe_leakage.py --specs default distractors --sufficient
 """
 
 import argparse
@@ -30,6 +38,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=64)
     parser.add_argument("--steps", type=int, default=800, help="probe fitting steps")
     parser.add_argument("--history", type=int, default=0, help="also probe the MIST factors of the last K+1 steps")
+    parser.add_argument("--sufficient", action="store_true",
+                        help="also probe every factor from the reward's pair differences (distance rewards)")
     args = parser.parse_args()
     for spec in args.specs:
         env = FactoredPOMDPEnv(spec, num_envs=args.episodes)
@@ -56,6 +66,21 @@ def main() -> None:
                 print(json.dumps({"benchmark": "probe_leakage", "spec": spec, "policy": policy_name,
                                   "latent": f"true MIST factors, last {args.history + 1} steps",
                                   "distractor_r2_split_by_episode": {n: round(with_history[n], 3)
+                                                                     for n in distractors}}))
+
+
+            if args.sufficient and env.spec_.reward_kind == "distance":
+                pairs = [(names.index(a), names.index(b)) for a, b in env.spec_.reward_pairs]
+                offset = torch.stack([factors[:, a] - factors[:, b] for a, b in pairs], -1)
+                from_offset = probe_r2(offset, factors, names=names, steps=args.steps, groups=episodes)
+                from_mist = probe_r2(factors[:, mist], factors, names=names, steps=args.steps, groups=episodes)
+                print(json.dumps({"benchmark": "probe_leakage", "spec": spec, "policy": policy_name,
+                                  "latent": "reward pair differences (a minimal sufficient statistic)",
+                                  "mist_factor_r2_split_by_episode": {n: round(from_offset[n], 3)
+                                                                      for n in env.mist_factors},
+                                  "mist_factor_r2_from_true_mist_factors": {n: round(from_mist[n], 3)
+                                                                            for n in env.mist_factors},
+                                  "distractor_r2_split_by_episode": {n: round(from_offset[n], 3)
                                                                      for n in distractors}}))
 
 
