@@ -78,8 +78,10 @@ def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
            "utd_ratio": s.utd_ratio, "device": device}
     library, mist = None, None
     if method in ("diayn", "metra", "mist"):
+        extra = ({"separability_weight": e.mist.separability_weight, "segment_length": e.mist.segment_length}
+                 if method == "mist" else {})
         library = probing.SkillLibrary("metra" if method == "mist" else method, obs_dim, env.action_spec,
-                                       skill_dim=s.dim, every=s.every, **sac)
+                                       skill_dim=s.dim, every=s.every, **sac, **extra)
     elif method == "plan2explore":
         p = e.plan2explore
         library = probing.DisagreementExplorer(obs_dim, env.action_spec, members=p.members, ensemble_hidden=p.hidden,

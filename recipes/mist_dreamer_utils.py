@@ -280,6 +280,7 @@ def validate_exploration(cfg: DictConfig) -> None:
     for key in ("candidates", "keep", "rollout_length", "segment_length", "encoder_updates"):
         positive_int(cfg, f"exploration.mist.{key}")
     number(cfg, "exploration.mist.probing_fraction", 0.0, 1.0, open_low=True)
+    number(cfg, "exploration.mist.separability_weight", 0.0)
     need(m.keep <= m.candidates, "exploration.mist.keep", m.keep, f"at most exploration.mist.candidates={m.candidates}")
     need(m.segment_length <= m.rollout_length, "exploration.mist.segment_length", m.segment_length,
          f"at most exploration.mist.rollout_length={m.rollout_length}")

@@ -13,7 +13,7 @@ table and writes ``{method: {factor: r2, ..., "average": r2}, "skill_stats": {..
 
 Departures (issue 11 still to close): the skill policy and the skill networks read the raw
 observation (concatenated with the skill), not the frozen world model's latent; the separability
-score selects skills but does not train the skill policy; Plan2Explore's ensemble reads the raw observation
+score selects skills, and trains the skill policy only with ``mist.separability_weight > 0``; Plan2Explore's ensemble reads the raw observation
 and predicts the next one (not the world model's latent); only the factored POMDP (``reset_with``).
 """
 
@@ -137,6 +137,7 @@ def validate_probing_config(cfg: DictConfig) -> None:
     need(cfg.mist.library in probing.SKILL_LIBRARIES, "mist.library", cfg.mist.library,
          f"valid choices: {', '.join(probing.SKILL_LIBRARIES)}")
     number(cfg, "mist.probing_fraction", 0.0, 1.0, open_low=True)
+    number(cfg, "mist.separability_weight", 0.0)
     need(cfg.mist.segment_at in probing.SEGMENT_AT, "mist.segment_at", cfg.mist.segment_at,
          f"valid choices: {', '.join(probing.SEGMENT_AT)}")
     factors = cfg.mist.factors
@@ -215,12 +216,14 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     split = budget_split(cfg, spec)
     libraries: dict[str, tuple] = {}
 
-    def new_library(name: str) -> probing.SkillLibrary:
+    def new_library(name: str, separability_weight: float = 0.0) -> probing.SkillLibrary:
         torch.manual_seed(cfg.seed)
         return probing.SkillLibrary(name, obs_dim, probe_env.action_spec, skill_dim=s.dim, every=s.every,
                                     num_cells=s.num_cells, depth=s.depth, lr=s.lr, gamma=s.gamma, tau=s.tau,
                                     alpha_init=s.alpha_init, batch_size=s.batch_size, buffer_size=s.buffer_size,
-                                    utd_ratio=s.utd_ratio, device=device)
+                                    utd_ratio=s.utd_ratio, device=device, separability_weight=separability_weight,
+                                    segment_length=m.segment_length, encoder_dim=m.encoder_dim,
+                                    encoder_hidden=m.encoder_hidden, encoder_lr=m.encoder_lr)
 
     def new_explorer() -> probing.DisagreementExplorer:
         torch.manual_seed(cfg.seed)
@@ -259,7 +262,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             library, skills = None, None
         elif method in (*probing.SKILL_LIBRARIES, "plan2explore"):
             first, first_data = (library_first_part(method, train_env, pbar) if "mist" in cfg.methods
-                                 and m.library == method else (None, None))
+                                 and m.library == method and m.separability_weight == 0 else (None, None))
             if first is None:
                 library = new_explorer() if method == "plan2explore" else new_library(method)
                 data = probing.ExplorationData()
@@ -274,7 +277,14 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             stats["intrinsic_reward_last_quarter"] = sum(rewards[-quarter:]) / quarter
             stats["sac_updates"] = library.updates
         else:  # mist
-            library, first_data = library_first_part(m.library, train_env, pbar)
+            if m.separability_weight > 0:  # its own library, trained with separability in the SAC reward
+                library, first_data = new_library(m.library, m.separability_weight), probing.ExplorationData()
+                stats.update({f"library_{k}": v for k, v in probing.library_phase(
+                    library, train_env, split["library"], data=first_data, frames_per_batch=b.frames_per_batch,
+                    factors=_probe_factors(cfg, spec), rollout_length=m.rollout_length, seed=cfg.seed, keep=keep,
+                    progress=pbar).items()})
+            else:  # the library's first part, shared with that method's own row
+                library, first_data = library_first_part(m.library, train_env, pbar)
             data = first_data.copy()
             phase = probing.mist_probing(
                 library, train_env, split["probing"], data=data, candidates=m.candidates,

@@ -66,6 +66,8 @@ def test_none_leaves_the_run_unchanged(tmp_path, plain):
          "exploration.fraction=0.1 is out of range: leaves no collector batch"),
         ("exploration.method=mist exploration.fraction=0.5 exploration.mist.factors=[mass]",
          "exploration.mist.factors='mass' is out of range: unknown factor"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.separability_weight=-1",
+         "exploration.mist.separability_weight=-1 is out of range: must be a number in [0.0, inf]"),
         ("exploration.method=diayn exploration.fraction=0.5 exploration.skills.dim=1",
          "exploration.skills.dim=1 is out of range"),
         ("exploration.method=metra exploration.fraction=0.5 env.task=pixels",

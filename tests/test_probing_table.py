@@ -72,6 +72,7 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
     ("budget.frames=2500", "budget.frames=2500 is out of range: must be a multiple of budget.frames_per_batch=200"),
     ("budget.num_envs=3 budget.frames_per_batch=201 budget.frames=2412", "budget.num_envs=3 is out of range: mist needs"),
     ("budget.framez=10", "unknown config key 'budget.framez'"),
+    ("mist.separability_weight=-0.5", "mist.separability_weight=-0.5 is out of range: must be a number in [0.0, inf]"),
     ("probe.init=box", "probe.init='box' is out of range: valid choices: env, uniform"),
     ("mist.segment_at=middle", "mist.segment_at='middle' is out of range: valid choices: start, end"),
     ("env.task=default", "mist.factors='lift' is out of range: unknown factor; valid factors of factored/default"),
@@ -184,3 +185,16 @@ def test_interventions_reach_the_env_under_transforms():
                                   segment_length=2, data=data)
     mass = data.batches[0]["state_factors"][:, 0, names.index("mass_a")]
     assert torch.allclose(mass, torch.tensor([-0.75, -0.25, 0.25, 0.75]).repeat(2))
+
+
+def test_debug_mist_with_separability_in_the_skill_reward(tmp_path):
+    """``mist.separability_weight > 0``: mist trains its own library with paired intervention rounds; every env
+    step is counted, and the rounds' encoder learns (accuracy above the 1 / (V - 1 + 1) = 0.5 chance of V = 2)."""
+    out = tmp_path / "sep.json"
+    proc = run(tmp_path, "preset=debug", "methods=[metra,mist]", "mist.separability_weight=10", f"out={out}",
+               "progress=false")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    stats = json.loads(out.read_text())["skill_stats"]
+    assert stats["mist"]["library_rounds"] == 2 and stats["mist"]["library_round_frames"] == 128
+    assert stats["mist"]["library_separability_accuracy_last"] > 0.5
+    assert "library_rounds" not in stats["metra"]

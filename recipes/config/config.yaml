@@ -83,6 +83,7 @@ exploration:            # a probing phase before DreamerV3's own collection (pap
     rollout_length: 48
     segment_length: 8
     encoder_updates: 200
+    separability_weight: 0.0  # > 0: w x segment separability (paired intervention rounds) in the skill SAC reward
   plan2explore:
     members: 5
     hidden: 256

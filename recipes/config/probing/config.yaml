@@ -47,6 +47,8 @@ mist:
   encoder_hidden: 256
   encoder_updates: 200
   encoder_lr: 1.0e-3
+  separability_weight: 0.0  # > 0: mist trains its own library with w x segment separability in the SAC reward
+                        # (paired intervention rounds on mist.factors; probing.separability_library_phase); 0: off
 
 plan2explore:           # ensemble of one-step heads [observation, action] -> next observation; its disagreement
   members: 5            # is the reward of a SAC policy (skills.* sizes and optimiser, no skill input)

@@ -14,6 +14,8 @@ phi, lambda (METRA)          :class:`METRALoss`                  reads ``"observ
 phi_xi, L_cl (Eq. 5)         :class:`SegmentEncoder`,            ``("segments", "anchor" | "positive"
                              :func:`segment_infonce`,             | "negatives")``
                              :class:`SegmentSeparabilityLoss`
+log(1+N) - L_cl per segment,  :class:`SeparabilityRewardTransform` ``("next", "separability_reward")``
+  spread over its k steps
 Plan2Explore ensemble         :class:`EnsembleMLP`,                ``("next", "intrinsic_reward")``
   disagreement               :class:`EnsembleLoss`,
                              :class:`DisagreementRewardTransform`
@@ -47,7 +49,14 @@ from mist_torchrl.exploration.probing import (
     score_skills,
 )
 from mist_torchrl.exploration.rewards import SkillRewardTransform
-from mist_torchrl.exploration.separability import SEGMENTS, SegmentEncoder, SegmentSeparabilityLoss, segment_infonce
+from mist_torchrl.exploration.separability import (
+    SEGMENTS,
+    SEPARABILITY_REWARD,
+    SegmentEncoder,
+    SegmentSeparabilityLoss,
+    SeparabilityRewardTransform,
+    segment_infonce,
+)
 from mist_torchrl.exploration.skills import (
     INTRINSIC_REWARD,
     SKILL,
@@ -62,6 +71,7 @@ __all__ = [
     "INTRINSIC_REWARD",
     "METHODS",
     "SEGMENTS",
+    "SEPARABILITY_REWARD",
     "SKILL",
     "SKILL_DIM",
     "SKILL_INPUT",
@@ -78,6 +88,7 @@ __all__ = [
     "METRARewardTransform",
     "SegmentEncoder",
     "SegmentSeparabilityLoss",
+    "SeparabilityRewardTransform",
     "SkillDiscriminator",
     "SkillLibrary",
     "SkillRewardTransform",

@@ -57,7 +57,13 @@ from mist_torchrl.exploration.curious_replay import CuriousReplayAdapter
 from mist_torchrl.exploration.diayn import DIAYNLoss, DIAYNRewardTransform, SkillDiscriminator
 from mist_torchrl.exploration.ensemble import DisagreementRewardTransform, EnsembleLoss, EnsembleMLP
 from mist_torchrl.exploration.metra import METRALoss, METRARewardTransform
-from mist_torchrl.exploration.separability import SEGMENTS, SegmentEncoder, SegmentSeparabilityLoss
+from mist_torchrl.exploration.separability import (
+    SEGMENTS,
+    SEPARABILITY_REWARD,
+    SegmentEncoder,
+    SegmentSeparabilityLoss,
+    SeparabilityRewardTransform,
+)
 from mist_torchrl.exploration.skills import INTRINSIC_REWARD, SKILL, SkillTransform, sample_skills
 from mist_torchrl.policies import mlp_actor, mlp_qvalue
 from mist_torchrl.probes import probe_r2
@@ -78,14 +84,17 @@ __all__ = [
     "coverage",
     "explore",
     "intervention_segments",
+    "library_phase",
     "mist_phase_frames",
     "mist_probing",
+    "paired_intervention_reset",
     "posterior_features",
     "prior_skills",
     "probe_world_model",
     "revealed_fraction",
     "rollout_policy",
     "score_skills",
+    "separability_library_phase",
     "train_world_model",
     "uniform_factor_reset",
 ]
@@ -205,13 +214,25 @@ class SkillLibrary(nn.Module):
         lr, gamma, tau, alpha_init: SAC (Adam for every part).
         batch_size, buffer_size, utd_ratio: transitions per update, kept transitions, updates per env step.
         device: where the networks train.
+        separability_weight: weight ``w`` of segment separability in the SAC reward (0, default: off): SAC then
+            trains on ``r_skill + w * r_sep``, with ``r_sep`` the per-step
+            :class:`~mist_torchrl.exploration.SeparabilityRewardTransform` reward of paired intervention rollouts
+            (:meth:`train_separability`; 0 on the other transitions), computed by the encoder that
+            :class:`~mist_torchrl.exploration.SegmentSeparabilityLoss` trains on the same rollouts.
+        segment_length, encoder_dim, encoder_hidden, encoder_lr, encoder_updates: that segment encoder (``k``
+            transitions per segment, its sizes, Adam step size, updates per set of rollouts).
     """
 
     def __init__(self, method: str, obs_dim: int, action_spec, *, skill_dim: int = 8, every: int | None = 50,
                  num_cells: int = 256, depth: int = 2, lr: float = 3e-4, gamma: float = 0.99, tau: float = 0.005,
                  alpha_init: float = 0.1, batch_size: int = 256, buffer_size: int = 100_000, utd_ratio: float = 0.25,
-                 device: torch.device | str = "cpu"):
+                 device: torch.device | str = "cpu", separability_weight: float = 0.0, segment_length: int = 8,
+                 encoder_dim: int = 32, encoder_hidden: int = 256, encoder_lr: float = 1e-3,
+                 encoder_updates: int = 50):
         super().__init__()
+        if not (isinstance(separability_weight, (int, float)) and separability_weight >= 0):
+            raise ValueError(f"separability_weight must be a number >= 0, got {separability_weight!r}")
+        self.separability_weight = float(separability_weight)
         self.method = check_choice("method", method, SKILL_LIBRARIES)
         self.skill_dim, self.every = check_int("skill_dim", skill_dim, 2), every
         self.utd_ratio, self.device = float(utd_ratio), torch.device(device)
@@ -228,6 +249,15 @@ class SkillLibrary(nn.Module):
             self._metric = "phi_spread"
         self._init_sac(SKILL_INPUT, obs_dim + skill_dim, action_spec, num_cells=num_cells, depth=depth, lr=lr,
                        gamma=gamma, tau=tau, alpha_init=alpha_init, batch_size=batch_size, buffer_size=buffer_size)
+        if self.separability_weight > 0:
+            self.encoder = SegmentEncoder(obs_dim, check_int("segment_length", segment_length) + 1, encoder_dim,
+                                          hidden=encoder_hidden).to(device)
+            self.separability_loss = SegmentSeparabilityLoss(self.encoder)
+            self.separability_reward = SeparabilityRewardTransform(self.encoder, segment_length)  # the same encoder
+            self.encoder_optimizer = torch.optim.Adam(self.encoder.parameters(), lr=encoder_lr)
+            self.encoder_updates = check_int("encoder_updates", encoder_updates)
+            self.segment_buffer = ReplayBuffer(storage=LazyTensorStorage(4096, device=device), batch_size=256)
+            self.history.update(separability_loss=[], separability_accuracy=[], separability_reward=[])
 
     def _init_sac(self, in_key, in_dim: int, action_spec, *, num_cells: int, depth: int, lr: float, gamma: float,
                   tau: float, alpha_init: float, batch_size: int, buffer_size: int) -> None:
@@ -261,11 +291,49 @@ class SkillLibrary(nn.Module):
             CatTensors(in_keys=[keys.OBSERVATION, SKILL], out_key=SKILL_INPUT, del_keys=False)), auto_unwrap=False)
 
     def relabel(self, batch: TensorDictBase) -> TensorDictBase:
-        return self.reward(batch)
+        """The current networks' skill reward; with ``separability_weight`` plus ``w`` times the stored
+        separability reward (computed when the rollouts were collected, as RND's reward is)."""
+        batch = self.reward(batch)
+        if self.separability_weight > 0:
+            reward = batch.get(("next", INTRINSIC_REWARD)) + self.separability_weight * batch.get(
+                ("next", SEPARABILITY_REWARD))
+            batch.set(("next", INTRINSIC_REWARD), reward)
+        return batch
+
+    _STORED = (keys.OBSERVATION, SKILL, SKILL_INPUT, keys.ACTION, ("next", keys.OBSERVATION), ("next", SKILL),
+               ("next", SKILL_INPUT), ("next", INTRINSIC_REWARD), ("next", SEPARABILITY_REWARD), ("next", "done"),
+               ("next", "terminated"))
+
+    def train_separability(self, rollouts: TensorDictBase) -> dict[str, float]:
+        """One set of paired intervention rollouts ``[2V, T]`` under one skill (rows ``j`` and ``V + j`` at the
+        same values): ``encoder_updates`` steps of :class:`~mist_torchrl.exploration.SegmentSeparabilityLoss`
+        on their segments (and earlier sets'), then their separability reward with the updated encoder, then
+        :meth:`train_on` them (the SAC buffer and updates)."""
+        if self.separability_weight <= 0:
+            raise RuntimeError("train_separability needs separability_weight > 0")
+        self.segment_buffer.extend(self.separability_reward.segments(rollouts).reshape(-1).to(self.device))
+        out = None
+        for _ in range(self.encoder_updates):
+            out = self.separability_loss(self.segment_buffer.sample())
+            self.encoder_optimizer.zero_grad(set_to_none=True)
+            out["loss_separability"].backward()
+            self.encoder_optimizer.step()
+        rollouts = self.separability_reward(rollouts)
+        stats = {"separability_loss": out["loss_separability"].item(),
+                 "separability_accuracy": out["separability_accuracy"].item(),
+                 "separability_reward": rollouts.get(("next", SEPARABILITY_REWARD)).sum(1).mean().item()}
+        for key, value in stats.items():
+            self.history[key].append(value)
+        self.train_on(rollouts)
+        return stats
 
     def train_on(self, batch: TensorDictBase) -> dict[str, float]:
         """Store a collector batch and take ``utd_ratio`` updates per env step in it (SAC + skill loss)."""
         self.history["intrinsic_reward"].append(batch.get(("next", INTRINSIC_REWARD)).float().mean().item())
+        if self.separability_weight > 0:  # the SAC buffer holds both sources: one key set, r_sep = 0 if not scored
+            if ("next", SEPARABILITY_REWARD) not in batch.keys(True):
+                batch.set(("next", SEPARABILITY_REWARD), torch.zeros_like(batch.get(("next", INTRINSIC_REWARD))))
+            batch = batch.select(*self._STORED)
         self.buffer.extend(batch.reshape(-1).to(self.device))
         if len(self.buffer) < self.batch_size:
             return {}
@@ -317,6 +385,7 @@ class DisagreementExplorer(SkillLibrary):
                  buffer_size: int = 100_000, utd_ratio: float = 0.25, device: torch.device | str = "cpu"):
         nn.Module.__init__(self)
         self.method, self.skill_dim, self.every = "plan2explore", None, None
+        self.separability_weight = 0.0
         self.utd_ratio, self.device = float(utd_ratio), torch.device(device)
         action_dim = int(action_spec.shape[-1])
         self.network = EnsembleMLP(in_dim=obs_dim + action_dim, out_dim=obs_dim, members=members,
@@ -442,6 +511,80 @@ def score_skills(segments: TensorDict, *, encoder_dim: int = 32, hidden: int = 2
     return scores.mean((-1, -2)), stats
 
 
+def paired_intervention_reset(num_envs: int, factor_names: Sequence[str], factors: Sequence[str], ranges: dict,
+                              generator: torch.Generator | None = None) -> TensorDict:
+    """A reset setting ``factors`` to ``V = num_envs / 2`` values drawn uniformly in their ``ranges``, the same in
+    rows ``j`` and ``V + j`` (the pairs :class:`~mist_torchrl.exploration.SeparabilityRewardTransform` reads)."""
+    if num_envs < 4 or num_envs % 2:
+        raise ValueError(f"paired interventions need an even number of envs >= 4, got {num_envs}")
+    v = num_envs // 2
+    values = torch.zeros(num_envs, len(factor_names))
+    mask = torch.zeros(num_envs, len(factor_names), dtype=torch.bool)
+    for name in factors:
+        low, high = ranges[name]
+        j = list(factor_names).index(name)
+        values[:, j] = (low + (high - low) * torch.rand(v, generator=generator)).repeat(2)
+        mask[:, j] = True
+    return TensorDict({(keys.INTERVENTION, "values"): values, (keys.INTERVENTION, "mask"): mask}, [num_envs])
+
+
+def separability_library_phase(library: SkillLibrary, env: EnvBase, frames: int, *, data: ExplorationData,
+                               factors: Sequence[str], rollout_length: int, frames_per_batch: int,
+                               batches_per_round: int = 4, seed: int = 0, keep: Sequence | None = None,
+                               progress=None) -> dict:
+    """The skill library's training phase with segment separability in its reward (``library.separability_weight
+    > 0``): ``frames`` env steps of ``env`` (the factored POMDP, batched, even ``num_envs >= 4``) alternating
+    ``batches_per_round`` collector batches from the skill prior (SAC on the skill reward) with one round of
+    paired intervention rollouts (``rollout_length`` steps of every env under one prior skill, ``factors``
+    jointly set by :func:`paired_intervention_reset`), which :meth:`SkillLibrary.train_separability` scores and
+    trains on. Every step is stored in ``data``; the steps that do not fill a round go to a last collection.
+
+    Returns ``{"rounds", "round_frames", "separability_reward_first" / "_last" (per segment set, summed over a
+    rollout), "separability_accuracy_last"}``."""
+    n = env.batch_size[0]
+    base = getattr(env, "base_env", env)
+    names, ranges = list(base.spec_.factor_names), {f.name: f.init for f in base.spec_.factors}
+    round_frames, chunk = n * rollout_length, batches_per_round * frames_per_batch
+    rounds = frames // (chunk + round_frames)
+    generator = torch.Generator().manual_seed(seed)
+    skills = sample_skills(max(rounds, 1), library.skill_dim, generator)
+    for i in range(rounds):
+        collect(library.make_env(env), library.actor, chunk, frames_per_batch=frames_per_batch, data=data,
+                on_batch=library.train_on, keep=keep, progress=progress)
+        reset = paired_intervention_reset(n, names, factors, ranges, generator)
+        roll = rollout_policy(library.make_env(env, skills[i:i + 1]), library.actor, rollout_length, reset)
+        library.train_separability(roll.clone())
+        data.new_source()
+        roll = _with_traj_ids(roll)
+        data.extend(roll.select(*keep) if keep is not None else roll)
+        if progress is not None:
+            progress.update(roll.numel())
+    collect(library.make_env(env), library.actor, frames - rounds * (chunk + round_frames),
+            frames_per_batch=frames_per_batch, data=data, on_batch=library.train_on, keep=keep, progress=progress)
+    h = library.history
+    return {"rounds": rounds, "round_frames": rounds * round_frames,
+            "separability_reward_first": h["separability_reward"][0] if rounds else None,
+            "separability_reward_last": h["separability_reward"][-1] if rounds else None,
+            "separability_accuracy_last": h["separability_accuracy"][-1] if rounds else None}
+
+
+def library_phase(library: SkillLibrary, env: EnvBase, frames: int, *, data: ExplorationData,
+                  frames_per_batch: int, factors: Sequence[str] = (), rollout_length: int = 48, seed: int = 0,
+                  keep: Sequence | None = None, progress=None) -> dict:
+    """``frames`` env steps of the skill ``library`` acting and training on ``env``: plain collection with
+    ``separability_weight = 0`` (today's METRA / DIAYN), else :func:`separability_library_phase` over
+    ``factors``. Returns the separability stats (``{}`` without)."""
+    if library.separability_weight <= 0:
+        collect(library.make_env(env), library.actor, frames, frames_per_batch=frames_per_batch, data=data,
+                on_batch=library.train_on, keep=keep, progress=progress)
+        return {}
+    if not factors:
+        raise ValueError("separability_weight > 0 needs the factors to intervene on")
+    return separability_library_phase(library, env, frames, data=data, factors=factors,
+                                      rollout_length=rollout_length, frames_per_batch=frames_per_batch, seed=seed,
+                                      keep=keep, progress=progress)
+
+
 def mist_phase_frames(frames: int, *, frames_per_batch: int, probing_fraction: float, scoring: int) -> dict[str, int]:
     """Env steps of mist's parts out of ``frames``: ``library`` (skill training: ``1 - probing_fraction`` of
     them, in whole batches of ``frames_per_batch``), ``scoring`` (the intervention rollouts) and ``probing``
@@ -516,8 +659,10 @@ def explore(method: str, env: EnvBase, frames: int, *, frames_per_batch: int, li
                                   scoring=scoring)
         if split["library"] <= 0 or split["probing"] < 0:
             raise ValueError(f"mist cannot split {frames} env steps: {split} (library > 0, probing >= 0)")
-        collect(library.make_env(env), library.actor, split["library"], frames_per_batch=frames_per_batch,
-                data=data, on_batch=library.train_on, keep=keep, progress=progress)
+        sep = library_phase(library, env, split["library"], data=data, frames_per_batch=frames_per_batch,
+                            factors=mist["factors"], rollout_length=mist["rollout_length"], seed=seed, keep=keep,
+                            progress=progress)
+        stats.update({f"library_{k}": v for k, v in sep.items()})
         phase = mist_probing(library, env, split["probing"], data=data, seed=seed, frames_per_batch=frames_per_batch,
                              keep=keep, progress=progress, **mist)
         stats.update(split, updates=library.updates, candidate_scores=[round(float(x), 4) for x in phase["scores"]],

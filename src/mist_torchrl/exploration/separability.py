@@ -19,6 +19,7 @@ Glossary: o^(v) -> ``("segments", "anchor")`` ``[*, k, D]``, o^(v+) -> ``("segme
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -27,12 +28,15 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torch.nn import functional as F
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
 from torchrl.modules import MLP
 from torchrl.objectives import LossModule
 
 from mist_torchrl.exploration._checks import check_choice, check_int, check_module
 
-__all__ = ["SEGMENTS", "SegmentEncoder", "SegmentSeparabilityLoss", "segment_infonce"]
+__all__ = ["SEGMENTS", "SEPARABILITY_REWARD", "SegmentEncoder", "SegmentSeparabilityLoss", "SeparabilityRewardTransform",
+           "segment_infonce"]
 
 SEGMENTS = "segments"
 
@@ -188,3 +192,121 @@ class SegmentSeparabilityLoss(LossModule):
     def scores(self, tensordict: TensorDictBase) -> torch.Tensor:
         """Per-anchor ``L_cl`` ``[*]`` (no gradients): a skill's score, lower = more informative."""
         return segment_infonce(*self._encode(tensordict), self.temperature, reduction="none")
+
+
+SEPARABILITY_REWARD = "separability_reward"
+"""The per-step separability reward under ``"next"`` (:class:`SeparabilityRewardTransform`)."""
+
+
+def _pair_index(n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """For ``n = 2V`` paired rows (row ``j`` and ``V + j`` share the intervened values): each row's positive row
+    ``[n]`` and negative rows ``[n, V - 1]`` (the other half's rows at the other values)."""
+    if n < 4 or n % 2:
+        raise ValueError(f"paired rollouts need an even number of rows >= 4, got {n}")
+    v = n // 2
+    row = torch.arange(n)
+    positive = (row + v) % n
+    other = torch.tensor([[j for j in range(v) if j != i] for i in range(v)])  # [V, V-1]
+    negatives = torch.cat([other + v, other])  # anchors of the first half take the second half's rows
+    return positive, negatives
+
+
+class SeparabilityRewardTransform(Transform):
+    """Eq. 5 as a per-step reward for the exploration policy: how much each k-step segment of a set of paired
+    intervention rollouts tells its factor values apart, spread over the segment's steps.
+
+    Input: ``2V`` rollouts ``[2V, T]`` under one skill, rows ``j`` and ``V + j`` reset at the same values of the
+    intervened factors (``V`` different values). Each rollout's observations ``o_0 .. o_T`` are cut into
+    ``W = T // k`` segments ``o_{wk : wk+k}`` (``k + 1`` observations each); segment ``w`` of row ``i`` is an
+    anchor, the same segment of row ``i``'s pair its positive, that of the other half's rows at the other
+    ``V - 1`` values its negatives (as :func:`~mist_torchrl.exploration.probing.intervention_segments`). Its
+    score is the InfoNCE log-ratio against ``identical segments``:
+
+        r_{i,w} = log(1 + N) - L_cl(x_{i,w}; x_{pos}, {x_neg})        (0 for identical segments)
+
+    and each of the segment's ``k`` transitions gets ``r_{i,w} / k`` at ``("next", out_key)`` (steps past the
+    last whole segment: 0). A skill whose segments separate the values earns up to about
+    ``log(1 + N) - log(1 + N e^{-2})`` per segment (``tau = 1``), one whose segments look alike earns 0 or less.
+
+    Follows TorchRL's RND pattern: the transform holds the very encoder a
+    :class:`SegmentSeparabilityLoss` trains (:meth:`segments` gives that loss its training sets from the same
+    rollouts). The reward needs the whole set of paired rollouts, so the transform relabels collected rollouts
+    (``transform(rollouts)``, e.g. before they enter a replay buffer); it cannot score single env steps.
+
+    Args:
+        encoder (nn.Module): ``phi_xi``, ``[*, k + 1, D] -> [*, E]`` (e.g. :class:`SegmentEncoder` with
+            ``segment_length = k + 1``).
+        segment_length (int): ``k``, transitions per segment.
+
+    Keyword Args:
+        temperature (float): ``tau``. Default: 1.0.
+        observation_key (NestedKey): ``o``. Default: ``"observation"``.
+        out_key (NestedKey): the reward's key under ``"next"``. Default: ``"separability_reward"``.
+
+    Examples:
+        >>> encoder = SegmentEncoder(5, 4, 8, hidden=16)
+        >>> rollouts = TensorDict({"observation": torch.randn(4, 6, 5), ("next", "observation"): torch.randn(4, 6, 5)},
+        ...                       [4, 6])
+        >>> SeparabilityRewardTransform(encoder, 3)(rollouts)["next", "separability_reward"].shape
+        torch.Size([4, 6, 1])
+    """
+
+    def __init__(self, encoder: nn.Module, segment_length: int, *, temperature: float = 1.0,
+                 observation_key: NestedKey = "observation", out_key: NestedKey = SEPARABILITY_REWARD):
+        check_module("encoder", encoder)
+        check_int("segment_length", segment_length)
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature!r}")
+        super().__init__(in_keys=[observation_key], out_keys=[out_key])
+        self.encoder, self.segment_length, self.temperature = encoder, segment_length, float(temperature)
+        self.observation_key, self.out_key = observation_key, out_key
+
+    def _windows(self, rollouts: TensorDictBase) -> torch.Tensor:
+        """``[2V, W, k + 1, D]``: each rollout's whole segments."""
+        if rollouts.ndim != 2:
+            raise ValueError(f"rollouts must be [2V, T], got batch size {tuple(rollouts.batch_size)}")
+        first = rollouts.get(self.observation_key)[:, :1]
+        obs = torch.cat([first, rollouts.get(("next", self.observation_key))], 1).float()  # [2V, T + 1, D]
+        k = self.segment_length
+        w = (obs.shape[1] - 1) // k
+        if w < 1:
+            raise ValueError(f"rollouts of {obs.shape[1] - 1} steps hold no segment of segment_length={k}")
+        return torch.stack([obs[:, i * k:i * k + k + 1] for i in range(w)], 1)
+
+    def segments(self, rollouts: TensorDictBase) -> TensorDict:
+        """Eq. 5's training sets from paired rollouts: ``[W, 2V]`` anchors / positives / negatives under
+        ``("segments", ...)``, for :class:`SegmentSeparabilityLoss`."""
+        windows = self._windows(rollouts).transpose(0, 1)  # [W, 2V, k + 1, D]
+        positive, negatives = _pair_index(windows.shape[1])
+        return TensorDict({(SEGMENTS, "anchor"): windows, (SEGMENTS, "positive"): windows[:, positive],
+                           (SEGMENTS, "negatives"): windows[:, negatives]}, windows.shape[:2])
+
+    @torch.no_grad()
+    def segment_scores(self, rollouts: TensorDictBase) -> torch.Tensor:
+        """``r_{i,w}`` ``[2V, W]``: each segment's log-ratio against identical segments."""
+        parameter = next(self.encoder.parameters(), None)
+        windows = self._windows(rollouts)
+        if parameter is not None:
+            windows = windows.to(parameter.device)
+        x = self.encoder(windows)  # [2V, W, E]
+        positive, negatives = _pair_index(x.shape[0])
+        loss = segment_infonce(x, x[positive], x[negatives].transpose(1, 2), self.temperature, reduction="none")
+        return (math.log(1 + negatives.shape[-1]) - loss).to(rollouts.device)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write the per-step reward ``[2V, T, 1]`` of a set of paired rollouts."""
+        scores = self.segment_scores(tensordict)  # [2V, W]
+        k = self.segment_length
+        steps = tensordict.shape[1]
+        reward = torch.zeros(tensordict.shape[0], steps, 1, device=scores.device)
+        reward[:, :scores.shape[1] * k, 0] = scores.repeat_interleave(k, 1) / k
+        tensordict.set(("next", self.out_key), reward)
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError("SeparabilityRewardTransform scores whole sets of paired rollouts: apply it to the "
+                           "collected rollouts (transform(rollouts)), not as a step transform of an env")
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        reward_spec[self.out_key] = Unbounded((*reward_spec.shape, 1), device=reward_spec.device, dtype=torch.float32)
+        return reward_spec
