@@ -338,6 +338,16 @@ def validate_config(cfg: DictConfig) -> None:
     number(cfg, "mist.rate", 0.0)
     need(cfg.mist.projection_init in ("identity", "small"), "mist.projection_init", cfg.mist.projection_init,
           "valid choices: identity, small")
+    need(isinstance(cfg.mist.units, bool), "mist.units", cfg.mist.units, "valid choices: true, false")
+    positive_int(cfg, "mist.units_horizon")
+    number(cfg, "mist.units_weight", 0.0)
+    if cfg.mist.enabled and cfg.mist.units and cfg.mist.projected:
+        raise ConfigError("mist.units=true and mist.projected=true are two different maps under the mask: choose one")
+    if cfg.mist.enabled and cfg.mist.units and (cfg.mist.cover != "both" or not cfg.mist.mask
+                                                or cfg.mist.reads != "latent"):
+        raise ConfigError(f"mist.units=true maps every latent coordinate to the units: it needs mist.cover=both (got "
+                          f"{cfg.mist.cover}), mist.mask=true (got {cfg.mist.mask}) and mist.reads=latent (got "
+                          f"{cfg.mist.reads})")
     if cfg.mist.enabled and cfg.mist.projected and (cfg.mist.cover != "both" or not cfg.mist.mask
                                                     or cfg.mist.reads != "latent"):
         raise ConfigError(f"mist.projected=true mixes every latent coordinate: it needs mist.cover=both (got "
@@ -604,6 +614,8 @@ def structure_spec(cfg: DictConfig, env) -> tuple[dict | None, dict | None]:
         groups=blocks if m.gate == "block" else None,
         projected=m.projected,
         projection_init=m.projection_init,
+        units=m.units,
+        units_horizon=m.units_horizon,
         closed=(blocks >= split_task_blocks(cfg)) if m.reads == "task" else None,
     )
     loss = dict(
@@ -616,6 +628,7 @@ def structure_spec(cfg: DictConfig, env) -> tuple[dict | None, dict | None]:
         sufficiency_horizon=m.sufficiency_horizon,
         projection_decay=m.projection_decay if m.projected else 0.0,
         rate_weight=m.rate,
+        units_weight=m.units_weight,
     )
     return structure, loss
 

@@ -216,6 +216,9 @@ def test_resume_loads_exact_weights(tmp_path):
         ("-m mist.gate=paper,nope", "mist.gate='nope' is out of range"),
         ("-m env=factored,atari", "valid choices for env"),
         ("mist.projected=true mist.cover=state", "mist.projected=true mixes every latent coordinate"),
+        ("mist.units=true mist.projected=true", "two different maps under the mask: choose one"),
+        ("mist.units=true mist.cover=belief", "mist.units=true maps every latent coordinate to the units"),
+        ("mist.units_horizon=0", "mist.units_horizon=0 is out of range: must be an integer >= 1"),
     ],
 )
 def test_bad_input_one_line_before_compute(tmp_path, override, expected):

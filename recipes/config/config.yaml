@@ -32,6 +32,10 @@ mist:
                         # structure losses, decayed by projection_decay) instead of its coordinates (departs from the paper)
   projection_init: identity  # W at the start: identity (the coordinate mask) | small (near-empty rows)
   projection_decay: 0.1 # weight of the mean squared entry of W (x dim; the identity scores 1), mist.projected only
+  units: false          # true: gate learned scalar units E(s) of the latent, each with its own dynamics u' = u + f(u, a),
+                        # trained only by their own loss (completeness + independent mechanisms); departs from the paper
+  units_horizon: 8      # mist.units: open-loop steps the units' mechanisms term scores
+  units_weight: 1.0     # mist.units: weight of the units' own loss terms
   rate: 0.0             # > 0: information bottleneck on the masked latent (sufficiency reads m + N(0, I) noise, plus
                         # rate * KL(N(m, I) || N(0, I))); 0: none (the paper's objective). Research switch
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")

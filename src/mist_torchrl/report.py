@@ -67,8 +67,12 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
             _, gate = parts.structure.masked(state.to(device), belief.to(device))
         gate = gate.cpu()
         open_dims = gate.float().mean(0) > 0.5
-        # A projected mask gates a learned basis W s: its coordinates are those of W s.
-        gated = parts.structure.mask.project(full, detach=True)
+        # A projected mask gates a learned basis W s: its coordinates are those of W s. Factor units are a
+        # nonlinear map trained on the sampled state, so they are read from it, as the actor reads them.
+        mask = parts.structure.mask
+        with torch.no_grad():
+            gated = (mask.project(torch.cat([state, belief], -1).to(device)).cpu() if mask.units is not None
+                     else mask.project(full, detach=True))
         masked = probe(gate * gated)
         kept = kept_factors(masked)
         out.update(factor_r2_masked=masked, kept_factors=kept, mask_active_dims=int(open_dims.sum()),

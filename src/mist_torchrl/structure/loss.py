@@ -85,6 +85,9 @@ class MistStructureLoss(LossModule):
             ``loss_mist_rate = rate_weight * mean(0.5 * ||m||^2)`` is ``KL(N(m, I) || N(0, I))`` in nats
             per step, so a direction of ``m`` that does not help predict the reward costs without paying.
             The actor and value read ``m`` itself. 0 (default): no bottleneck (the paper's objective).
+        units_weight: weight of the factor units' own terms (``loss_units_*``, see
+            :class:`~mist_torchrl.structure.units.FactorUnits`) when the structure gates units; they read the
+            detached latent, so they train the units' encoder, decoder and dynamics and nothing else.
 
     ``forward(td)`` reads ``state``, ``belief`` (``[B, T, .]``), ``action`` and ``reward`` and returns
     ``loss_mist_sufficiency``, ``loss_mist_mi`` (statistics network + mask), ``loss_mist_sparsity``
@@ -123,6 +126,7 @@ class MistStructureLoss(LossModule):
         mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
         schedule_start: float = 0.1, schedule_end: float = 1.0, use_task: bool = False, sufficiency_horizon: int = 1,
         projection_decay: float = 0.0, rate_weight: float = 0.0, total_steps: int | None = None,
+        units_weight: float = 1.0,
     ):
         super().__init__()
         if total_steps is not None and (isinstance(total_steps, bool) or not isinstance(total_steps, int)
@@ -131,7 +135,7 @@ class MistStructureLoss(LossModule):
         for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
                             ("mi_weight_end", mi_weight_end), ("sparsity_start", sparsity_start),
                             ("sparsity_end", sparsity_end), ("projection_decay", projection_decay),
-                            ("rate_weight", rate_weight)):
+                            ("rate_weight", rate_weight), ("units_weight", units_weight)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if isinstance(sufficiency_horizon, bool) or not isinstance(sufficiency_horizon, int) or sufficiency_horizon < 1:
@@ -156,6 +160,7 @@ class MistStructureLoss(LossModule):
         self.sufficiency_horizon = sufficiency_horizon
         self.projection_decay = projection_decay
         self.rate_weight = rate_weight
+        self.units_weight = units_weight
         self.register_buffer("progress", torch.zeros(()))
         self.total_steps = total_steps
         self._checked_descriptor = False
@@ -274,6 +279,9 @@ class MistStructureLoss(LossModule):
             out["loss_mist_rate"] = self.rate_weight * 0.5 * masked.pow(2).sum(-1).mean()
         if s.mask.projected:
             out["loss_mist_projection"] = self.projection_decay * s.mask.projection_penalty()
+        if s.mask.units is not None:  # the units' own objective: the only one that trains their encoder
+            for name, term in s.mask.units.loss(torch.cat([state, belief], -1), action).items():
+                out[name] = self.units_weight * term
         active = gate[..., s.mask.active]
         out.update(
             mist_mi_estimate=estimate,

@@ -91,6 +91,11 @@ class GatedMask(nn.Module):
         projection_init (str): ``W`` at the start: ``"identity"`` (the mask starts as the coordinate mask)
             or ``"small"`` (entries ``N(0, 0.01^2 / dim)``: every row starts close to empty, so what it
             carries is what the losses that train it put there). Default: ``"identity"``.
+        units (FactorUnits, optional): gate ``dim`` learned scalar units of the latent
+            (:class:`~mist_torchrl.structure.units.FactorUnits`, ``units == latent_dim == dim``) instead of
+            its coordinates. The units are trained by their own loss only: every call here reads them with
+            the encoder's weights held fixed. A departure from the paper's coordinate mask. Needs every
+            coordinate active and none closed, and excludes ``projected``. Default: None.
 
     Examples:
         >>> mask = GatedMask(4)
@@ -101,7 +106,8 @@ class GatedMask(nn.Module):
 
     def __init__(self, dim: int, *, temperature: float = 0.1, init_open: float = 1.0,
                  active: torch.Tensor | None = None, gate: str = "paper", groups: torch.Tensor | None = None,
-                 closed: torch.Tensor | None = None, projected: bool = False, projection_init: str = "identity"):
+                 closed: torch.Tensor | None = None, projected: bool = False, projection_init: str = "identity",
+                 units: nn.Module | None = None):
         super().__init__()
         if gate not in GATES:
             raise ValueError(f"gate must be one of {', '.join(GATES)}, got {gate!r}")
@@ -135,9 +141,22 @@ class GatedMask(nn.Module):
                 raise ValueError(f"projection_init must be 'identity' or 'small', got {projection_init!r}")
             init = torch.eye(dim) if projection_init == "identity" else torch.randn(dim, dim) * (0.01 / dim ** 0.5)
             self.weight = nn.Parameter(init)
+        if units is not None:
+            if self.projected:
+                raise ValueError("units and projected=True are two different maps under the mask: choose one")
+            if not bool(self.active.all()) or bool(closed.any()):
+                raise ValueError("units mix every coordinate: they need all of them active (cover='both', "
+                                 "use_mask=True) and none closed")
+            if (units.latent_dim, units.units) != (dim, dim):
+                raise ValueError(f"units must map the {dim}-dim latent to {dim} units, got latent_dim="
+                                 f"{units.latent_dim}, units={units.units}")
+        self.units = units
 
     def project(self, latent: torch.Tensor, *, detach: bool = False) -> torch.Tensor:
-        """``W s`` for a projected mask (``detach``: with ``W`` held fixed), else ``latent`` itself."""
+        """``W s`` for a projected mask (``detach``: with ``W`` held fixed), the units ``E(s)`` (always with the
+        encoder held fixed: only their own loss trains them), else ``latent`` itself."""
+        if self.units is not None:
+            return self.units(latent, detach=True)
         if not self.projected:
             return latent
         weight = self.weight.detach() if detach else self.weight

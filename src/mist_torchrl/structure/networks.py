@@ -16,6 +16,7 @@ from torchrl.objectives.utils import hold_out_net
 from mist_torchrl import keys
 from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE, GatedMask, cover_mask
 from mist_torchrl.structure.mine import MINE
+from mist_torchrl.structure.units import FactorUnits
 
 __all__ = ["MaskedFeatures", "MaskedFeaturesModule", "MaskedReward", "MistStructure", "masked_features_module"]
 
@@ -44,6 +45,10 @@ class MistStructure(nn.Module):
         projected: gate a learned linear map of the latent instead of its coordinates (see
             :class:`~mist_torchrl.structure.mask.GatedMask`); a departure from the paper's mask.
         projection_init: ``"identity"`` or ``"small"``, the projection's start (``GatedMask``).
+        units: gate ``state_dim + belief_dim`` learned scalar units of the latent, each with its own dynamics
+            (:class:`~mist_torchrl.structure.units.FactorUnits`, trained by ``MistStructureLoss``'s
+            ``loss_units_*`` terms only), instead of its coordinates; a departure from the paper's mask.
+        units_horizon: open-loop steps of the units' mechanisms term.
     """
 
     def __init__(
@@ -51,14 +56,16 @@ class MistStructure(nn.Module):
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
         masked_dynamics: bool = False, groups: torch.Tensor | None = None, closed: torch.Tensor | None = None,
-        projected: bool = False, projection_init: str = "identity",
+        projected: bool = False, projection_init: str = "identity", units: bool = False, units_horizon: int = 8,
     ):
         super().__init__()
         dim = state_dim + belief_dim
         active = cover_mask(state_dim, belief_dim, cover)
+        factor_units = (FactorUnits(latent_dim=dim, units=dim, action_dim=action_dim, horizon=units_horizon)
+                        if units else None)
         self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate,
                               groups=groups, closed=closed, projected=projected,
-                              projection_init=projection_init)
+                              projection_init=projection_init, units=factor_units)
         self.use_mask = use_mask
         self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
         self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,
