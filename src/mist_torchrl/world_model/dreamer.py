@@ -147,18 +147,23 @@ class KeyedModule(TensorDictModuleBase):
     ``TensorDict.from_any``, which in tensordict 0.14 looks the ``pandas`` package up on the import path
     (``importlib.util.find_spec``) for each plain tensor when pandas is not installed: 35-65 us per
     output measured on 2 CPU cores, as much as the actor head itself on 8 envs.
+
+    An output key ``"_"`` drops that output, as in ``TensorDictModule``.
     """
 
     def __init__(self, module: nn.Module, *, in_keys: list, out_keys: list):
         super().__init__()
-        self.module, self.in_keys, self.out_keys = module, list(in_keys), list(out_keys)
+        self.module, self.in_keys = module, list(in_keys)
+        self._targets = list(out_keys)
+        self.out_keys = [k for k in self._targets if k != "_"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         outputs = self.module(*(tensordict.get(k) for k in self.in_keys))
         if isinstance(outputs, torch.Tensor):
             outputs = (outputs,)
-        for key, value in zip(self.out_keys, outputs, strict=True):
-            tensordict.set(key, value)
+        for key, value in zip(self._targets, outputs, strict=True):
+            if key != "_":
+                tensordict.set(key, value)
         return tensordict
 
 
@@ -541,12 +546,12 @@ def make_dreamer_v3(
     )
     world_model = TensorDictSequential(
         FirstObservationPosterior(encoder, posterior_net, obs_key=obs_key, write_logits=task_dims is not None),
-        TensorDictModule(encoder, in_keys=[nxt(obs_key)], out_keys=[nxt(keys.ENCODED)]),
+        KeyedModule(encoder, in_keys=[nxt(obs_key)], out_keys=[nxt(keys.ENCODED)]),
         rollout,
-        TensorDictModule(decoder, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("reco_" + obs_key)]),
-        TensorDictModule(reward_net, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("reward_logits")]),
-        TensorDictModule(reward_decoder, in_keys=[nxt("reward_logits")], out_keys=[nxt(keys.REWARD)]),
-        TensorDictModule(continuation_net, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("continue_pred")]),
+        KeyedModule(decoder, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("reco_" + obs_key)]),
+        KeyedModule(reward_net, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("reward_logits")]),
+        KeyedModule(reward_decoder, in_keys=[nxt("reward_logits")], out_keys=[nxt(keys.REWARD)]),
+        KeyedModule(continuation_net, in_keys=[nxt(keys.STATE), nxt(keys.BELIEF)], out_keys=[nxt("continue_pred")]),
     )
 
     structure = structure_loss.structure if structure_loss is not None else None
@@ -589,25 +594,25 @@ def make_dreamer_v3(
     acting_actor = ProbabilisticTensorDictSequential(*actor_prefix, actor_params, action_sampler(False))
     value = TensorDictSequential(
         *value_prefix,
-        TensorDictModule(
+        KeyedModule(
             DreamerV3MLP(feat_dim, num_value_bins, outscale=0.0, **mlp),
             in_keys=head_keys,
             out_keys=["state_value_logits"],
         ),
-        TensorDictModule(SymExpTwoHot(num_value_bins), in_keys=["state_value_logits"], out_keys=["state_value"]),
+        KeyedModule(SymExpTwoHot(num_value_bins), in_keys=["state_value_logits"], out_keys=["state_value"]),
     )
 
     policy = DreamerCollectionPolicy(encoder=encoder, posterior=posterior_net, actor=acting_actor, prior=prior_net,
                                      obs_key=obs_key)
 
     imagination = WorldModelWrapper(
-        TensorDictModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", keys.STATE, keys.BELIEF]),
+        KeyedModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", keys.STATE, keys.BELIEF]),
         TensorDictSequential(
-            TensorDictModule(reward_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["reward_logits"]),
-            TensorDictModule(reward_decoder, in_keys=["reward_logits"], out_keys=[keys.REWARD]),
+            KeyedModule(reward_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["reward_logits"]),
+            KeyedModule(reward_decoder, in_keys=["reward_logits"], out_keys=[keys.REWARD]),
         )
         if structure is None or imagination_reward == "world_model"
-        else TensorDictModule(
+        else KeyedModule(
             MaskedReward(structure), in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["reward_logits", keys.REWARD]
         ),
     )
@@ -621,8 +626,8 @@ def make_dreamer_v3(
     imagination_env.action_spec = Bounded(low, high, (action_dim,))
     imagination_env.reward_spec = Unbounded((1,))
     continuation = TensorDictSequential(
-        TensorDictModule(continuation_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["continue_logits"]),
-        TensorDictModule(nn.Sigmoid(), in_keys=["continue_logits"], out_keys=["continuation"]),
+        KeyedModule(continuation_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["continue_logits"]),
+        KeyedModule(nn.Sigmoid(), in_keys=["continue_logits"], out_keys=["continuation"]),
     )
 
     # Materialise lazy shapes once.
