@@ -49,7 +49,7 @@ from mist_dreamer_utils import (
 )
 
 from mist_torchrl import keys
-from mist_torchrl.envs import load_spec
+from mist_torchrl.envs import FactoredPOMDPEnv, load_spec
 from mist_torchrl.exploration import probing
 from mist_torchrl.replay import replay_keys
 from mist_torchrl.training import closing_env, seed_everything, write_json
@@ -73,11 +73,38 @@ def _probe_factors(cfg: DictConfig, spec) -> list[str]:
     return list(cfg.mist.factors)
 
 
+def mist_lengths(cfg: DictConfig, spec) -> dict[str, int | None]:
+    """``mist.rollout_length`` and ``mist.segment_window`` with ``auto`` resolved from the spec: the
+    :func:`~mist_torchrl.exploration.probing.reveal_horizon` of ``mist.factors`` (fewest steps under a constant
+    action until they show) through :func:`~mist_torchrl.exploration.probing.separability_lengths`;
+    ``segment_window: null`` is the whole rollout. Also ``reveal_horizon``."""
+    m = cfg.mist
+    factored = FactoredPOMDPEnv(spec, num_envs=1)
+    horizon = probing.reveal_horizon(factored, _probe_factors(cfg, spec))
+    auto = probing.separability_lengths(horizon, episode_length=spec.episode_length, segment_length=m.segment_length)
+    length = auto["rollout_length"] if m.rollout_length == "auto" else m.rollout_length
+    if m.segment_window == "auto":
+        window = auto["segment_window"] if m.rollout_length == "auto" else max(
+            (length - (horizon or 0)) // m.segment_length * m.segment_length, m.segment_length)
+    else:
+        window = m.segment_window
+    return {"rollout_length": length, "segment_window": window, "reveal_horizon": horizon}
+
+
+def scoring_encoder(cfg: DictConfig) -> str:
+    """``mist.scoring_encoder`` with ``auto`` resolved: the library's encoder when it has one (separability > 0)."""
+    m = cfg.mist
+    if m.scoring_encoder != "auto":
+        return m.scoring_encoder
+    return "library" if m.separability_weight > 0 and m.scoring == "joint" else "fresh"
+
+
 def budget_split(cfg: DictConfig, spec) -> dict[str, int]:
     """Env steps of mist's phases: ``library`` (skill training), ``scoring`` (intervention rollouts) and
     ``probing`` (the kept skills), summing to ``budget.frames``."""
     b, m = cfg.budget, cfg.mist
-    scoring = m.candidates * len(_probe_factors(cfg, spec)) * b.num_envs * m.rollout_length
+    scoring = probing.scoring_frames(m.scoring, candidates=m.candidates, factors=len(_probe_factors(cfg, spec)),
+                                     num_envs=b.num_envs, rollout_length=mist_lengths(cfg, spec)["rollout_length"])
     return probing.mist_phase_frames(b.frames, frames_per_batch=b.frames_per_batch,
                                      probing_fraction=m.probing_fraction, scoring=scoring)
 
@@ -96,7 +123,7 @@ def validate_probing_config(cfg: DictConfig) -> None:
     need(isinstance(cfg.progress, bool), "progress", cfg.progress, "valid choices: true, false")
     for key in ("budget.frames", "budget.num_envs", "budget.frames_per_batch", "skills.dim", "skills.num_cells",
                 "skills.depth", "skills.batch_size", "skills.buffer_size", "mist.candidates", "mist.keep",
-                "mist.rollout_length", "mist.segment_length", "mist.encoder_dim", "mist.encoder_hidden",
+                "mist.segment_length", "mist.encoder_dim", "mist.encoder_hidden",
                 "mist.encoder_updates", "world_model.updates", "world_model.batch_size", "world_model.seq_len",
                 "probe.episodes", "probe.steps", "probe.fit_steps", "coverage.episodes", "plan2explore.hidden"):
         positive_int(cfg, key)
@@ -140,6 +167,22 @@ def validate_probing_config(cfg: DictConfig) -> None:
     number(cfg, "mist.separability_weight", 0.0)
     need(cfg.mist.segment_at in probing.SEGMENT_AT, "mist.segment_at", cfg.mist.segment_at,
          f"valid choices: {', '.join(probing.SEGMENT_AT)}")
+    if cfg.mist.rollout_length != "auto":
+        need(isinstance(cfg.mist.rollout_length, int) and not isinstance(cfg.mist.rollout_length, bool)
+             and cfg.mist.rollout_length >= 1, "mist.rollout_length", cfg.mist.rollout_length,
+             "auto (from the spec's reveal horizon) or an integer >= 1")
+    window = cfg.mist.segment_window
+    if window not in ("auto", None):
+        need(isinstance(window, int) and not isinstance(window, bool) and window >= cfg.mist.segment_length,
+             "mist.segment_window", window,
+             f"auto, null (the whole rollout) or an integer >= mist.segment_length={cfg.mist.segment_length}")
+    need(cfg.mist.scoring in probing.SCORINGS, "mist.scoring", cfg.mist.scoring,
+         f"valid choices: {', '.join(probing.SCORINGS)}")
+    need(cfg.mist.scoring_encoder in ("auto", *probing.SCORING_ENCODERS), "mist.scoring_encoder",
+         cfg.mist.scoring_encoder, f"valid choices: auto, {', '.join(probing.SCORING_ENCODERS)}")
+    if cfg.mist.scoring_encoder == "library":
+        need(cfg.mist.separability_weight > 0 and cfg.mist.scoring == "joint", "mist.scoring_encoder", "library",
+             "needs mist.separability_weight > 0 (the library's encoder) and mist.scoring=joint (its segments)")
     factors = cfg.mist.factors
     if factors == "hidden":
         need(len(spec.hidden_factors) > 0, "mist.factors", factors,
@@ -156,17 +199,20 @@ def validate_probing_config(cfg: DictConfig) -> None:
         need(b.num_envs >= 4 and b.num_envs % 2 == 0, "budget.num_envs", b.num_envs,
              "mist needs an even number >= 4 (two intervention rollouts at each of num_envs / 2 values)")
         need(m.keep <= m.candidates, "mist.keep", m.keep, f"at most mist.candidates={m.candidates}")
-        need(m.segment_length <= m.rollout_length, "mist.segment_length", m.segment_length,
-             f"at most mist.rollout_length={m.rollout_length}")
-        need(m.rollout_length <= spec.episode_length, "mist.rollout_length", m.rollout_length,
+        lengths = mist_lengths(cfg, spec)
+        need(m.segment_length <= lengths["rollout_length"], "mist.segment_length", m.segment_length,
+             f"at most mist.rollout_length={lengths['rollout_length']}")
+        need(lengths["rollout_length"] <= spec.episode_length, "mist.rollout_length", m.rollout_length,
              f"valid 1..{spec.episode_length}")
+        need(lengths["segment_window"] is None or lengths["segment_window"] <= lengths["rollout_length"],
+             "mist.segment_window", m.segment_window, f"at most mist.rollout_length={lengths['rollout_length']}")
         split = budget_split(cfg, spec)
         need(split["library"] > 0, "mist.probing_fraction", m.probing_fraction,
              f"leaves no batch of budget.frames_per_batch={b.frames_per_batch} for the skill library")
         need(split["probing"] >= 0, "mist.candidates", m.candidates,
              f"the scoring rollouts (candidates x factors x num_envs x rollout_length = {split['scoring']} steps) "
              f"exceed the probing phase ({split['scoring'] + split['probing']} of budget.frames={b.frames}); "
-             f"lower mist.candidates / mist.rollout_length or raise mist.probing_fraction")
+             f"lower mist.candidates / mist.rollout_length, use mist.scoring=joint or raise mist.probing_fraction")
     if cfg.out is not None:
         try:
             check_writable_file(str(cfg.out))
@@ -214,6 +260,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     obs_dim = int(probe_env.observation_spec[keys.OBSERVATION].shape[-1])
     keep = replay_keys(build_agent(wm_cfg, probe_env, "cpu").loss)
     split = budget_split(cfg, spec)
+    lengths = mist_lengths(cfg, spec)
     libraries: dict[str, tuple] = {}
 
     def new_library(name: str, separability_weight: float = 0.0) -> probing.SkillLibrary:
@@ -223,7 +270,8 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                                     alpha_init=s.alpha_init, batch_size=s.batch_size, buffer_size=s.buffer_size,
                                     utd_ratio=s.utd_ratio, device=device, separability_weight=separability_weight,
                                     segment_length=m.segment_length, encoder_dim=m.encoder_dim,
-                                    encoder_hidden=m.encoder_hidden, encoder_lr=m.encoder_lr)
+                                    encoder_hidden=m.encoder_hidden, encoder_lr=m.encoder_lr,
+                                    segment_window=lengths["segment_window"])
 
     def new_explorer() -> probing.DisagreementExplorer:
         torch.manual_seed(cfg.seed)
@@ -281,17 +329,18 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 library, first_data = new_library(m.library, m.separability_weight), probing.ExplorationData()
                 stats.update({f"library_{k}": v for k, v in probing.library_phase(
                     library, train_env, split["library"], data=first_data, frames_per_batch=b.frames_per_batch,
-                    factors=_probe_factors(cfg, spec), rollout_length=m.rollout_length, seed=cfg.seed, keep=keep,
-                    progress=pbar).items()})
+                    factors=_probe_factors(cfg, spec), rollout_length=lengths["rollout_length"], seed=cfg.seed,
+                    keep=keep, progress=pbar).items()})
             else:  # the library's first part, shared with that method's own row
                 library, first_data = library_first_part(m.library, train_env, pbar)
             data = first_data.copy()
             phase = probing.mist_probing(
                 library, train_env, split["probing"], data=data, candidates=m.candidates,
-                factors=_probe_factors(cfg, spec), rollout_length=m.rollout_length, segment_length=m.segment_length,
-                segment_at=m.segment_at, keep_skills=m.keep, encoder_dim=m.encoder_dim, encoder_hidden=m.encoder_hidden,
-                encoder_updates=m.encoder_updates, encoder_lr=m.encoder_lr, seed=cfg.seed,
-                frames_per_batch=b.frames_per_batch, keep=keep, progress=pbar)
+                factors=_probe_factors(cfg, spec), rollout_length=lengths["rollout_length"],
+                segment_length=m.segment_length, segment_at=m.segment_at, keep_skills=m.keep, encoder_dim=m.encoder_dim,
+                encoder_hidden=m.encoder_hidden, encoder_updates=m.encoder_updates, encoder_lr=m.encoder_lr,
+                seed=cfg.seed, frames_per_batch=b.frames_per_batch, keep=keep, scoring=m.scoring,
+                scoring_encoder=scoring_encoder(cfg), segment_window=lengths["segment_window"], progress=pbar)
             skills, scores, order, sep = phase["skills"], phase["scores"], phase["order"], phase["separability"]
             scored = len(first_data.batches) + phase["scoring_batches"]
             for part, batches in (("scoring", data.batches[len(first_data.batches):scored]),
@@ -299,7 +348,8 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 stats[f"revealed_fraction_{part}"] = probing.revealed_fraction(probe_env.base_env,
                                                                                probing.ExplorationData(batches))
             stats.update(sep, candidate_scores=[round(float(x), 4) for x in scores],
-                         kept=[int(i) for i in order[:m.keep]], phase_frames=split)
+                         kept=[int(i) for i in order[:m.keep]], phase_frames=split, lengths=lengths,
+                         scoring=m.scoring, scoring_encoder=scoring_encoder(cfg))
         pbar.close()
         if data.frames != b.frames:
             raise RuntimeError(f"{method} collected {data.frames} env steps, not budget.frames={b.frames}")

@@ -40,9 +40,16 @@ mist:
   candidates: 3         # skills drawn from the prior and scored by segment separability
   keep: 1               # best-scoring skills that collect the rest of the probing phase
   factors: hidden       # factors intervened on for the score: all | hidden (the spec's hidden ones) | a list
-  rollout_length: 48    # steps of each intervention rollout (stored for the world model too)
+  rollout_length: auto  # steps of each intervention rollout (scoring and separability rounds; stored for the world
+                        # model too); auto: min(episode, 2h + k), h = the spec's reveal horizon of mist.factors (fewest
+                        # steps under a constant action until they show: 42 on probe_mass, 0 without hidden factors)
   segment_length: 8     # k of o_{t:t+k}
-  segment_at: end       # cut o_{t:t+k} at the rollout's start (t = 0) | end (t = rollout_length - k)
+  segment_window: auto  # the last steps of each paired rollout cut into segments (rounds, and joint scoring);
+                        # auto: rollout_length - h down to a multiple of k; null: the whole rollout
+  segment_at: end       # per_factor scoring: cut o_{t:t+k} at the rollout's start (t = 0) | end (t = rollout_length - k)
+  scoring: joint        # joint: one paired rollout set per candidate, every factor intervened, the window's segments
+                        # | per_factor: one set per candidate and factor, one segment (segment_at)
+  scoring_encoder: auto # auto: the library's encoder when separability_weight > 0 (and joint), else fresh | fresh | library
   encoder_dim: 32
   encoder_hidden: 256
   encoder_updates: 200

@@ -94,7 +94,13 @@ __all__ = [
     "revealed_fraction",
     "rollout_policy",
     "score_skills",
+    "separability_lengths",
     "separability_library_phase",
+    "paired_segments",
+    "reveal_horizon",
+    "scoring_frames",
+    "SCORINGS",
+    "SCORING_ENCODERS",
     "train_world_model",
     "uniform_factor_reset",
 ]
@@ -221,6 +227,9 @@ class SkillLibrary(nn.Module):
             :class:`~mist_torchrl.exploration.SegmentSeparabilityLoss` trains on the same rollouts.
         segment_length, encoder_dim, encoder_hidden, encoder_lr, encoder_updates: that segment encoder (``k``
             transitions per segment, its sizes, Adam step size, updates per set of rollouts).
+        segment_window: cut the separability segments from the last ``segment_window`` steps of each paired
+            rollout only (``None``, default: the whole rollout); see
+            :class:`~mist_torchrl.exploration.SeparabilityRewardTransform` and :func:`separability_lengths`.
     """
 
     def __init__(self, method: str, obs_dim: int, action_spec, *, skill_dim: int = 8, every: int | None = 50,
@@ -228,7 +237,7 @@ class SkillLibrary(nn.Module):
                  alpha_init: float = 0.1, batch_size: int = 256, buffer_size: int = 100_000, utd_ratio: float = 0.25,
                  device: torch.device | str = "cpu", separability_weight: float = 0.0, segment_length: int = 8,
                  encoder_dim: int = 32, encoder_hidden: int = 256, encoder_lr: float = 1e-3,
-                 encoder_updates: int = 50):
+                 encoder_updates: int = 50, segment_window: int | None = None):
         super().__init__()
         if not (isinstance(separability_weight, (int, float)) and separability_weight >= 0):
             raise ValueError(f"separability_weight must be a number >= 0, got {separability_weight!r}")
@@ -253,7 +262,8 @@ class SkillLibrary(nn.Module):
             self.encoder = SegmentEncoder(obs_dim, check_int("segment_length", segment_length) + 1, encoder_dim,
                                           hidden=encoder_hidden).to(device)
             self.separability_loss = SegmentSeparabilityLoss(self.encoder)
-            self.separability_reward = SeparabilityRewardTransform(self.encoder, segment_length)  # the same encoder
+            self.separability_reward = SeparabilityRewardTransform(  # the same encoder
+                self.encoder, segment_length, window=segment_window)
             self.encoder_optimizer = torch.optim.Adam(self.encoder.parameters(), lr=encoder_lr)
             self.encoder_updates = check_int("encoder_updates", encoder_updates)
             self.segment_buffer = ReplayBuffer(storage=LazyTensorStorage(4096, device=device), batch_size=256)
@@ -487,16 +497,23 @@ def intervention_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tenso
 
 
 def score_skills(segments: TensorDict, *, encoder_dim: int = 32, hidden: int = 256, updates: int = 200,
-                 lr: float = 1e-3, seed: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
+                 lr: float = 1e-3, seed: int = 0, encoder: nn.Module | None = None,
+                 optimizer: torch.optim.Optimizer | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """Train a :class:`SegmentEncoder` on every segment set (Eq. 5, ``tau = 1``), then score each skill by its
-    mean per-anchor ``L_cl`` over factors and anchors: ``[C]``, lower = more informative."""
+    mean per-anchor ``L_cl`` over the other dimensions (factors or segment windows, and anchors): ``[C]``,
+    lower = more informative. ``encoder`` (with its ``optimizer``): fine-tune that encoder (e.g. the one a
+    :class:`SkillLibrary` trained on its separability rounds) instead of a fresh one."""
     anchor = segments.get((SEGMENTS, "anchor"))
     k, d = anchor.shape[-2:]
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        encoder = SegmentEncoder(d, k, encoder_dim, hidden=hidden)
+    if encoder is None:
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            encoder = SegmentEncoder(d, k, encoder_dim, hidden=hidden)
+    parameter = next(encoder.parameters())
+    segments = segments.to(parameter.device)
     loss = SegmentSeparabilityLoss(encoder)
-    optimizer = torch.optim.Adam(encoder.parameters(), lr=lr)
+    if optimizer is None:
+        optimizer = torch.optim.Adam(encoder.parameters(), lr=lr)
     flat = segments.reshape(-1)
     out = None
     for _ in range(updates):
@@ -508,7 +525,94 @@ def score_skills(segments: TensorDict, *, encoder_dim: int = 32, hidden: int = 2
     stats = {"separability_loss": float(scores.mean()),
              "separability_accuracy": float(out["separability_accuracy"]) if out is not None else float("nan"),
              "infonce_identical": math.log(1 + segments.get((SEGMENTS, "negatives")).shape[-3])}
-    return scores.mean((-1, -2)), stats
+    return scores.mean((-1, -2)).cpu(), stats
+
+
+def paired_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tensor], EnvBase], skills: torch.Tensor,
+                    factors: Sequence[str], *, factor_names: Sequence[str], ranges: dict, length: int,
+                    transform: SeparabilityRewardTransform, generator: torch.Generator | None = None,
+                    data: ExplorationData | None = None, keep: Sequence | None = None, progress=None) -> TensorDict:
+    """Eq. 5's segment sets for every skill from one set of paired rollouts each, as the separability rounds
+    make them: ``[C, W, 2V]`` anchors / positives / negatives under ``("segments", ...)``.
+
+    For skill ``z``, the ``2V`` envs of ``env`` reset with every factor of ``factors`` at ``V`` values drawn in
+    its range (:func:`paired_intervention_reset`: rows ``j`` and ``V + j`` share them) and roll ``length`` steps
+    under ``z``; ``transform`` (a :class:`~mist_torchrl.exploration.SeparabilityRewardTransform`, its
+    ``segment_length`` and ``window``) cuts the ``W`` segments and pairs them. ``C x 2V x length`` env steps,
+    whatever the number of factors; the rollouts are appended to ``data`` (each row one trajectory)."""
+    n = env.batch_size[0]
+    sets = []
+    for z in skills:
+        reset = paired_intervention_reset(n, factor_names, factors, ranges, generator)
+        roll = rollout_policy(skill_env(z.unsqueeze(0)), policy, length, reset)
+        sets.append(transform.segments(roll).cpu())
+        if data is not None:
+            data.new_source()
+            roll = _with_traj_ids(roll)
+            data.extend(roll.select(*keep) if keep is not None else roll)
+        if progress is not None:
+            progress.update(roll.numel())
+    return torch.stack(sets)
+
+
+def reveal_horizon(env, factors: Sequence[str]) -> int | None:
+    """Fewest steps after which every hidden factor of ``factors`` has shown in the observation of the
+    factored POMDP ``env`` (a :class:`~mist_torchrl.envs.FactoredPOMDPEnv`): for each such factor, the noise-free
+    dynamics (:meth:`~mist_torchrl.envs.FactoredPOMDPEnv.transition_mean`) from the middle of every factor's
+    ``init`` range under each constant corner action in ``{-1, 1}^A``, the first step it is
+    :meth:`~mist_torchrl.envs.FactoredPOMDPEnv.revealed`, the best action's; then the largest over factors.
+    0 when none of ``factors`` is hidden; ``None`` when one does not show within an episode that way."""
+    spec = env.spec_
+    hidden = [f for f in factors if f in spec.hidden_factors]
+    if not hidden:
+        return 0
+    if spec.action_dim > 12:
+        raise ValueError(f"reveal_horizon tries 2^A constant actions; A={spec.action_dim} is too many")
+    corners = torch.cartesian_prod(*[torch.tensor([-1.0, 1.0])] * spec.action_dim).reshape(-1, spec.action_dim)
+    start = torch.tensor([(f.init[0] + f.init[1]) / 2 for f in spec.factors], device=env.device)
+    corners = corners.to(env.device)
+    index = [spec.index(f) for f in hidden]
+    x = start.expand(corners.shape[0], -1).clone()
+    first = torch.full((corners.shape[0], len(index)), -1, dtype=torch.long)
+    for t in range(1, spec.episode_length + 1):
+        x = env.transition_mean(x, corners)
+        shown = env.revealed(x, corners)[:, index].cpu()
+        first = torch.where((first < 0) & shown, torch.full_like(first, t), first)
+        if (first >= 0).any(0).all():
+            break
+    if not (first >= 0).any(0).all():
+        return None
+    return int(torch.where(first >= 0, first, spec.episode_length + 1).min(0).values.max())
+
+
+def separability_lengths(horizon: int | None, *, episode_length: int, segment_length: int) -> dict[str, int]:
+    """Default lengths of the paired intervention rollouts from a :func:`reveal_horizon` ``h``: ``rollout_length =
+    min(episode_length, 2 h + k)`` (a skill at half the fastest speed still shows the factor before the end) and
+    ``segment_window`` = the whole segments after ``h`` (``rollout_length - h``, down to a multiple of ``k``, at
+    least ``k``: what a skill can show once it has reached the factor). ``h = None`` (never shows that way):
+    the whole episode and every segment of it."""
+    k = check_int("segment_length", segment_length)
+    if horizon is None:
+        length = episode_length
+        return {"rollout_length": length, "segment_window": length // k * k}
+    length = max(min(episode_length, 2 * horizon + k), k)
+    window = max((length - horizon) // k * k, k)
+    return {"rollout_length": length, "segment_window": window}
+
+
+SCORINGS = ("per_factor", "joint")
+"""How :func:`mist_probing` makes the candidates' segment sets: :func:`intervention_segments` (one set of
+rollouts per skill and factor, one segment each) or :func:`paired_segments` (one set per skill, every factor
+intervened at once, the segments of the window, as the separability rounds)."""
+SCORING_ENCODERS = ("fresh", "library")
+"""Which encoder scores the candidates: a fresh :class:`SegmentEncoder`, or the library's own (trained on its
+separability rounds; ``separability_weight > 0``), each fine-tuned on the candidates' segments."""
+
+
+def scoring_frames(scoring: str, *, candidates: int, factors: int, num_envs: int, rollout_length: int) -> int:
+    """Env steps of mist's scoring rollouts."""
+    check_choice("scoring", scoring, SCORINGS)
+    return candidates * (factors if scoring == "per_factor" else 1) * num_envs * rollout_length
 
 
 def paired_intervention_reset(num_envs: int, factor_names: Sequence[str], factors: Sequence[str], ranges: dict,
@@ -597,11 +701,14 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
                  factors: Sequence[str], rollout_length: int, segment_length: int, segment_at: str = "end",
                  keep_skills: int = 1, encoder_dim: int = 32, encoder_hidden: int = 256, encoder_updates: int = 200,
                  encoder_lr: float = 1e-3, seed: int = 0, frames_per_batch: int, keep: Sequence | None = None,
+                 scoring: str = "per_factor", scoring_encoder: str = "fresh", segment_window: int | None = None,
                  progress=None) -> dict:
     """MIST's probing phase on a trained skill ``library`` (``env``: the factored POMDP, batched, even
     ``num_envs >= 4``): ``candidates`` skills from the prior, rolled out from interventions on ``factors``
-    (:func:`intervention_segments`, stored in ``data``), scored by segment separability (:func:`score_skills`),
-    then ``frames`` more env steps under the best ``keep_skills`` of them (stored in ``data``).
+    (``scoring="per_factor"``: :func:`intervention_segments`, one segment at ``segment_at``; ``"joint"``:
+    :func:`paired_segments`, the segments of the last ``segment_window`` steps; stored in ``data``), scored
+    by segment separability (:func:`score_skills`; ``scoring_encoder="library"``: the library's own encoder,
+    fine-tuned), then ``frames`` more env steps under the best ``keep_skills`` of them (stored in ``data``).
 
     Returns ``{"skills": [keep_skills, d_z], "scores": [candidates], "order": [candidates] (best first),
     "separability": {...}, "scoring_batches": the batches of ``data`` the scoring rollouts added}``."""
@@ -609,15 +716,33 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
     spec = base.spec_
     names = list(spec.factor_names)
     ranges = {f.name: f.init for f in spec.factors}
+    check_choice("scoring", scoring, SCORINGS)
+    check_choice("scoring_encoder", scoring_encoder, SCORING_ENCODERS)
+    if scoring_encoder == "library" and library.separability_weight <= 0:
+        raise ValueError("scoring_encoder='library' needs a library with separability_weight > 0 (its encoder)")
     pool = prior_skills(candidates, library.skill_dim, seed)
     before = len(data.batches)
-    segments = intervention_segments(
-        env, library.actor, lambda z: library.make_env(env, z), pool, factors, factor_names=names, ranges=ranges,
-        length=rollout_length, segment_length=segment_length, segment_at=segment_at, data=data, keep=keep,
-        progress=progress)
+    skill_env = lambda z: library.make_env(env, z)  # noqa: E731
+    if scoring == "per_factor":
+        segments = intervention_segments(
+            env, library.actor, skill_env, pool, factors, factor_names=names, ranges=ranges, length=rollout_length,
+            segment_length=segment_length, segment_at=segment_at, data=data, keep=keep, progress=progress)
+    else:
+        transform = (library.separability_reward if scoring_encoder == "library" else
+                     SeparabilityRewardTransform(nn.Identity(), segment_length, window=segment_window))
+        if scoring_encoder == "library" and (transform.segment_length, transform.window) != (segment_length,
+                                                                                              segment_window):
+            raise ValueError(f"the library cuts segments of {transform.segment_length} steps in a window of "
+                             f"{transform.window}, not segment_length={segment_length}, "
+                             f"segment_window={segment_window}")
+        segments = paired_segments(env, library.actor, skill_env, pool, factors, factor_names=names, ranges=ranges,
+                                   length=rollout_length, transform=transform,
+                                   generator=torch.Generator().manual_seed(seed + 1), data=data, keep=keep,
+                                   progress=progress)
     scored = len(data.batches) - before
+    own = {"encoder": library.encoder, "optimizer": library.encoder_optimizer} if scoring_encoder == "library" else {}
     scores, sep = score_skills(segments, encoder_dim=encoder_dim, hidden=encoder_hidden, updates=encoder_updates,
-                               lr=encoder_lr, seed=seed)
+                               lr=encoder_lr, seed=seed, **own)
     order = torch.argsort(scores)
     skills = pool[order[:keep_skills]]
     collect(library.make_env(env, skills), library.actor, frames, frames_per_batch=frames_per_batch, data=data,
@@ -654,7 +779,8 @@ def explore(method: str, env: EnvBase, frames: int, *, frames_per_batch: int, li
         mist = dict(mist)
         fraction = mist.pop("probing_fraction")
         n = env.batch_size[0]
-        scoring = mist["candidates"] * len(mist["factors"]) * n * mist["rollout_length"]
+        scoring = scoring_frames(mist.get("scoring", "per_factor"), candidates=mist["candidates"],
+                                 factors=len(mist["factors"]), num_envs=n, rollout_length=mist["rollout_length"])
         split = mist_phase_frames(frames, frames_per_batch=frames_per_batch, probing_fraction=fraction,
                                   scoring=scoring)
         if split["library"] <= 0 or split["probing"] < 0:

@@ -239,6 +239,10 @@ class SeparabilityRewardTransform(Transform):
         segment_length (int): ``k``, transitions per segment.
 
     Keyword Args:
+        window (int, optional): cut the segments from the last ``window`` steps of each rollout only
+            (``W = window // k`` segments, the last one ending at ``T``; earlier steps get 0), for factors that
+            show only after a skill has acted for a while (a mass once the cube is lifted). Default: ``None``
+            (the whole rollout, segments from step 0).
         temperature (float): ``tau``. Default: 1.0.
         observation_key (NestedKey): ``o``. Default: ``"observation"``.
         out_key (NestedKey): the reward's key under ``"next"``. Default: ``"separability_reward"``.
@@ -251,27 +255,38 @@ class SeparabilityRewardTransform(Transform):
         torch.Size([4, 6, 1])
     """
 
-    def __init__(self, encoder: nn.Module, segment_length: int, *, temperature: float = 1.0,
-                 observation_key: NestedKey = "observation", out_key: NestedKey = SEPARABILITY_REWARD):
+    def __init__(self, encoder: nn.Module, segment_length: int, *, window: int | None = None,
+                 temperature: float = 1.0, observation_key: NestedKey = "observation",
+                 out_key: NestedKey = SEPARABILITY_REWARD):
         check_module("encoder", encoder)
         check_int("segment_length", segment_length)
+        if window is not None:
+            check_int("window", window, segment_length)
+        self.window = window
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature!r}")
         super().__init__(in_keys=[observation_key], out_keys=[out_key])
         self.encoder, self.segment_length, self.temperature = encoder, segment_length, float(temperature)
         self.observation_key, self.out_key = observation_key, out_key
 
+    def _span(self, steps: int) -> tuple[int, int]:
+        """``(first step, number of segments)`` of a rollout of ``steps`` steps."""
+        k = self.segment_length
+        span = steps if self.window is None else min(self.window, steps)
+        w = span // k
+        if w < 1:
+            raise ValueError(f"rollouts of {steps} steps hold no segment of segment_length={k}")
+        return (0 if self.window is None else steps - w * k), w
+
     def _windows(self, rollouts: TensorDictBase) -> torch.Tensor:
-        """``[2V, W, k + 1, D]``: each rollout's whole segments."""
+        """``[2V, W, k + 1, D]``: each rollout's whole segments (in its last ``window`` steps)."""
         if rollouts.ndim != 2:
             raise ValueError(f"rollouts must be [2V, T], got batch size {tuple(rollouts.batch_size)}")
         first = rollouts.get(self.observation_key)[:, :1]
         obs = torch.cat([first, rollouts.get(("next", self.observation_key))], 1).float()  # [2V, T + 1, D]
         k = self.segment_length
-        w = (obs.shape[1] - 1) // k
-        if w < 1:
-            raise ValueError(f"rollouts of {obs.shape[1] - 1} steps hold no segment of segment_length={k}")
-        return torch.stack([obs[:, i * k:i * k + k + 1] for i in range(w)], 1)
+        start, w = self._span(obs.shape[1] - 1)
+        return torch.stack([obs[:, start + i * k:start + i * k + k + 1] for i in range(w)], 1)
 
     def segments(self, rollouts: TensorDictBase) -> TensorDict:
         """Eq. 5's training sets from paired rollouts: ``[W, 2V]`` anchors / positives / negatives under
@@ -298,8 +313,9 @@ class SeparabilityRewardTransform(Transform):
         scores = self.segment_scores(tensordict)  # [2V, W]
         k = self.segment_length
         steps = tensordict.shape[1]
+        start, w = self._span(steps)
         reward = torch.zeros(tensordict.shape[0], steps, 1, device=scores.device)
-        reward[:, :scores.shape[1] * k, 0] = scores.repeat_interleave(k, 1) / k
+        reward[:, start:start + w * k, 0] = scores.repeat_interleave(k, 1) / k
         tensordict.set(("next", self.out_key), reward)
         return tensordict
 
