@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import hydra
+import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
@@ -232,9 +233,10 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     total = cfg.collector.total_frames
 
     def learn(updates: int):
-        """``updates`` learner steps on replayed sequences; the last one's metrics (None for none)."""
+        """``updates`` learner steps on replayed sequences; the mean of their scalar metrics (None for none),
+        summed on the device: the host reads them once per collector batch, not once per update."""
         nonlocal warmed
-        out = None
+        summed = None
         for _ in range(updates):
             if parts.structure is not None:
                 parts.loss.structure_loss.set_progress(counters["frames"] / total)
@@ -245,7 +247,10 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 warmed = True
             out = stepper.step(None, sample)
             counters["updates"] += 1
-        return out
+            scalars = out.select(*(k for k, v in out.items()
+                                   if isinstance(v, torch.Tensor) and v.numel() == 1 and v.is_floating_point()))
+            summed = scalars.clone() if summed is None else summed.add_(scalars)
+        return None if summed is None else summed / updates
 
     metrics = None
     if counters.get("probing_frames") and counters["updates"] == 0 and counters["frames"] >= warmup_frames:
@@ -281,7 +286,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             if metrics is not None and "mist_active_fraction" in metrics.keys():
                 history.setdefault("gate_frames", []).append(counters["frames"])
                 history.setdefault("active_fraction", []).append(metrics["mist_active_fraction"].item())
-            if metrics is not None:  # the last update's losses, once per collector batch (checkpointed with the run)
+            if metrics is not None:  # the batch's mean losses, once per collector batch (checkpointed with the run)
                 trace = history.setdefault("loss_trace", {"frames": []})
                 trace["frames"].append(counters["frames"])
                 for key, value in metrics.items():

@@ -173,7 +173,7 @@ def policy_sequence(*, encoder: nn.Module, posterior: RSSMPosteriorV3, actor: Pr
 
     :class:`DreamerCollectionPolicy` computes the same in one module; this form is kept as its reference
     (tests compare the two) and as the baseline of ``benchmarks/suite_throughput.py``. It runs the same
-    networks (``actor``'s :class:`KeyedModule` entries become ``TensorDictModule``\ s of their network)
+    networks (``actor``'s :class:`KeyedModule` entries become ``TensorDictModule`` wrappers of their network)
     and writes ``"action_log_prob"`` when ``actor`` does.
     """
     actor = ProbabilisticTensorDictSequential(*(
