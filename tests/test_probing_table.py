@@ -75,6 +75,15 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
     ("mist.separability_weight=-0.5", "mist.separability_weight=-0.5 is out of range: must be a number in [0.0, inf]"),
     ("probe.init=box", "probe.init='box' is out of range: valid choices: env, uniform"),
     ("mist.segment_at=middle", "mist.segment_at='middle' is out of range: valid choices: start, end"),
+    ("mist.rollout_length=zero", "mist.rollout_length='zero' is out of range: auto (from the spec's reveal horizon) "
+                                 "or an integer >= 1"),
+    ("mist.segment_window=2", "mist.segment_window=2 is out of range: auto, null (the whole rollout) or an integer >= "
+                              "mist.segment_length=4"),
+    ("mist.segment_window=40", "mist.segment_window=40 is out of range: at most mist.rollout_length=16"),
+    ("mist.scoring=pairs", "mist.scoring='pairs' is out of range: valid choices: per_factor, joint"),
+    ("mist.scoring_encoder=library", "mist.scoring_encoder='library' is out of range: needs "
+                                     "mist.separability_weight > 0"),
+    ("mist.scoring_encoder=own", "mist.scoring_encoder='own' is out of range: valid choices: auto, fresh, library"),
     ("env.task=default", "mist.factors='lift' is out of range: unknown factor; valid factors of factored/default"),
     ("preset=huge", "unknown preset 'huge'; valid choices for preset: debug, default"),
 ])
@@ -198,3 +207,9 @@ def test_debug_mist_with_separability_in_the_skill_reward(tmp_path):
     assert stats["mist"]["library_rounds"] == 2 and stats["mist"]["library_round_frames"] == 128
     assert stats["mist"]["library_separability_accuracy_last"] > 0.5
     assert "library_rounds" not in stats["metra"]
+    # the debug preset's rollout_length=16 and factors [lift, mass_a]: the masses show after h = 42 steps, so the
+    # auto window is one segment (k = 4) at the rollouts' end; the candidates are scored by the library's encoder
+    lengths = stats["mist"]["lengths"]
+    assert lengths == {"rollout_length": 16, "segment_window": 4, "reveal_horizon": 42}
+    assert stats["mist"]["scoring"] == "joint" and stats["mist"]["scoring_encoder"] == "library"
+    assert stats["mist"]["phase_frames"]["scoring"] == 2 * 4 * 16  # candidates x num_envs x rollout_length

@@ -119,3 +119,77 @@ def test_paired_reset_and_library_relabel():
         probing.SkillLibrary("metra", 32, env.action_spec, separability_weight=-1.0)
     with pytest.raises(RuntimeError, match="separability_weight > 0"):
         off.train_separability(batch)
+
+
+def test_window_cuts_segments_from_the_end_and_rewards_only_its_steps():
+    torch.manual_seed(0)
+    obs = torch.randn(4, 11, 3)  # 10 steps, k = 3, window 7: two segments ending at step 10 (steps 4..9 rewarded)
+    transform = SeparabilityRewardTransform(SegmentEncoder(3, 4, 8, hidden=16), 3, window=7)
+    rollouts = _rollouts(obs)
+    seg = transform.segments(rollouts)
+    assert seg.batch_size == (2, 4)
+    assert torch.equal(seg["segments", "anchor"][0, 0], obs[0, 4:8])
+    assert torch.equal(seg["segments", "anchor"][1, 1], obs[1, 7:11])
+    assert torch.equal(seg["segments", "positive"][1, 1], obs[3, 7:11])
+    reward = transform(rollouts)["next", SEPARABILITY_REWARD][..., 0]
+    assert (reward[:, :4] == 0).all() and (reward[:, 4:] != 0).all()
+    whole = SeparabilityRewardTransform(transform.encoder, 3, window=50)  # longer than the rollout: its whole segments
+    assert whole.segments(rollouts).batch_size == (3, 4)
+    with pytest.raises(ValueError, match="window"):
+        SeparabilityRewardTransform(transform.encoder, 3, window=2)
+
+
+def test_the_derived_window_shows_probe_masses_to_a_lifting_skill():
+    """reveal_horizon of probe_mass's masses (fewest steps under a constant action until they show) is where a
+    rollout that holds the lift action first reveals them, and separability_lengths' window then covers revealed
+    steps only; the 48-step rollouts the rounds used before never reveal a mass."""
+    base = FactoredPOMDPEnv("probe_mass", num_envs=8, seed=0)
+    env = TransformedEnv(base, InitTracker())
+    h = probing.reveal_horizon(base, ["mass_a", "mass_b"])
+    assert probing.reveal_horizon(base, ["agent_x", "lift"]) == 0  # observed factors show from the start
+    lengths = probing.separability_lengths(h, episode_length=200, segment_length=8)
+    assert lengths["rollout_length"] == min(200, 2 * h + 8) and lengths["segment_window"] % 8 == 0
+    assert lengths["rollout_length"] - lengths["segment_window"] >= h
+    names = list(base.factor_names)
+    reset = probing.paired_intervention_reset(8, names, ["mass_a", "mass_b", "agent_x"],
+                                              {"mass_a": (-1, 1), "mass_b": (-1, 1), "agent_x": (0.0, 0.0)},
+                                              torch.Generator().manual_seed(0))
+    reset["intervention", "values"][:, names.index("lift")] = -0.95  # the middle of lift's init range
+    reset["intervention", "mask"][:, names.index("lift")] = True
+    roll = probing.rollout_policy(env, _lift_policy(True), lengths["rollout_length"], reset)
+    shown = base.revealed(roll["next", "state_factors"], roll["action"])[..., names.index("mass_a")]  # [8, T]
+    first = shown.float().argmax(1) + 1  # the step after which each row first shows mass_a (dynamics noise: spread)
+    assert shown.any(1).all() and (first >= 0.7 * h).all() and (first <= 1.2 * h).all(), (first, h)
+    assert shown[:, -lengths["segment_window"]:].float().mean() > 0.95  # the window sees the mass
+    assert shown[:, :lengths["rollout_length"] - lengths["segment_window"]].float().mean() < 0.25
+
+
+def test_paired_segments_and_scoring_with_the_librarys_encoder():
+    """One paired set per candidate (every factor intervened): [C, W, 2V] segments, C x 2V x T env steps stored;
+    scoring with the library's encoder fine-tunes that very encoder; without separability it is refused."""
+    torch.manual_seed(0)
+    env = TransformedEnv(FactoredPOMDPEnv("probe_mass", num_envs=4, seed=0), InitTracker())
+    library = probing.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1,
+                                   separability_weight=1.0, segment_length=3, segment_window=6, encoder_dim=8,
+                                   encoder_hidden=16)
+    names = list(env.base_env.factor_names)
+    data = probing.ExplorationData()
+    skills = probing.prior_skills(2, 4, 0)
+    seg = probing.paired_segments(env, library.actor, lambda z: library.make_env(env, z), skills, ["mass_a", "mass_b"],
+                                  factor_names=names, ranges={"mass_a": (-1, 1), "mass_b": (-1, 1)}, length=10,
+                                  transform=library.separability_reward, generator=torch.Generator().manual_seed(0),
+                                  data=data)
+    assert seg.batch_size == (2, 2, 4) and seg["segments", "anchor"].shape[-2:] == (4, 32)
+    assert data.frames == 2 * 4 * 10 and len(data.batches) == 2
+    first = data.batches[0]["next", "state_factors"][:, 0]
+    assert torch.equal(first[:2, 2:4], first[2:, 2:4]) and not torch.equal(first[0, 2:4], first[1, 2:4])
+    before = [p.detach().clone() for p in library.encoder.parameters()]
+    scores, _ = probing.score_skills(seg, updates=3, encoder=library.encoder, optimizer=library.encoder_optimizer)
+    assert scores.shape == (2,) and torch.isfinite(scores).all()
+    assert any(not torch.equal(a, b) for a, b in zip(before, library.encoder.parameters()))
+    off = probing.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1)
+    with pytest.raises(ValueError, match="scoring_encoder='library' needs"):
+        probing.mist_probing(off, env, 0, data=data, candidates=2, factors=["mass_a"], rollout_length=10,
+                             segment_length=3, frames_per_batch=40, scoring="joint", scoring_encoder="library")
+    assert probing.scoring_frames("joint", candidates=3, factors=2, num_envs=8, rollout_length=92) == 3 * 8 * 92
+    assert probing.scoring_frames("per_factor", candidates=3, factors=2, num_envs=8, rollout_length=48) == 2304
