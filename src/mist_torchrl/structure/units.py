@@ -14,12 +14,13 @@ objective (:meth:`FactorUnits.loss`), never by the structure losses:
   everywhere else, as batch normalisation does), so no unit can shrink to a predictable constant and the
   actor reads units of a fixed scale.
 
-A unit that carries an uncontrollable factor (noise that no action and no other unit predicts) cannot be
-predicted from itself and the action, so the mechanisms term keeps such factors apart from the
-predictable ones; the mask, trained by sufficiency and sparsity on the units, then closes the units the
-reward does not need. Two factors driven by the same action (a lamp moving with ``action:0`` as the agent
-does) are equally predictable, mixed or apart, so the units do not separate them (RESULTS.md,
-"Factor units").
+The intent: a unit that carries an uncontrollable factor (noise that no action and no other unit predicts)
+cannot be predicted from itself and the action, so the mechanisms term should keep such factors apart
+from the predictable ones, and the mask, trained by sufficiency and sparsity on the units, should close
+the units the reward does not need. Two factors driven by the same action (a lamp moving with
+``action:0`` as the agent does) are equally predictable, mixed or apart, so the units cannot separate
+those. Measured in a full run on the default spec, the units stayed as entangled as the latent: open and
+closed units alike held every factor (RESULTS.md, "Factor units"). It is a research switch, off by default.
 
 The encoder is a plain MLP held as parameters, so the actor, the value and imagination can read the units
 with its weights held fixed (``detach=True``) while the gradient still reaches the latent, as TorchRL's
