@@ -442,6 +442,17 @@ def _with_traj_ids(rollout: TensorDictBase) -> TensorDictBase:
     return rollout
 
 
+def _store(data: ExplorationData | None, rollout: TensorDictBase, keep: Sequence | None, progress) -> None:
+    """Append ``rollout`` to ``data`` (each row one trajectory, numbered after every earlier one) and count its
+    steps on ``progress``; either may be ``None``."""
+    if data is not None:
+        data.new_source()
+        rollout = _with_traj_ids(rollout)
+        data.extend(rollout.select(*keep) if keep is not None else rollout)
+    if progress is not None:
+        progress.update(rollout.numel())
+
+
 def intervention_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tensor], EnvBase], skills: torch.Tensor,
                           factors: Sequence[str], *, factor_names: Sequence[str], ranges: dict,
                           length: int, segment_length: int, segment_at: str = "start",
@@ -483,12 +494,7 @@ def intervention_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tenso
             per_factor[0].append(torch.cat([first, second]))
             per_factor[1].append(torch.cat([second, first]))
             per_factor[2].append(torch.cat([second[other], first[other]]))
-            if data is not None:
-                data.new_source()
-                roll = _with_traj_ids(roll)
-                data.extend(roll.select(*keep) if keep is not None else roll)
-            if progress is not None:
-                progress.update(roll.numel())
+            _store(data, roll, keep, progress)
         for out, part in zip((anchors, positives, negatives), per_factor):
             out.append(torch.stack(part))
     c, f = len(skills), len(factors)
@@ -546,12 +552,7 @@ def paired_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tensor], En
         reset = paired_intervention_reset(n, factor_names, factors, ranges, generator)
         roll = rollout_policy(skill_env(z.unsqueeze(0)), policy, length, reset)
         sets.append(transform.segments(roll).cpu())
-        if data is not None:
-            data.new_source()
-            roll = _with_traj_ids(roll)
-            data.extend(roll.select(*keep) if keep is not None else roll)
-        if progress is not None:
-            progress.update(roll.numel())
+        _store(data, roll, keep, progress)
     return torch.stack(sets)
 
 
@@ -658,11 +659,7 @@ def separability_library_phase(library: SkillLibrary, env: EnvBase, frames: int,
         reset = paired_intervention_reset(n, names, factors, ranges, generator)
         roll = rollout_policy(library.make_env(env, skills[i:i + 1]), library.actor, rollout_length, reset)
         library.train_separability(roll.clone())
-        data.new_source()
-        roll = _with_traj_ids(roll)
-        data.extend(roll.select(*keep) if keep is not None else roll)
-        if progress is not None:
-            progress.update(roll.numel())
+        _store(data, roll, keep, progress)
     collect(library.make_env(env), library.actor, frames - rounds * (chunk + round_frames),
             frames_per_batch=frames_per_batch, data=data, on_batch=library.train_on, keep=keep, progress=progress)
     h = library.history
