@@ -40,6 +40,7 @@ from mist_dreamer_utils import (
     distributed_collection,
     exploration_frames,
     in_run_folder,
+    mist_lengths,
     mist_probe_factors,
     resolve_checkpoint,
     resolve_device,
@@ -77,10 +78,12 @@ def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
     obs_dim = int(env.observation_spec[keys.OBSERVATION].shape[-1])
     sac = {"num_cells": s.num_cells, "depth": s.depth, "lr": s.lr, "batch_size": s.batch_size,
            "utd_ratio": s.utd_ratio, "device": device}
-    library, mist = None, None
+    library, mist, lengths = None, None, None
+    if method == "mist":  # rollout_length / segment_window: auto resolved from the spec's reveal horizon
+        lengths = mist_lengths(cfg, env)
     if method in ("diayn", "metra", "mist"):
-        extra = ({"separability_weight": e.mist.separability_weight, "segment_length": e.mist.segment_length}
-                 if method == "mist" else {})
+        extra = ({"separability_weight": e.mist.separability_weight, "segment_length": e.mist.segment_length,
+                  "segment_window": lengths["segment_window"]} if method == "mist" else {})
         library = probing.SkillLibrary("metra" if method == "mist" else method, obs_dim, env.action_spec,
                                        skill_dim=s.dim, every=s.every, **sac, **extra)
     elif method == "plan2explore":
@@ -90,13 +93,18 @@ def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
     if method == "mist":
         m = e.mist
         mist = {"probing_fraction": m.probing_fraction, "candidates": m.candidates, "keep_skills": m.keep,
-                "factors": mist_probe_factors(cfg, env.base_env.spec_), "rollout_length": m.rollout_length,
-                "segment_length": m.segment_length, "encoder_updates": m.encoder_updates}
+                "factors": mist_probe_factors(cfg, env.base_env.spec_), "rollout_length": lengths["rollout_length"],
+                "segment_length": m.segment_length, "segment_window": lengths["segment_window"],
+                "scoring": m.scoring, "encoder_updates": m.encoder_updates,
+                "scoring_encoder": probing.resolve_scoring_encoder(m.scoring_encoder, scoring=m.scoring,
+                                                                   separability_weight=m.separability_weight)}
     t0 = time.perf_counter()
     data, stats = probing.explore(method, env, frames, frames_per_batch=cfg.collector.frames_per_batch,
                                   library=library, mist=mist, keep=keep, seed=cfg.seed)
     stats["seconds"] = round(time.perf_counter() - t0, 2)
     stats["frames"] = data.frames
+    if method == "mist":
+        stats["resolved"] = {**lengths, "scoring": mist["scoring"], "scoring_encoder": mist["scoring_encoder"]}
     return data, stats
 
 

@@ -21,6 +21,7 @@ from mist_torchrl.checkpoint import resolve_checkpoint as _resolve_checkpoint
 from mist_torchrl.envs import (
     SUITES,
     DistractorTransform,
+    FactoredPOMDPEnv,
     MissingDependencyError,
     SpecError,
     add_recurrent_primer,
@@ -246,6 +247,17 @@ def mist_probe_factors(cfg: DictConfig, spec) -> list[str]:
     return list(factors)
 
 
+def mist_lengths(cfg: DictConfig, env) -> dict:
+    """``exploration.mist.rollout_length`` / ``segment_window`` with ``auto`` resolved on the factored POMDP
+    ``env`` (:func:`mist_torchrl.exploration.probing.resolve_mist_lengths`), and the ``reveal_horizon``."""
+    from mist_torchrl.exploration.probing import resolve_mist_lengths
+
+    m = cfg.exploration.mist
+    base = getattr(env, "base_env", env)
+    return resolve_mist_lengths(base, factors=mist_probe_factors(cfg, base.spec_), segment_length=m.segment_length,
+                                rollout_length=m.rollout_length, segment_window=m.segment_window)
+
+
 def validate_exploration(cfg: DictConfig) -> None:
     """Check ``exploration.*`` (the probing phase before DreamerV3's collection)."""
     e, c = cfg.exploration, cfg.collector
@@ -277,16 +289,29 @@ def validate_exploration(cfg: DictConfig) -> None:
          "exploration.method=mist needs an even number >= 4 in one process (two intervention rollouts at each of "
          "num_envs / 2 values)")
     m = e.mist
-    for key in ("candidates", "keep", "rollout_length", "segment_length", "encoder_updates"):
+    for key in ("candidates", "keep", "segment_length", "encoder_updates"):
         positive_int(cfg, f"exploration.mist.{key}")
     number(cfg, "exploration.mist.probing_fraction", 0.0, 1.0, open_low=True)
     number(cfg, "exploration.mist.separability_weight", 0.0)
     need(m.keep <= m.candidates, "exploration.mist.keep", m.keep, f"at most exploration.mist.candidates={m.candidates}")
-    need(m.segment_length <= m.rollout_length, "exploration.mist.segment_length", m.segment_length,
-         f"at most exploration.mist.rollout_length={m.rollout_length}")
+    length = m.rollout_length
+    need(length == "auto" or (isinstance(length, int) and not isinstance(length, bool) and length >= 1),
+         "exploration.mist.rollout_length", length, "auto (from the spec's reveal horizon) or an integer >= 1")
+    window = m.segment_window
+    need(window in ("auto", None) or (isinstance(window, int) and not isinstance(window, bool)
+                                      and window >= m.segment_length), "exploration.mist.segment_window", window,
+         f"auto, null (the whole rollout) or an integer >= exploration.mist.segment_length={m.segment_length}")
+    from mist_torchrl.exploration import probing
+
+    need(m.scoring in probing.SCORINGS, "exploration.mist.scoring", m.scoring,
+         f"valid choices: {', '.join(probing.SCORINGS)}")
+    need(m.scoring_encoder in ("auto", *probing.SCORING_ENCODERS), "exploration.mist.scoring_encoder",
+         m.scoring_encoder, f"valid choices: auto, {', '.join(probing.SCORING_ENCODERS)}")
+    if m.scoring_encoder == "library":
+        need(m.separability_weight > 0 and m.scoring == "joint", "exploration.mist.scoring_encoder", "library",
+             "needs exploration.mist.separability_weight > 0 (the library's encoder) and "
+             "exploration.mist.scoring=joint (its segments)")
     spec = load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)
-    need(m.rollout_length <= spec.episode_length, "exploration.mist.rollout_length", m.rollout_length,
-         f"valid 1..{spec.episode_length}")
     if m.factors not in ("all", "hidden"):
         need(isinstance(m.factors, ListConfig) and len(m.factors) > 0, "exploration.mist.factors", m.factors,
              f"all, hidden, or a list of {', '.join(spec.factor_names)}")
@@ -295,18 +320,25 @@ def validate_exploration(cfg: DictConfig) -> None:
                  f"unknown factor; valid factors: {', '.join(spec.factor_names)}")
     factors = mist_probe_factors(cfg, spec)
     need(len(factors) > 0, "exploration.mist.factors", m.factors, f"factored/{spec.name} has no hidden factors")
-    from mist_torchrl.exploration.probing import mist_phase_frames
-
+    lengths = mist_lengths(cfg, FactoredPOMDPEnv(spec, num_envs=1))
+    need(m.segment_length <= lengths["rollout_length"], "exploration.mist.segment_length", m.segment_length,
+         f"at most exploration.mist.rollout_length={lengths['rollout_length']}")
+    need(lengths["rollout_length"] <= spec.episode_length, "exploration.mist.rollout_length", m.rollout_length,
+         f"valid 1..{spec.episode_length}")
+    need(lengths["segment_window"] is None or lengths["segment_window"] <= lengths["rollout_length"],
+         "exploration.mist.segment_window", m.segment_window,
+         f"at most exploration.mist.rollout_length={lengths['rollout_length']}")
     frames = exploration_frames(cfg)
-    scoring = m.candidates * len(factors) * c.num_envs * m.rollout_length
-    split = mist_phase_frames(frames, frames_per_batch=c.frames_per_batch, probing_fraction=m.probing_fraction,
-                              scoring=scoring)
+    scoring = probing.scoring_frames(m.scoring, candidates=m.candidates, factors=len(factors), num_envs=c.num_envs,
+                                     rollout_length=lengths["rollout_length"])
+    split = probing.mist_phase_frames(frames, frames_per_batch=c.frames_per_batch,
+                                      probing_fraction=m.probing_fraction, scoring=scoring)
     need(split["library"] > 0, "exploration.mist.probing_fraction", m.probing_fraction,
          f"leaves no collector batch of the {frames}-step probing phase for the skill library")
     need(split["probing"] >= 0, "exploration.mist.candidates", m.candidates,
          f"the scoring rollouts ({scoring} steps) exceed mist's share of the {frames}-step probing phase "
-         f"({frames - split['library']}); lower exploration.mist.candidates / rollout_length or raise "
-         f"exploration.fraction")
+         f"({frames - split['library']}); lower exploration.mist.candidates / rollout_length, use "
+         f"exploration.mist.scoring=joint or raise exploration.fraction")
 
 
 def validate_config(cfg: DictConfig) -> None:

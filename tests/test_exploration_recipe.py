@@ -25,7 +25,7 @@ def plain(tmp_path_factory):
     return run_json(tmp_path_factory.mktemp("plain"))
 
 
-@pytest.mark.parametrize("method", ["metra", "random"])
+@pytest.mark.parametrize("method", ["metra", "random", "mist"])
 def test_probing_phase_fills_the_replay_buffer_and_trains_to_the_end(tmp_path, plain, method):
     result = run_json(tmp_path, f"exploration.method={method}", "exploration.fraction=0.5",
                       f"checkpoint.every={TOTAL}")
@@ -35,8 +35,13 @@ def test_probing_phase_fills_the_replay_buffer_and_trains_to_the_end(tmp_path, p
     assert result["updates"] == plain["updates"]  # the same train_ratio over the same env steps
     assert result["final_losses"] != plain["final_losses"]  # the probing data reached the learner
     assert result["final_losses"] and all(torch.isfinite(torch.tensor(v)) for v in result["final_losses"].values())
-    if method == "metra":
+    if method in ("metra", "mist"):
         assert result["probing_stats"]["updates"] > 0  # the skill library trained during the phase
+    if method == "mist":  # preset=debug: rollout_length 16 (segment_length 4); default spec: nothing hidden, h = 0
+        assert result["probing_stats"]["resolved"] == {"rollout_length": 16, "segment_window": 16,
+                                                       "reveal_horizon": 0, "scoring": "joint",
+                                                       "scoring_encoder": "fresh"}
+        assert result["probing_stats"]["scoring"] == 2 * NUM_ENVS * 16  # joint: one paired set per candidate
     # The stored buffer (its storage is [time, num_envs]: each env's row written along time): the probing steps
     # first in every row, their trajectories never joined to a later one (every probing id below every later id).
     rb = sequence_replay_buffer(size=5000, batch_size=4, seq_len=16)
@@ -72,6 +77,29 @@ def test_none_leaves_the_run_unchanged(tmp_path, plain):
          "exploration.skills.dim=1 is out of range"),
         ("exploration.method=metra exploration.fraction=0.5 env.task=pixels",
          "exploration.method='metra' is out of range: the exploration networks read the state observation"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.rollout_length=0",
+         "exploration.mist.rollout_length=0 is out of range: auto (from the spec's reveal horizon) or an integer >= 1"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.rollout_length=short",
+         "exploration.mist.rollout_length='short' is out of range: auto"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.rollout_length=500",
+         "exploration.mist.rollout_length=500 is out of range: valid 1..200"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.segment_window=2",
+         "exploration.mist.segment_window=2 is out of range: auto, null (the whole rollout) or an integer >= "
+         "exploration.mist.segment_length=4"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.rollout_length=16 "
+         "exploration.mist.segment_window=24",
+         "exploration.mist.segment_window=24 is out of range: at most exploration.mist.rollout_length=16"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring=both",
+         "exploration.mist.scoring='both' is out of range: valid choices: per_factor, joint"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring_encoder=mine",
+         "exploration.mist.scoring_encoder='mine' is out of range: valid choices: auto, fresh, library"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring_encoder=library",
+         "exploration.mist.scoring_encoder='library' is out of range: needs exploration.mist.separability_weight > 0"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring=per_factor "
+         "exploration.mist.rollout_length=48",  # 2 candidates x 6 factors x 4 envs x 48 steps > 200
+         "exploration.mist.candidates=2 is out of range: the scoring rollouts (2304 steps) exceed"),
+        ("exploration.method=mist exploration.fraction=0.5 env=dmc",
+         "exploration.method='mist' is out of range: mist scores skills by interventions"),
     ],
 )
 def test_bad_exploration_input_one_line_before_compute(tmp_path, override, expected):
@@ -81,3 +109,65 @@ def test_bad_exploration_input_one_line_before_compute(tmp_path, override, expec
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("error: ") and expected in lines[0], lines[0]
     assert not (tmp_path / "run").exists()
+
+
+def _compose(*overrides):
+    from hydra import compose, initialize_config_dir
+    from mist_dreamer_utils import CONFIG_DIR
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose("config", overrides=["device=cpu", *overrides])  # the default sizes (debug fixes the lengths)
+
+
+@pytest.mark.parametrize(("weight", "encoder"), [(0.0, "fresh"), (1.0, "library")])
+def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weight, encoder):
+    """exploration.method=mist with the default keys (rollout_length / segment_window auto, scoring joint,
+    scoring_encoder auto) on probe_mass: explore_phase hands probing.explore the lengths derived from the reveal
+    horizon (h = 42, k = 8: rollout 2h + k = 92, window the segments after h = 48), as the probing table does."""
+    import mist_dreamer
+    from mist_dreamer_utils import build_env, validate_config
+
+    from mist_torchrl.exploration import probing
+
+    cfg = _compose("env.task=probe_mass", "exploration.method=mist", "exploration.fraction=0.3",
+                   f"exploration.mist.separability_weight={weight}")
+    validate_config(cfg)  # the joint scoring rollouts (3 x 8 envs x 92 steps) fit mist's share of the phase
+    seen = {}
+
+    def explore(method, env, frames, **kwargs):
+        seen.update(kwargs, method=method, frames=frames)
+        return probing.ExplorationData(), {}
+
+    monkeypatch.setattr(probing, "explore", explore)
+    env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=0)
+    try:
+        _, stats = mist_dreamer.explore_phase(cfg, env, 12000, keep=None, device="cpu")
+    finally:
+        env.close()
+    mist = seen["mist"]
+    assert seen["method"] == "mist" and mist["factors"] == ["agent_x", "lift", "mass_a", "mass_b"]
+    assert (mist["rollout_length"], mist["segment_window"], mist["segment_length"]) == (92, 48, 8)
+    assert mist["scoring"] == "joint" and mist["scoring_encoder"] == encoder
+    assert stats["resolved"] == {"rollout_length": 92, "segment_window": 48, "reveal_horizon": 42,
+                                 "scoring": "joint", "scoring_encoder": encoder}
+    library = seen["library"]
+    assert library.separability_weight == weight
+    if weight > 0:  # the library's separability rounds cut the same window (mist_probing refuses a mismatch)
+        assert (library.separability_reward.segment_length, library.separability_reward.window) == (8, 48)
+
+
+def test_mist_lengths_explicit_values_and_other_methods_off_factored():
+    """An explicit exploration.mist.rollout_length keeps segment_window=auto at the segments after h; null is the
+    whole rollout; a non-mist method on a non-factored env never resolves the mist keys (validation passes)."""
+    from mist_dreamer_utils import mist_lengths, validate_exploration
+
+    from mist_torchrl.envs import FactoredPOMDPEnv, load_spec
+
+    env = FactoredPOMDPEnv(load_spec("probe_mass"), num_envs=1)
+    cfg = _compose("env.task=probe_mass", "exploration.mist.rollout_length=60")
+    assert mist_lengths(cfg, env) == {"rollout_length": 60, "segment_window": 16, "reveal_horizon": 42}
+    cfg = _compose("env.task=probe_mass", "exploration.mist.rollout_length=60", "exploration.mist.segment_window=null")
+    assert mist_lengths(cfg, env)["segment_window"] is None
+    cfg = _compose("env.task=probe_mass", "exploration.mist.factors=[agent_x]")  # nothing hidden: h = 0
+    assert mist_lengths(cfg, env) == {"rollout_length": 8, "segment_window": 8, "reveal_horizon": 0}
+    validate_exploration(_compose("env=dmc", "exploration.method=metra", "exploration.fraction=0.5"))

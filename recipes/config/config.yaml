@@ -84,8 +84,14 @@ exploration:            # a probing phase before DreamerV3's own collection (pap
     candidates: 3
     keep: 1
     factors: all        # all | hidden | a list of factors
-    rollout_length: 48
-    segment_length: 8
+    rollout_length: auto  # steps of each intervention rollout; auto: min(episode, 2h + k), h = the spec's reveal
+                        # horizon of mist.factors (probing.reveal_horizon: 42 on probe_mass, 0 without hidden factors)
+    segment_length: 8   # k
+    segment_window: auto  # the last steps of each paired rollout cut into segments; auto: rollout_length - h down to
+                        # a multiple of k; null: the whole rollout (as recipes/config/probing)
+    scoring: joint      # joint: one paired rollout set per candidate, every factor intervened, the window's segments
+                        # | per_factor: one set per candidate and factor, one segment at the rollout's end
+    scoring_encoder: auto # auto: the library's encoder when separability_weight > 0 (and joint), else fresh | fresh | library
     encoder_updates: 200
     separability_weight: 0.0  # > 0: w x segment separability (paired intervention rounds) in the skill SAC reward
   plan2explore:

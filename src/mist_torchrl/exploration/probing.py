@@ -616,6 +616,38 @@ def scoring_frames(scoring: str, *, candidates: int, factors: int, num_envs: int
     return candidates * (factors if scoring == "per_factor" else 1) * num_envs * rollout_length
 
 
+def resolve_mist_lengths(env, *, factors: Sequence[str], segment_length: int, rollout_length: int | str = "auto",
+                         segment_window: int | str | None = "auto") -> dict[str, int | None]:
+    """mist's ``rollout_length`` and ``segment_window`` with ``"auto"`` resolved on the factored POMDP ``env`` (a
+    :class:`~mist_torchrl.envs.FactoredPOMDPEnv`, or an env wrapping one as ``base_env``): from the
+    :func:`reveal_horizon` ``h`` of ``factors`` through :func:`separability_lengths`; with an explicit
+    ``rollout_length``, ``segment_window="auto"`` is ``rollout_length - h`` down to a multiple of ``segment_length``
+    (at least one segment). ``segment_window=None`` is the whole rollout.
+
+    Returns ``{"rollout_length", "segment_window", "reveal_horizon"}``."""
+    base = getattr(env, "base_env", env)
+    k = check_int("segment_length", segment_length)
+    horizon = reveal_horizon(base, factors)
+    auto = separability_lengths(horizon, episode_length=base.spec_.episode_length, segment_length=k)
+    length = auto["rollout_length"] if rollout_length == "auto" else check_int("rollout_length", rollout_length)
+    if segment_window == "auto":
+        window = auto["segment_window"] if rollout_length == "auto" else max((length - (horizon or 0)) // k * k, k)
+    else:
+        window = None if segment_window is None else check_int("segment_window", segment_window)
+    return {"rollout_length": length, "segment_window": window, "reveal_horizon": horizon}
+
+
+def resolve_scoring_encoder(scoring_encoder: str, *, scoring: str, separability_weight: float) -> str:
+    """mist's ``scoring_encoder`` with ``"auto"`` resolved: ``"library"`` (the library's own encoder) when the
+    library has one (``separability_weight > 0``) and the scoring cuts its segments (``scoring="joint"``),
+    else ``"fresh"``."""
+    check_choice("scoring_encoder", scoring_encoder, ("auto", *SCORING_ENCODERS))
+    check_choice("scoring", scoring, SCORINGS)
+    if scoring_encoder != "auto":
+        return scoring_encoder
+    return "library" if separability_weight > 0 and scoring == "joint" else "fresh"
+
+
 def paired_intervention_reset(num_envs: int, factor_names: Sequence[str], factors: Sequence[str], ranges: dict,
                               generator: torch.Generator | None = None) -> TensorDict:
     """A reset setting ``factors`` to ``V = num_envs / 2`` values drawn uniformly in their ``ranges``, the same in
