@@ -22,7 +22,7 @@ training across repeats, as in a run), then ``--wm-updates`` world-model updates
 (the scoring encoder's training, ``score_skills``); ``world_model_update_ms``; the ratios to plain
 collection and the sizes, torch threads and cores. Medians over repeats.
 
-    OMP_NUM_THREADS=1 python benchmarks/probing_cost.py [--repeats 3] [--batches 2] [overrides ...]
+    OMP_NUM_THREADS=1 python benchmarks/probing_cost.py [--repeats 5] [--batches 4] [overrides ...]
     python benchmarks/probing_cost.py --quick          # tiny sizes, one repeat: what the test runs
 """
 
@@ -85,8 +85,8 @@ class TimedUpdates:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--batches", type=int, default=2, help="collector batches per method and repeat")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--batches", type=int, default=4, help="collector batches per method and repeat")
     parser.add_argument("--wm-updates", type=int, default=10, help="world-model updates timed per repeat")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, one repeat (a smoke test)")
     parser.add_argument("overrides", nargs="*", help="probing-recipe overrides, e.g. budget.num_envs=16")
