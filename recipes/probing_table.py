@@ -3,6 +3,7 @@ recover the factors best, at one env-step budget.
 
     python recipes/probing_table.py out=probing.json                 # default preset, ~15 min on 2 CPU cores
     python recipes/probing_table.py preset=debug methods=[random,mist]
+    python recipes/probing_table.py env=robosuite env.task=probe preset=robosuite_small out=robosuite.json
 
 For each method of ``methods`` (``random``, ``diayn``, ``metra``, ``mist``, ``plan2explore``, ``curious_replay``; see
 :mod:`mist_torchrl.exploration.probing`): collect ``budget.frames`` env steps, train the same DreamerV3
@@ -14,20 +15,25 @@ table and writes ``{method: {factor: r2, ..., "average": r2}, "skill_stats": {..
 Departures (issue 11 still to close): the skill policy and the skill networks read the raw
 observation (concatenated with the skill), not the frozen world model's latent; the separability
 score selects skills, and trains the skill policy only with ``mist.separability_weight > 0``; Plan2Explore's ensemble reads the raw observation
-and predicts the next one (not the world model's latent); only the factored POMDP (``reset_with``).
+and predicts the next one (not the world model's latent).
+
+On the RoboSuite probing scene (``env=robosuite env.task=probe``, ``preset=robosuite_small``) the interventions are
+the scene's variants (:class:`~mist_torchrl.envs.robosuite.ProbeSceneEnv`) and the table has the paper's columns.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
+import math
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -59,13 +65,38 @@ PROBE_SEED_OFFSET = 10_000
 COVERAGE_SEED_OFFSET = 20_000
 
 
-def _spec(cfg: DictConfig):
-    return load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)
+@dataclass(frozen=True)
+class Scene:
+    """What the recipe reads of the env it probes: a factored spec (``spec``), or the RoboSuite probing scene
+    (``spec=None``; its interventions are the scene's variants, its hidden factors the cubes' mass and friction)."""
+
+    name: str
+    factor_names: tuple[str, ...]
+    hidden_factors: tuple[str, ...]
+    controllable: tuple[str, ...]
+    episode_length: int
+    spec: object | None = None
 
 
-def _probe_factors(cfg: DictConfig, spec) -> list[str]:
+def _spec(cfg: DictConfig) -> Scene:
+    if cfg.env.name == "robosuite":
+        from mist_torchrl.envs.robosuite import PROBE_CONTROLLABLE, PROBE_FACTOR_NAMES
+
+        e = cfg.env
+        length = -(-e.horizon // e.action_repeat)
+        if e.max_episode_steps is not None:
+            length = min(length, e.max_episode_steps)
+        hidden = tuple(n for n in PROBE_FACTOR_NAMES if n.endswith(("_mass", "_friction")))
+        return Scene("robosuite/probe", PROBE_FACTOR_NAMES, hidden, PROBE_CONTROLLABLE, length)
+    spec = load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)
+    return Scene(f"factored/{spec.name}", tuple(spec.factor_names), tuple(spec.hidden_factors),
+                 probing.controllable_factors(spec), spec.episode_length, spec)
+
+
+def _probe_factors(cfg: DictConfig, spec: Scene) -> list[str]:
     """The factors mist intervenes on to score skills: ``all``, ``hidden`` (the spec's hidden factors, what a
-    probing scaffold is built to show) or a list."""
+    probing scaffold is built to show) or a list. On the RoboSuite scene the interventions are the scene's
+    variants that change these factors (hidden: mass and friction; all: the rotations too)."""
     if cfg.mist.factors == "all":
         return list(spec.factor_names)
     if cfg.mist.factors == "hidden":
@@ -73,14 +104,17 @@ def _probe_factors(cfg: DictConfig, spec) -> list[str]:
     return list(cfg.mist.factors)
 
 
-def mist_lengths(cfg: DictConfig, spec) -> dict[str, int | None]:
+def mist_lengths(cfg: DictConfig, spec: Scene) -> dict[str, int | None]:
     """``mist.rollout_length`` and ``mist.segment_window`` with ``auto`` resolved from the spec: the
     :func:`~mist_torchrl.exploration.probing.reveal_horizon` of ``mist.factors`` (fewest steps under a constant
     action until they show) through :func:`~mist_torchrl.exploration.probing.separability_lengths`;
-    ``segment_window: null`` is the whole rollout. Also ``reveal_horizon``."""
+    ``segment_window: null`` is the whole rollout. Also ``reveal_horizon`` (``None`` on the RoboSuite scene,
+    which has no noise-free model to derive it from: ``auto`` is then the whole episode)."""
     m = cfg.mist
-    factored = FactoredPOMDPEnv(spec, num_envs=1)
-    horizon = probing.reveal_horizon(factored, _probe_factors(cfg, spec))
+    if spec.spec is None:
+        horizon = None
+    else:
+        horizon = probing.reveal_horizon(FactoredPOMDPEnv(spec.spec, num_envs=1), _probe_factors(cfg, spec))
     auto = probing.separability_lengths(horizon, episode_length=spec.episode_length, segment_length=m.segment_length)
     length = auto["rollout_length"] if m.rollout_length == "auto" else m.rollout_length
     if m.segment_window == "auto":
@@ -89,6 +123,14 @@ def mist_lengths(cfg: DictConfig, spec) -> dict[str, int | None]:
     else:
         window = m.segment_window
     return {"rollout_length": length, "segment_window": window, "reveal_horizon": horizon}
+
+
+def probe_init(cfg: DictConfig) -> str:
+    """``probe.init`` with ``auto`` resolved: ``uniform`` (every factor on [-1, 1]) on a factored spec, ``env`` (the
+    scene's own draw of a variant) on the RoboSuite scene."""
+    if cfg.probe.init != "auto":
+        return cfg.probe.init
+    return "env" if cfg.env.name == "robosuite" else "uniform"
 
 
 def scoring_encoder(cfg: DictConfig) -> str:
@@ -112,8 +154,24 @@ def budget_split(cfg: DictConfig, spec) -> dict[str, int]:
 def validate_probing_config(cfg: DictConfig) -> None:
     """Check every value the probing recipe reads; raise :class:`ConfigError` on the first bad one."""
     validate_env(cfg)
-    need(cfg.env.name == "factored", "env", cfg.env.name,
-         "valid choices: factored (interventions need FactoredPOMDPEnv.reset_with; the RoboSuite probe scene is not wired yet)")
+    need(cfg.env.name in ("factored", "robosuite"), "env", cfg.env.name,
+         "valid choices: factored, robosuite (env.task=probe): the envs that take interventions")
+    if cfg.env.name == "robosuite":
+        from mist_torchrl.envs.robosuite import canonical_robosuite_task
+
+        need(canonical_robosuite_task(cfg.env.task) == "probe", "env.task", cfg.env.task,
+             "valid choices for env=robosuite: probe (the probing scene and its variants)")
+        need(not cfg.env.parallel, "env.parallel", cfg.env.parallel,
+             "must be false: the scene's interventions reach simulators in this process (ProbeSceneEnv)")
+        need(not cfg.env.from_pixels, "env.from_pixels", cfg.env.from_pixels,
+             "must be false: the skill networks read the state observation")
+        need(cfg.env.probe_variant is None, "env.probe_variant", cfg.env.probe_variant,
+             "must be null: the probes need every variant, and mist's interventions set them")
+        need(cfg.probe.init in ("auto", "env"), "probe.init", cfg.probe.init,
+             "auto or env on the RoboSuite scene (each reset draws a variant); uniform is for factored specs")
+        if "mist" in cfg.methods:
+            need(cfg.mist.scoring == "joint", "mist.scoring", cfg.mist.scoring,
+                 "must be joint on the RoboSuite scene (per_factor sweeps one factor's range, which it has not)")
     methods = cfg.methods
     need(isinstance(methods, ListConfig) and len(methods) > 0, "methods", methods,
          f"a non-empty list of {', '.join(probing.METHODS)}")
@@ -154,13 +212,13 @@ def validate_probing_config(cfg: DictConfig) -> None:
     spec = _spec(cfg)
     seq_len = cfg.world_model.seq_len
     need(seq_len <= spec.episode_length, "world_model.seq_len", seq_len,
-         f"longer than an episode of factored/{spec.name}: valid 1..{spec.episode_length}")
+         f"longer than an episode of {spec.name}: valid 1..{spec.episode_length}")
     need(b.frames >= b.num_envs * seq_len, "budget.frames", b.frames,
          f"no env row would reach world_model.seq_len={seq_len} steps: at least {b.num_envs * seq_len}")
     need(cfg.probe.steps <= spec.episode_length, "probe.steps", cfg.probe.steps,
-         f"valid 1..{spec.episode_length} (one episode of factored/{spec.name})")
-    need(cfg.probe.init in probing.PROBE_INITS, "probe.init", cfg.probe.init,
-         f"valid choices: {', '.join(probing.PROBE_INITS)}")
+         f"valid 1..{spec.episode_length} (one episode of {spec.name})")
+    need(cfg.probe.init in ("auto", *probing.PROBE_INITS), "probe.init", cfg.probe.init,
+         f"valid choices: auto, {', '.join(probing.PROBE_INITS)}")
     need(cfg.mist.library in probing.SKILL_LIBRARIES, "mist.library", cfg.mist.library,
          f"valid choices: {', '.join(probing.SKILL_LIBRARIES)}")
     number(cfg, "mist.probing_fraction", 0.0, 1.0, open_low=True)
@@ -186,14 +244,21 @@ def validate_probing_config(cfg: DictConfig) -> None:
     factors = cfg.mist.factors
     if factors == "hidden":
         need(len(spec.hidden_factors) > 0, "mist.factors", factors,
-             f"factored/{spec.name} has no hidden factors (observed: false); use all or a list of "
+             f"{spec.name} has no hidden factors (observed: false); use all or a list of "
              f"{', '.join(spec.factor_names)}")
     elif factors != "all":
         need(isinstance(factors, ListConfig) and len(factors) > 0, "mist.factors", factors,
-             f"all, hidden, or a list of factors of factored/{spec.name}: {', '.join(spec.factor_names)}")
+             f"all, hidden, or a list of factors of {spec.name}: {', '.join(spec.factor_names)}")
         for f in factors:
             need(f in spec.factor_names, "mist.factors", f,
-                 f"unknown factor; valid factors of factored/{spec.name}: {', '.join(spec.factor_names)}")
+                 f"unknown factor; valid factors of {spec.name}: {', '.join(spec.factor_names)}")
+    if spec.spec is None:
+        from mist_torchrl.envs.robosuite import variant_indices
+
+        try:
+            variant_indices(_probe_factors(cfg, spec))
+        except ValueError as err:
+            need(False, "mist.factors", factors, str(err))
     if "mist" in methods:
         m = cfg.mist
         need(b.num_envs >= 4 and b.num_envs % 2 == 0, "budget.num_envs", b.num_envs,
@@ -246,11 +311,17 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     b, s, m, w = cfg.budget, cfg.skills, cfg.mist, cfg.world_model
     spec = _spec(cfg)
     names = list(spec.factor_names)
-    controllable = probing.controllable_factors(spec)
+    controllable = spec.controllable
     wm_cfg = world_model_config(cfg)
 
+    env_cfg = cfg
+    if spec.spec is None:  # the RoboSuite scene takes interventions only in one batched env (ProbeSceneEnv)
+        env_cfg = copy.deepcopy(cfg)
+        with open_dict(env_cfg):
+            env_cfg.env.batched = True
+
     def env(num_envs: int, seed: int):
-        return envs.enter_context(closing_env(build_env(cfg, num_envs=num_envs, seed=seed)))
+        return envs.enter_context(closing_env(build_env(env_cfg, num_envs=num_envs, seed=seed)))
 
     def bar(desc: str, total: int, unit: str):
         return tqdm(total=total, desc=desc, unit=unit, disable=not cfg.progress, dynamic_ncols=True, leave=False)
@@ -296,7 +367,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             pbar.update(split["library"])
         return libraries[name]
 
-    results, skill_stats, phases = {}, {}, {}
+    results, skill_stats, phases, per_factor = {}, {}, {}, {}
     random_cover = probing.coverage(cover_env, None, [names.index(f) for f in controllable], steps=spec.episode_length)
     for method in cfg.methods:
         t0 = time.perf_counter()
@@ -345,8 +416,9 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             scored = len(first_data.batches) + phase["scoring_batches"]
             for part, batches in (("scoring", data.batches[len(first_data.batches):scored]),
                                   ("kept_skills", data.batches[scored:])):
-                stats[f"revealed_fraction_{part}"] = probing.revealed_fraction(probe_env.base_env,
-                                                                               probing.ExplorationData(batches))
+                if spec.spec is not None:  # the factored POMDP knows when a hidden factor shows
+                    stats[f"revealed_fraction_{part}"] = probing.revealed_fraction(probe_env.base_env,
+                                                                                   probing.ExplorationData(batches))
             stats.update(sep, candidate_scores=[round(float(x), 4) for x in scores],
                          kept=[int(i) for i in order[:m.keep]], phase_frames=split, lengths=lengths,
                          scoring=m.scoring, scoring_encoder=scoring_encoder(cfg))
@@ -354,7 +426,8 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         if data.frames != b.frames:
             raise RuntimeError(f"{method} collected {data.frames} env steps, not budget.frames={b.frames}")
         explore_s = time.perf_counter() - t0
-        stats["revealed_fraction"] = probing.revealed_fraction(probe_env.base_env, data)
+        if spec.spec is not None:
+            stats["revealed_fraction"] = probing.revealed_fraction(probe_env.base_env, data)
         if library is not None:
             cover_skill_env = library.make_env(cover_env, skills)
             roll = probing.rollout_policy(cover_skill_env, library.actor, spec.episode_length)
@@ -372,23 +445,47 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         pbar.close()
         wm_s = time.perf_counter() - t0 - explore_s
         results[method] = probing.probe_world_model(parts, probe_env, steps=cfg.probe.steps, seed=cfg.seed,
-                                                    probe_steps=cfg.probe.fit_steps, init=cfg.probe.init,
+                                                    probe_steps=cfg.probe.fit_steps, init=probe_init(cfg),
                                                     device=device)
+        if spec.spec is None:  # the paper's columns (cube position, orientation, ... mass)
+            per_factor[method] = results[method]
+            results[method] = probe_groups(results[method])
         skill_stats[method] = stats
         phases[method] = {"explore_s": round(explore_s, 1), "world_model_s": round(wm_s, 1),
                           "probe_s": round(time.perf_counter() - t0 - explore_s - wm_s, 1),
                           "final_model_losses": {k: round(v, 4) for k, v in losses.items()}}
 
     payload = {**results, "skill_stats": skill_stats, "timing": phases,
-               "setup": {"env": f"factored/{spec.name}", "seed": cfg.seed, "frames_per_method": b.frames,
+               **({"per_factor": per_factor} if per_factor else {}),
+               "setup": {"env": spec.name, "seed": cfg.seed, "frames_per_method": b.frames,
                          "world_model_updates": w.updates, "controllable_factors": list(controllable),
                          "probe": {"episodes": cfg.probe.episodes, "steps": cfg.probe.steps,
-                                   "init": cfg.probe.init, "hidden_factors": list(spec.hidden_factors)},
+                                   "init": probe_init(cfg), "hidden_factors": list(spec.hidden_factors)},
                          "wall_time_s": round(time.perf_counter() - start, 1)}}
     if cfg.out is not None:
         write_json(cfg.out, payload)
-    print(markdown(results, names))
+    print(markdown(results, names if spec.spec is not None else list(next(iter(results.values())))[:-1]))
     return payload
+
+
+PAPER_AVERAGE = ("C-pos", "C-orient", "G-pos", "G-orient", "G-openness", "C-mass")
+"""The columns the paper's RoboSuite average is taken over (every column but the size)."""
+
+
+def probe_groups(r2: dict[str, float]) -> dict[str, float]:
+    """The RoboSuite scene's per-factor R^2 in the paper's columns (mean over each column's factors, as
+    :data:`~mist_torchrl.envs.robosuite.PROBE_GROUPS`, over the factors with an R^2: ``nan`` marks one constant on
+    the held-out episodes, such as every size here), then ``average`` over :data:`PAPER_AVERAGE`; the scene's own
+    ``C-friction`` column is reported but not averaged (the paper has none)."""
+    from mist_torchrl.envs.robosuite import probe_group_members
+
+    out = {}
+    for column, members in probe_group_members(list(r2)).items():
+        defined = [r2[n] for n in members if not math.isnan(r2[n])]
+        out[column] = sum(defined) / len(defined) if defined else float("nan")
+    averaged = [out[c] for c in PAPER_AVERAGE if not math.isnan(out[c])]
+    out["average"] = sum(averaged) / len(averaged) if averaged else float("nan")
+    return out
 
 
 def markdown(results: dict, names: list[str]) -> str:

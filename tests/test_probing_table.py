@@ -73,7 +73,7 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
     ("budget.num_envs=3 budget.frames_per_batch=201 budget.frames=2412", "budget.num_envs=3 is out of range: mist needs"),
     ("budget.framez=10", "unknown config key 'budget.framez'"),
     ("mist.separability_weight=-0.5", "mist.separability_weight=-0.5 is out of range: must be a number in [0.0, inf]"),
-    ("probe.init=box", "probe.init='box' is out of range: valid choices: env, uniform"),
+    ("probe.init=box", "probe.init='box' is out of range: valid choices: auto, env, uniform"),
     ("mist.segment_at=middle", "mist.segment_at='middle' is out of range: valid choices: start, end"),
     ("mist.rollout_length=zero", "mist.rollout_length='zero' is out of range: auto (from the spec's reveal horizon) "
                                  "or an integer >= 1"),
@@ -213,3 +213,50 @@ def test_debug_mist_with_separability_in_the_skill_reward(tmp_path):
     assert lengths == {"rollout_length": 16, "segment_window": 4, "reveal_horizon": 42}
     assert stats["mist"]["scoring"] == "joint" and stats["mist"]["scoring_encoder"] == "library"
     assert stats["mist"]["phase_frames"]["scoring"] == 2 * 4 * 16  # candidates x num_envs x rollout_length
+
+
+ROBOSUITE_TINY = ("preset=debug", "env=robosuite", "env.task=probe", "env.horizon=24", "probe.steps=24",
+                  "mist.factors=hidden", "mist.rollout_length=16", "mist.segment_window=8", "mist.probing_fraction=0.5")
+
+
+@pytest.mark.robosuite
+def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
+    """``env=robosuite env.task=probe``: the table in the paper's columns, ``Size`` undefined (the cubes never
+    change size), the average over the paper's six columns, the per-factor R^2 kept in the JSON."""
+    pytest.importorskip("robosuite")
+    out = tmp_path / "table.json"
+    proc = run(tmp_path, *ROBOSUITE_TINY, "methods=[random,mist]", "budget.frames=800", "world_model.updates=10",
+               "probe.episodes=4", "coverage.episodes=2", f"out={out}", "progress=false")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    table = json.loads(out.read_text())
+    assert table["setup"]["env"] == "robosuite/probe" and table["setup"]["probe"]["init"] == "env"
+    columns = ["Size", "C-pos", "C-orient", "G-pos", "G-orient", "G-openness", "C-mass", "C-friction"]
+    paper = ["C-pos", "C-orient", "G-pos", "G-orient", "G-openness", "C-mass"]
+    for method in ("random", "mist"):
+        row = table[method]
+        assert list(row) == [*columns, "average"]
+        assert math.isnan(row["Size"])
+        defined = [row[c] for c in paper if not math.isnan(row[c])]
+        assert row["average"] == pytest.approx(sum(defined) / len(defined))
+        assert len(table["per_factor"][method]) == 44 + 1  # every state factor, and their average
+        assert f"| {method} |" in proc.stdout
+    mist = table["skill_stats"]["mist"]
+    assert mist["scoring"] == "joint" and mist["lengths"]["reveal_horizon"] is None
+    assert sum(mist["phase_frames"].values()) == 800 and mist["coverage"] > 0
+
+
+@pytest.mark.robosuite
+@pytest.mark.parametrize("override, expected", [
+    ("env.task=lift", "env.task='lift' is out of range: valid choices for env=robosuite: probe"),
+    ("env.parallel=true", "env.parallel=True is out of range: must be false"),
+    ("probe.init=uniform", "probe.init='uniform' is out of range: auto or env on the RoboSuite scene"),
+    ("mist.scoring=per_factor", "mist.scoring='per_factor' is out of range: must be joint on the RoboSuite scene"),
+    ("mist.factors=[eef_x]", "mist.factors=['eef_x'] is out of range: no probe variant changes any of ['eef_x']"),
+    ("env.probe_variant=3", "env.probe_variant=3 is out of range: must be null"),
+])
+def test_robosuite_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
+    proc = run(tmp_path, *ROBOSUITE_TINY, *override.split())
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and expected in lines[0], proc.stderr
+    assert not (tmp_path / "run").exists()

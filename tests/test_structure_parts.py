@@ -182,6 +182,16 @@ def test_probe_r2_is_not_blown_up_by_a_rarely_open_gate():
     assert r2["a"] > 0.9 and -0.1 < r2["b"] < 0.1, r2
 
 
+def test_probe_r2_of_a_constant_factor_is_undefined_not_a_huge_negative():
+    """A factor that never varies (the RoboSuite scene's cube sizes) has no variance to explain: NaN, and the
+    other factors keep their scores."""
+    factors = torch.rand(2000, 2) * 2 - 1
+    factors = torch.cat([factors, torch.full((2000, 1), 0.022)], -1)
+    latent = torch.cat([torch.tanh(factors[:, :1]), torch.randn(2000, 2)], -1)
+    r2 = probe_r2(latent, factors, names=["a", "b", "size"], steps=400, groups=torch.arange(2000) // 50)
+    assert math.isnan(r2["size"]) and r2["a"] > 0.9 and r2["b"] < 0.1, r2
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("d, rho", [(1, 0.5), (1, 0.9), (5, 0.5), (5, 0.9), (10, 0.5)])
 def test_mine_within_five_percent_on_standard_grid(d, rho):

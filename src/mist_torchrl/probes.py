@@ -49,7 +49,8 @@ def probe_r2(
             informative coordinates).
 
     Returns:
-        ``{name: R^2}`` on the held-out ``1 - train_fraction`` of the samples.
+        ``{name: R^2}`` on the held-out ``1 - train_fraction`` of the samples; ``nan`` for a factor that is
+        constant there (nothing to explain).
 
     Examples:
         >>> x = torch.randn(2000, 3)
@@ -146,7 +147,11 @@ def probe_r2(
             pred = torch.stack(columns, -1)
     residual = (pred - y[test]).square().sum(0)
     total = (y[test] - y[test].mean(0)).square().sum(0).clamp_min(1e-12)
-    return {name: float(1.0 - r / t) for name, r, t in zip(names, residual, total)}
+    # A factor that does not vary on the held-out split (a size no episode changes) has no variance to
+    # explain: its R^2 is undefined (NaN), where 1 - residual / ~0 would print as a huge negative number.
+    held = factors[test]
+    flat = held.std(0) <= 1e-6 * (1.0 + held.abs().mean(0))
+    return {name: float("nan") if c else float(1.0 - r / t) for name, r, t, c in zip(names, residual, total, flat)}
 
 
 @torch.no_grad()

@@ -6,6 +6,8 @@ from_pixels: false      # true: 64x64 "pixels" (EGL; export MUJOCO_GL=egl headle
 action_repeat: 1        # simulator steps per agent step (rewards summed)
 max_episode_steps: null # cap episodes below the suite's own length (null: the suite's)
 parallel: false         # true: one process per env (ParallelEnv) instead of SerialEnv
+batched: false          # true: one env steps every simulator (BatchedAdapterEnv; ProbeSceneEnv for probe, which takes
+                        # interventions): the same values as SerialEnv. The probing table always batches the scene
 render:
   width: 64
   height: 64

@@ -1,7 +1,7 @@
 # probing_table recipe configuration: the paper's probing table (tab:representation) on the factored POMDP.
 #   python recipes/probing_table.py out=probing.json
 #   python recipes/probing_table.py preset=debug methods=[random,mist]
-# Groups: env=<suite> (the same env/*.yaml as mist_dreamer.py; factored only for now), preset=<name>.
+# Groups: env=<suite> (the same env/*.yaml as mist_dreamer.py; factored, or robosuite with env.task=probe), preset=<name>.
 # Every method gets budget.frames env steps and the same world model trained for world_model.updates updates.
 defaults:
   - env: factored
@@ -96,7 +96,8 @@ loss:                   # DreamerV3 loss settings the world model is built with 
   slow_critic_tau: 0.02
 
 probe:
-  init: uniform         # probe episodes start from every factor uniform on [-1, 1] | env (the spec's own reset draw)
+  init: auto            # auto: uniform on factored specs, env on the RoboSuite scene | uniform: every factor on [-1, 1]
+                        # at reset (interventions) | env: the env's own reset draw (the scene draws a variant)
   episodes: 256         # fresh random-action episodes from random factor configurations (static hidden
                         # factors: one value per episode, so 64 gave probes that swing by +-0.5)
   steps: 200            # steps per probe episode

@@ -123,6 +123,8 @@ class BatchedAdapterEnv(BatchedSimulators):
         n = len(workers)
         super().__init__(device=device, batch_size=torch.Size([n]))
         first = workers[0]
+        # The wrappers stay referenced: a collected TorchRL env closes its simulator (RoboSuite frees its sim).
+        self._workers = list(workers)
         self._adapters = self._sims = [w._env for w in workers]
         self.frame_skip = first.wrapper_frame_skip
         self._guarded = (SimulatorInstabilityError, _mujoco_fatal_error())

@@ -233,7 +233,9 @@ class SuiteObservation:
         return info
 
     def reset(self, *, seed: int | None = None, options=None):
-        raw, info = self.env.reset(seed=seed)
+        # ``options`` (gymnasium's reset options) reach the simulator env only when given: the suites' own
+        # resets take none, the RoboSuite probing scene takes its interventions there.
+        raw, info = self.env.reset(seed=seed) if options is None else self.env.reset(seed=seed, options=options)
         if self._data_fn is not None:
             self._bad_acc = _mujoco_bad_acc_count(self._data_fn())
         return self._observe(raw), self._info(info)

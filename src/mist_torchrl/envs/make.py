@@ -19,7 +19,7 @@ __all__ = ["SUITES", "SUITE_EXTRAS", "add_recurrent_primer", "make_env", "suite_
 #: Suites the recipe knows, by ``env=<suite>`` name.
 SUITES = ("factored", "dmc", "metaworld", "robosuite", "kitchen")
 #: Suites with a ``batched=True`` path (one env stepping every simulator).
-BATCHED_SUITES = ("dmc", "metaworld")
+BATCHED_SUITES = ("dmc", "metaworld", "robosuite")
 #: The package extra that installs each simulator suite.
 SUITE_EXTRAS = {"dmc": "dmc", "metaworld": "metaworld", "robosuite": "robosuite", "kitchen": "kitchen"}
 
@@ -130,7 +130,7 @@ def make_env(
             ``fast`` turns shadows and multisampling off (3-6x faster dm_control pixels on software EGL).
         max_episode_steps: cap episodes (``StepCounter`` truncation) below the suite's own length.
         parallel: simulator suites: one process per env (``ParallelEnv``) instead of ``SerialEnv``.
-        batched: dmc and metaworld: one env that steps every simulator per call
+        batched: dmc, metaworld and robosuite: one env that steps every simulator per call
             (:class:`~mist_torchrl.envs.dmc_batched.BatchedDMControlEnv`,
             :class:`~mist_torchrl.envs.batched.BatchedAdapterEnv`) instead of ``SerialEnv``; the same
             values for the same seeds, less TorchRL bookkeeping per env.
@@ -186,6 +186,11 @@ def make_env(
                 from mist_torchrl.envs.dmc_batched import make_dmc_batched
 
                 base, info = make_dmc_batched(task, num_envs=num_envs, **{**options, "device": device})
+            elif suite == "robosuite":
+                from mist_torchrl.envs.robosuite import make_robosuite_batched
+
+                base, info = make_robosuite_batched(canonical_task(suite, task), num_envs=num_envs,
+                                                    **{**options, "device": device})
             else:
                 from mist_torchrl.envs.batched import BatchedAdapterEnv
 

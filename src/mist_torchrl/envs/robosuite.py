@@ -24,11 +24,27 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 
 from mist_torchrl import keys
+from mist_torchrl.envs.batched import BatchedAdapterEnv
 from mist_torchrl.envs.common import SuiteInfo, SuiteObservation, check_task, require, wrap_adapter
 
-__all__ = ["PROBE_VARIANTS", "ROBOSUITE_ALIASES", "ROBOSUITE_TASKS", "canonical_robosuite_task", "make_robosuite_worker"]
+__all__ = [
+    "PROBE_CONTROLLABLE",
+    "PROBE_FACTOR_NAMES",
+    "PROBE_GROUPS",
+    "PROBE_VARIANTS",
+    "ROBOSUITE_ALIASES",
+    "ROBOSUITE_TASKS",
+    "ProbeSceneEnv",
+    "canonical_robosuite_task",
+    "factor_names",
+    "make_robosuite_batched",
+    "make_robosuite_worker",
+    "probe_group_members",
+    "variant_indices",
+]
 
 SUITE = "robosuite"
 
@@ -108,6 +124,7 @@ def probe_env_class():
                 raise ValueError(f"probe_variant must be in [0, {len(PROBE_VARIANTS) - 1}] or None, "
                                  f"got {probe_variant}")
             self.probe_variant = probe_variant
+            self.next_intervention = None  # (variant, kept cube) for the next reset only (set_next_intervention)
             self.episode_variant = None
             self.varied_cubes = ()
             self.base_mass = self.base_friction = None
@@ -137,6 +154,15 @@ def probe_env_class():
                 reference_pos=self.table_offset, z_offset=0.01, rng=self.rng,
             )
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=self.cubes)
+
+        def set_next_intervention(self, variant: int, kept_cube: int) -> None:
+            """Fix the next reset's variant (index into :data:`PROBE_VARIANTS`) and the cube that keeps the
+            baseline (0-2; the other two take the variant); later resets draw again."""
+            if not 0 <= variant < len(PROBE_VARIANTS):
+                raise ValueError(f"probe_variant must be in [0, {len(PROBE_VARIANTS) - 1}], got {variant}")
+            if not 0 <= kept_cube < 3:
+                raise ValueError(f"kept_cube must be 0, 1 or 2, got {kept_cube}")
+            self.next_intervention = (int(variant), int(kept_cube))
 
         def _setup_references(self):
             super()._setup_references()
@@ -172,9 +198,15 @@ def probe_env_class():
             for i, body in enumerate(self.cube_body_ids):
                 model.body_mass[body] = self.base_mass[i]
                 model.geom_friction[self.cube_geom_ids[i], 0] = self.base_friction[i]
-            index = self.probe_variant if self.probe_variant is not None else int(self.rng.integers(len(PROBE_VARIANTS)))
+            forced, self.next_intervention = self.next_intervention, None
+            if forced is not None:  # an intervention: this variant, every cube but ``kept`` takes it
+                index, kept = forced
+                varied = tuple(i for i in range(3) if i != kept)
+            else:
+                index = (self.probe_variant if self.probe_variant is not None
+                         else int(self.rng.integers(len(PROBE_VARIANTS))))
+                varied = tuple(sorted(self.rng.choice(3, size=2, replace=False).tolist()))
             factor, value = PROBE_VARIANTS[index]
-            varied = tuple(sorted(self.rng.choice(3, size=2, replace=False).tolist()))
             for i in varied:
                 cube = self.cubes[i]
                 if factor == "mass":
@@ -202,10 +234,19 @@ class _RobosuiteGym:
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))
         self.metadata = {}
 
-    def reset(self, *, seed: int | None = None):
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """``options``: the probing scene's intervention for this reset, ``{"probe_variant": i, "kept_cube": c}``."""
         if seed is not None:
             # Re-seed in place: the placement samplers hold references to this generator.
             self.env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        if options is not None:
+            if not hasattr(self.env, "set_next_intervention"):
+                raise ValueError(f"reset options (interventions) are for the probing scene only, not "
+                                 f"{type(self.env).__name__}")
+            unknown = set(options) - {"probe_variant", "kept_cube"}
+            if unknown:
+                raise ValueError(f"unknown reset option(s) {sorted(unknown)}; valid: kept_cube, probe_variant")
+            self.env.set_next_intervention(int(options["probe_variant"]), int(options["kept_cube"]))
         return self.env.reset(), {}
 
     def step(self, action):
@@ -213,7 +254,9 @@ class _RobosuiteGym:
         return obs, reward, False, bool(done), info
 
     def close(self):
-        self.env.close()
+        # The viewer only: robosuite's own close frees the simulator, and a TorchRL env that a collector has
+        # shut down must reset again (the batched path reuses its simulators); the sim goes with the object.
+        self.env._destroy_viewer()
 
 
 def _objects(env, task: str) -> list[tuple[str, object, int]]:
@@ -226,6 +269,19 @@ def _objects(env, task: str) -> list[tuple[str, object, int]]:
         obj = env.objects[env.object_id]
         return [(obj.name.lower(), obj, env.obj_body_id[obj.name])]
     return [(f"cube{i}", c, b) for i, (c, b) in enumerate(zip(env.cubes, env.cube_body_ids))]
+
+
+_OBJECT_FACTORS = ("x", "y", "z", "qw", "qx", "qy", "qz", "mass", "friction", "size_x", "size_y", "size_z")
+_GRIPPER_FACTORS = ("eef_x", "eef_y", "eef_z", "eef_qw", "eef_qx", "eef_qy", "eef_qz", "gripper_open")
+
+
+def factor_names(objects) -> tuple[str, ...]:
+    """``"state_factors"`` names for the objects named ``objects`` (in order), then the gripper's."""
+    return tuple(f"{o}_{c}" for o in objects for c in _OBJECT_FACTORS) + _GRIPPER_FACTORS
+
+
+#: The probing scene's ``"state_factors"`` names (what :func:`make_robosuite_worker` gives for ``probe``).
+PROBE_FACTOR_NAMES = factor_names(["cube0", "cube1", "cube2"])
 
 
 def make_robosuite_worker(
@@ -285,11 +341,7 @@ def make_robosuite_worker(
         **extra,
     )
     objects = _objects(env, task)
-    names = []
-    for prefix, _, _ in objects:
-        names += [f"{prefix}_{c}" for c in ("x", "y", "z", "qw", "qx", "qy", "qz", "mass", "friction",
-                                            "size_x", "size_y", "size_z")]
-    names += ["eef_x", "eef_y", "eef_z", "eef_qw", "eef_qx", "eef_qy", "eef_qz", "gripper_open"]
+    names = list(factor_names([prefix for prefix, _, _ in objects]))
     model, data = env.sim.model, env.sim.data
     geoms = [[model.geom_name2id(g) for g in obj.contact_geoms] for _, obj, _ in objects]
     sizes = [np.asarray(obj.get_bounding_box_half_size(), dtype=np.float64) for _, obj, _ in objects]
@@ -328,3 +380,116 @@ def make_robosuite_worker(
         success_keys=(keys.SUCCESS,),
     )
     return wrap_adapter(adapter, action_repeat=action_repeat, device=device), info
+
+
+#: The probing scene's factors an action reaches directly: the gripper's position and opening.
+PROBE_CONTROLLABLE = ("eef_x", "eef_y", "eef_z", "gripper_open")
+
+#: The paper's probing-table columns (tab:representation) over the probing scene's ``state_factors``:
+#: (column, factor-name suffixes, object prefix); ``C-friction`` is this scene's own (friction variants).
+PROBE_GROUPS = (
+    ("Size", ("size_x", "size_y", "size_z"), "cube"),
+    ("C-pos", ("x", "y", "z"), "cube"),
+    ("C-orient", ("qw", "qx", "qy", "qz"), "cube"),
+    ("G-pos", ("eef_x", "eef_y", "eef_z"), None),
+    ("G-orient", ("eef_qw", "eef_qx", "eef_qy", "eef_qz"), None),
+    ("G-openness", ("gripper_open",), None),
+    ("C-mass", ("mass",), "cube"),
+    ("C-friction", ("friction",), "cube"),
+)
+
+
+def probe_group_members(factor_names) -> dict[str, list[str]]:
+    """The factors of each :data:`PROBE_GROUPS` column among ``factor_names`` (the probing scene's)."""
+    out = {}
+    for column, suffixes, prefix in PROBE_GROUPS:
+        if prefix is None:
+            out[column] = [n for n in suffixes if n in factor_names]
+        else:
+            out[column] = [n for n in factor_names if n.startswith(prefix) and n.split("_", 1)[1] in suffixes]
+    return out
+
+
+class ProbeSceneEnv(BatchedAdapterEnv):
+    """The probing scene's simulators stepped together (``env.batched=true``), with interventions.
+
+    ``reset(intervention=td)``: ``td["probe_variant"]`` (index into :data:`PROBE_VARIANTS`) and
+    ``td["kept_cube"]`` (the cube that keeps the baseline), long ``[N]``, optionally ``td["mask"]`` (bool ``[N]``:
+    the rows they apply to; the others draw as usual). :meth:`paired_intervention` makes the paired resets
+    that segment separability reads: rows ``j`` and ``N / 2 + j`` share one (variant, kept cube).
+    """
+
+    def __init__(self, workers: list, *, device: str | torch.device = "cpu"):
+        super().__init__(workers, device=device)
+        self._options: list | None = None
+
+    def _reset(self, tensordict=None, intervention=None, **kwargs):
+        if intervention is None:
+            return super()._reset(tensordict, **kwargs)
+        n = self.batch_size[0]
+        variant = intervention.get("probe_variant").reshape(n).tolist()
+        kept = intervention.get("kept_cube").reshape(n).tolist()
+        mask = intervention.get("mask", None)
+        mask = [True] * n if mask is None else mask.reshape(n).tolist()
+        self._options = [{"probe_variant": v, "kept_cube": k} if m else None for v, k, m in zip(variant, kept, mask)]
+        try:
+            return super()._reset(tensordict, **kwargs)
+        finally:
+            self._options = None
+
+    def _reset_one(self, i: int, views: dict, **kwargs) -> None:
+        if self._options is not None and self._options[i] is not None:
+            kwargs["options"] = self._options[i]
+        super()._reset_one(i, views, **kwargs)
+
+    def paired_intervention(self, num_envs: int, generator: torch.Generator | None = None,
+                            factors=None) -> TensorDict:
+        """A reset (``("intervention", ...)`` entries) giving rows ``j`` and ``V + j`` (``V = num_envs / 2``) the
+        same (variant, kept cube): ``V`` distinct variants, each with a random kept cube (``V`` distinct pairs when
+        ``V`` exceeds the variants). ``factors`` (``state_factors`` names; ``None``: all) restricts the variants to
+        those that change one of them: ``*_mass`` the mass variants, ``*_friction`` the friction ones, the cube
+        quaternions the rotations (visible from the first frame, where mass and friction show only on contact)."""
+        if num_envs < 4 or num_envs % 2:
+            raise ValueError(f"paired interventions need an even number of envs >= 4, got {num_envs}")
+        pool = torch.tensor(variant_indices(factors))
+        v = num_envs // 2
+        if v > 3 * len(pool):
+            raise ValueError(f"at most {6 * len(pool)} envs: {3 * len(pool)} (variant, kept cube) pairs")
+        if v <= len(pool):  # distinct variants, each with a random kept cube
+            variant = pool[torch.randperm(len(pool), generator=generator)[:v]]
+            kept = torch.randint(3, (v,), generator=generator)
+        else:
+            pick = torch.randperm(3 * len(pool), generator=generator)[:v]
+            variant, kept = pool[pick // 3], pick % 3
+        return TensorDict({(keys.INTERVENTION, "probe_variant"): variant.repeat(2),
+                           (keys.INTERVENTION, "kept_cube"): kept.repeat(2)}, [num_envs])
+
+
+def variant_indices(factors=None) -> list[int]:
+    """Indices of the :data:`PROBE_VARIANTS` that change one of ``factors`` (``state_factors`` names of the probing
+    scene: ``*_mass``, ``*_friction``, or a cube quaternion ``*_qw`` .. ``*_qz`` for the rotations); ``None``: all.
+    Raises ``ValueError`` when none of ``factors`` is changed by a variant."""
+    if factors is None:
+        return list(range(len(PROBE_VARIANTS)))
+    kinds = set()
+    for name in factors:
+        if name.startswith("cube") and name.endswith("_mass"):
+            kinds.add("mass")
+        elif name.startswith("cube") and name.endswith("_friction"):
+            kinds.add("friction")
+        elif name.startswith("cube") and name.rsplit("_", 1)[-1] in ("qw", "qx", "qy", "qz"):
+            kinds.update(("yaw", "roll", "pitch"))
+    out = [i for i, (kind, _) in enumerate(PROBE_VARIANTS) if kind in kinds]
+    if not out:
+        raise ValueError(f"no probe variant changes any of {list(factors)}; variants change the cubes' mass, "
+                         "friction and orientation (cube<i>_mass, cube<i>_friction, cube<i>_qw..qz)")
+    return out
+
+
+def make_robosuite_batched(task: str, *, num_envs: int, device: str | torch.device = "cpu", **options):
+    """``num_envs`` RoboSuite workers (:func:`make_robosuite_worker`, ``options``) in one TorchRL env: a
+    :class:`ProbeSceneEnv` for ``probe`` (interventions), a
+    :class:`~mist_torchrl.envs.batched.BatchedAdapterEnv` otherwise; and the :class:`SuiteInfo`."""
+    workers = [make_robosuite_worker(task, **options) for _ in range(num_envs)]
+    cls = ProbeSceneEnv if canonical_robosuite_task(task) == "probe" else BatchedAdapterEnv
+    return cls([w for w, _ in workers], device=device), workers[0][1]

@@ -88,6 +88,7 @@ __all__ = [
     "mist_phase_frames",
     "mist_probing",
     "paired_intervention_reset",
+    "paired_reset",
     "posterior_features",
     "prior_skills",
     "probe_world_model",
@@ -535,21 +536,24 @@ def score_skills(segments: TensorDict, *, encoder_dim: int = 32, hidden: int = 2
 
 
 def paired_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tensor], EnvBase], skills: torch.Tensor,
-                    factors: Sequence[str], *, factor_names: Sequence[str], ranges: dict, length: int,
+                    factors: Sequence[str], *, length: int,
                     transform: SeparabilityRewardTransform, generator: torch.Generator | None = None,
+                    factor_names: Sequence[str] | None = None, ranges: dict | None = None,
                     data: ExplorationData | None = None, keep: Sequence | None = None, progress=None) -> TensorDict:
     """Eq. 5's segment sets for every skill from one set of paired rollouts each, as the separability rounds
     make them: ``[C, W, 2V]`` anchors / positives / negatives under ``("segments", ...)``.
 
     For skill ``z``, the ``2V`` envs of ``env`` reset with every factor of ``factors`` at ``V`` values drawn in
-    its range (:func:`paired_intervention_reset`: rows ``j`` and ``V + j`` share them) and roll ``length`` steps
+    its range (:func:`paired_reset`, or :func:`paired_intervention_reset` over ``factor_names`` and ``ranges``
+    when given: rows ``j`` and ``V + j`` share them) and roll ``length`` steps
     under ``z``; ``transform`` (a :class:`~mist_torchrl.exploration.SeparabilityRewardTransform`, its
     ``segment_length`` and ``window``) cuts the ``W`` segments and pairs them. ``C x 2V x length`` env steps,
     whatever the number of factors; the rollouts are appended to ``data`` (each row one trajectory)."""
     n = env.batch_size[0]
     sets = []
     for z in skills:
-        reset = paired_intervention_reset(n, factor_names, factors, ranges, generator)
+        reset = (paired_reset(env, factors, generator) if ranges is None
+                 else paired_intervention_reset(n, factor_names, factors, ranges, generator))
         roll = rollout_policy(skill_env(z.unsqueeze(0)), policy, length, reset)
         sets.append(transform.segments(roll).cpu())
         _store(data, roll, keep, progress)
@@ -648,6 +652,24 @@ def resolve_scoring_encoder(scoring_encoder: str, *, scoring: str, separability_
     return "library" if separability_weight > 0 and scoring == "joint" else "fresh"
 
 
+def paired_reset(env: EnvBase, factors: Sequence[str], generator: torch.Generator | None = None) -> TensorDict:
+    """The paired intervention reset of ``env`` (batched, even ``num_envs >= 4``: rows ``j`` and ``V + j`` share
+    their values) that :func:`paired_segments` and the separability rounds roll out from: the factored POMDP's
+    ``factors`` drawn in their ``init`` ranges (:func:`paired_intervention_reset`), or the base env's own
+    ``paired_intervention(num_envs, generator)`` when it has one (the RoboSuite probing scene,
+    :class:`~mist_torchrl.envs.robosuite.ProbeSceneEnv`: one variant per pair, among those that change
+    ``factors``)."""
+    base = getattr(env, "base_env", env)
+    n = env.batch_size[0]
+    if hasattr(base, "paired_intervention"):
+        return base.paired_intervention(n, generator, factors=factors)
+    if not hasattr(base, "spec_"):
+        raise ValueError(f"{type(base).__name__} takes no interventions: paired resets need the factored POMDP "
+                         "or the RoboSuite probing scene (env.batched=true)")
+    spec = base.spec_
+    return paired_intervention_reset(n, spec.factor_names, factors, {f.name: f.init for f in spec.factors}, generator)
+
+
 def paired_intervention_reset(num_envs: int, factor_names: Sequence[str], factors: Sequence[str], ranges: dict,
                               generator: torch.Generator | None = None) -> TensorDict:
     """A reset setting ``factors`` to ``V = num_envs / 2`` values drawn uniformly in their ``ranges``, the same in
@@ -670,17 +692,16 @@ def separability_library_phase(library: SkillLibrary, env: EnvBase, frames: int,
                                batches_per_round: int = 4, seed: int = 0, keep: Sequence | None = None,
                                progress=None) -> dict:
     """The skill library's training phase with segment separability in its reward (``library.separability_weight
-    > 0``): ``frames`` env steps of ``env`` (the factored POMDP, batched, even ``num_envs >= 4``) alternating
+    > 0``): ``frames`` env steps of ``env`` (the factored POMDP or the RoboSuite probing scene, batched, even
+    ``num_envs >= 4``) alternating
     ``batches_per_round`` collector batches from the skill prior (SAC on the skill reward) with one round of
     paired intervention rollouts (``rollout_length`` steps of every env under one prior skill, ``factors``
-    jointly set by :func:`paired_intervention_reset`), which :meth:`SkillLibrary.train_separability` scores and
+    jointly set by :func:`paired_reset`), which :meth:`SkillLibrary.train_separability` scores and
     trains on. Every step is stored in ``data``; the steps that do not fill a round go to a last collection.
 
     Returns ``{"rounds", "round_frames", "separability_reward_first" / "_last" (per segment set, summed over a
     rollout), "separability_accuracy_last"}``."""
     n = env.batch_size[0]
-    base = getattr(env, "base_env", env)
-    names, ranges = list(base.spec_.factor_names), {f.name: f.init for f in base.spec_.factors}
     round_frames, chunk = n * rollout_length, batches_per_round * frames_per_batch
     rounds = frames // (chunk + round_frames)
     generator = torch.Generator().manual_seed(seed)
@@ -688,7 +709,7 @@ def separability_library_phase(library: SkillLibrary, env: EnvBase, frames: int,
     for i in range(rounds):
         collect(library.make_env(env), library.actor, chunk, frames_per_batch=frames_per_batch, data=data,
                 on_batch=library.train_on, keep=keep, progress=progress)
-        reset = paired_intervention_reset(n, names, factors, ranges, generator)
+        reset = paired_reset(env, factors, generator)
         roll = rollout_policy(library.make_env(env, skills[i:i + 1]), library.actor, rollout_length, reset)
         library.train_separability(roll.clone())
         _store(data, roll, keep, progress)
@@ -733,7 +754,8 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
                  scoring: str = "per_factor", scoring_encoder: str = "fresh", segment_window: int | None = None,
                  progress=None) -> dict:
     """MIST's probing phase on a trained skill ``library`` (``env``: the factored POMDP, batched, even
-    ``num_envs >= 4``): ``candidates`` skills from the prior, rolled out from interventions on ``factors``
+    ``num_envs >= 4``; or the RoboSuite probing scene with ``scoring="joint"``): ``candidates`` skills from the
+    prior, rolled out from interventions on ``factors``
     (``scoring="per_factor"``: :func:`intervention_segments`, one segment at ``segment_at``; ``"joint"``:
     :func:`paired_segments`, the segments of the last ``segment_window`` steps; stored in ``data``), scored
     by segment separability (:func:`score_skills`; ``scoring_encoder="library"``: the library's own encoder,
@@ -741,10 +763,6 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
 
     Returns ``{"skills": [keep_skills, d_z], "scores": [candidates], "order": [candidates] (best first),
     "separability": {...}, "scoring_batches": the batches of ``data`` the scoring rollouts added}``."""
-    base = getattr(env, "base_env", env)
-    spec = base.spec_
-    names = list(spec.factor_names)
-    ranges = {f.name: f.init for f in spec.factors}
     check_choice("scoring", scoring, SCORINGS)
     check_choice("scoring_encoder", scoring_encoder, SCORING_ENCODERS)
     if scoring_encoder == "library" and library.separability_weight <= 0:
@@ -753,6 +771,11 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
     before = len(data.batches)
     skill_env = lambda z: library.make_env(env, z)  # noqa: E731
     if scoring == "per_factor":
+        base = getattr(env, "base_env", env)
+        if not hasattr(base, "spec_"):
+            raise ValueError(f"scoring='per_factor' intervenes on one factored-POMDP factor at a time; "
+                             f"{type(base).__name__} has no factor ranges: use scoring='joint'")
+        names, ranges = list(base.spec_.factor_names), {f.name: f.init for f in base.spec_.factors}
         segments = intervention_segments(
             env, library.actor, skill_env, pool, factors, factor_names=names, ranges=ranges, length=rollout_length,
             segment_length=segment_length, segment_at=segment_at, data=data, keep=keep, progress=progress)
@@ -764,8 +787,8 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
             raise ValueError(f"the library cuts segments of {transform.segment_length} steps in a window of "
                              f"{transform.window}, not segment_length={segment_length}, "
                              f"segment_window={segment_window}")
-        segments = paired_segments(env, library.actor, skill_env, pool, factors, factor_names=names, ranges=ranges,
-                                   length=rollout_length, transform=transform,
+        segments = paired_segments(env, library.actor, skill_env, pool, factors, length=rollout_length,
+                                   transform=transform,
                                    generator=torch.Generator().manual_seed(seed + 1), data=data, keep=keep,
                                    progress=progress)
     scored = len(data.batches) - before
@@ -887,7 +910,8 @@ def probe_world_model(parts, env: EnvBase, *, steps: int, seed: int = 0, probe_s
     """R^2 per factor of the trained world model on fresh random-action rollouts of ``env`` (each row one
     episode from a random factor configuration: the env's reset draw, ``init="env"``, or every factor
     uniform on ``[-1, 1]``, ``init="uniform"``, which reaches the states a scaffold's spec starts away
-    from), plus ``"average"`` (their mean)."""
+    from), plus ``"average"`` (their mean over the factors with an R^2: a factor constant on the held-out
+    episodes has none)."""
     check_choice("init", init, PROBE_INITS)
     torch.manual_seed(seed)
     reset = None
@@ -902,7 +926,8 @@ def probe_world_model(parts, env: EnvBase, *, steps: int, seed: int = 0, probe_s
     episode = torch.arange(rollout.shape[0]).unsqueeze(-1).expand(rollout.shape[:2]).reshape(-1)
     names = list(env.suite_info.factor_names)
     r2 = probe_r2(features, factors, names=names, seed=seed, groups=episode, steps=probe_steps)
-    r2["average"] = sum(r2[n] for n in names) / len(names)
+    defined = [r2[n] for n in names if not math.isnan(r2[n])]  # nan: constant on the held-out episodes
+    r2["average"] = sum(defined) / len(defined) if defined else float("nan")
     return r2
 
 

@@ -1,0 +1,21 @@
+# @package _global_
+# The RoboSuite probing scene at a small budget (python recipes/probing_table.py env=robosuite env.task=probe
+# preset=robosuite_small): 12,000 env steps and 1,000 world-model updates per method, 100-step episodes, probes on
+# 40 episodes. The simulator runs at about 140 steps/s on one CPU core, so the env steps dominate.
+env:
+  task: probe
+  horizon: 100          # control steps per episode (5 s at 20 Hz)
+budget:
+  frames: 12000
+  num_envs: 8
+  frames_per_batch: 400
+mist:
+  rollout_length: 32    # the scene has no noise-free model for the reveal horizon, so auto would be the whole episode
+  segment_window: 24    # the last 24 steps of each paired rollout (3 segments of 8)
+world_model:
+  updates: 1000
+probe:
+  episodes: 40
+  steps: 100
+coverage:
+  episodes: 8
