@@ -337,8 +337,9 @@ def validate_exploration(cfg: DictConfig) -> None:
          f"leaves no collector batch of the {frames}-step probing phase for the skill library")
     need(split["probing"] >= 0, "exploration.mist.candidates", m.candidates,
          f"the scoring rollouts ({scoring} steps) exceed mist's share of the {frames}-step probing phase "
-         f"({frames - split['library']}); lower exploration.mist.candidates / rollout_length, use "
-         f"exploration.mist.scoring=joint or raise exploration.fraction")
+         f"({frames - split['library']}); lower exploration.mist.candidates / rollout_length, "
+         + ("use exploration.mist.scoring=joint, " if m.scoring == "per_factor" else "")
+         + "raise exploration.mist.probing_fraction or exploration.fraction")
 
 
 def validate_config(cfg: DictConfig) -> None:

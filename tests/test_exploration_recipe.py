@@ -98,6 +98,9 @@ def test_none_leaves_the_run_unchanged(tmp_path, plain):
         ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring=per_factor "
          "exploration.mist.rollout_length=48",  # 2 candidates x 6 factors x 4 envs x 48 steps > 200
          "exploration.mist.candidates=2 is out of range: the scoring rollouts (2304 steps) exceed"),
+        ("exploration.method=mist exploration.fraction=0.5 exploration.mist.rollout_length=120",  # joint: 2 x 4 x 120
+         "(960 steps) exceed mist's share of the 600-step probing phase (200); lower exploration.mist.candidates / "
+         "rollout_length, raise exploration.mist.probing_fraction or exploration.fraction"),
         ("exploration.method=mist exploration.fraction=0.5 env=dmc",
          "exploration.method='mist' is out of range: mist scores skills by interventions"),
     ],
