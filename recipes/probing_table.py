@@ -105,24 +105,15 @@ def _probe_factors(cfg: DictConfig, spec: Scene) -> list[str]:
 
 
 def mist_lengths(cfg: DictConfig, spec: Scene) -> dict[str, int | None]:
-    """``mist.rollout_length`` and ``mist.segment_window`` with ``auto`` resolved from the spec: the
-    :func:`~mist_torchrl.exploration.probing.reveal_horizon` of ``mist.factors`` (fewest steps under a constant
-    action until they show) through :func:`~mist_torchrl.exploration.probing.separability_lengths`;
-    ``segment_window: null`` is the whole rollout. Also ``reveal_horizon`` (``None`` on the RoboSuite scene,
-    which has no noise-free model to derive it from: ``auto`` is then the whole episode)."""
+    """``mist.rollout_length`` and ``mist.segment_window`` with ``auto`` resolved from the spec
+    (:func:`~mist_torchrl.exploration.probing.resolve_mist_lengths`: the reveal horizon of ``mist.factors``, the
+    fewest steps under a constant action until they show; on the RoboSuite scene, which has no noise-free model
+    for it, the whole episode); ``segment_window: null`` is the whole rollout. Also ``reveal_horizon``."""
     m = cfg.mist
-    if spec.spec is None:
-        horizon = None
-    else:
-        horizon = probing.reveal_horizon(FactoredPOMDPEnv(spec.spec, num_envs=1), _probe_factors(cfg, spec))
-    auto = probing.separability_lengths(horizon, episode_length=spec.episode_length, segment_length=m.segment_length)
-    length = auto["rollout_length"] if m.rollout_length == "auto" else m.rollout_length
-    if m.segment_window == "auto":
-        window = auto["segment_window"] if m.rollout_length == "auto" else max(
-            (length - (horizon or 0)) // m.segment_length * m.segment_length, m.segment_length)
-    else:
-        window = m.segment_window
-    return {"rollout_length": length, "segment_window": window, "reveal_horizon": horizon}
+    env = FactoredPOMDPEnv(spec.spec, num_envs=1) if spec.spec is not None else None
+    return probing.resolve_mist_lengths(env, factors=_probe_factors(cfg, spec), segment_length=m.segment_length,
+                                        rollout_length=m.rollout_length, segment_window=m.segment_window,
+                                        episode_length=spec.episode_length)
 
 
 def probe_init(cfg: DictConfig) -> str:
@@ -134,11 +125,11 @@ def probe_init(cfg: DictConfig) -> str:
 
 
 def scoring_encoder(cfg: DictConfig) -> str:
-    """``mist.scoring_encoder`` with ``auto`` resolved: the library's encoder when it has one (separability > 0)."""
+    """``mist.scoring_encoder`` with ``auto`` resolved (:func:`~mist_torchrl.exploration.probing.resolve_scoring_encoder`:
+    the library's encoder when it has one, separability > 0, and the scoring is joint)."""
     m = cfg.mist
-    if m.scoring_encoder != "auto":
-        return m.scoring_encoder
-    return "library" if m.separability_weight > 0 and m.scoring == "joint" else "fresh"
+    return probing.resolve_scoring_encoder(m.scoring_encoder, scoring=m.scoring,
+                                           separability_weight=m.separability_weight)
 
 
 def budget_split(cfg: DictConfig, spec) -> dict[str, int]:
@@ -274,10 +265,12 @@ def validate_probing_config(cfg: DictConfig) -> None:
         split = budget_split(cfg, spec)
         need(split["library"] > 0, "mist.probing_fraction", m.probing_fraction,
              f"leaves no batch of budget.frames_per_batch={b.frames_per_batch} for the skill library")
+        per_factor = m.scoring == "per_factor"
         need(split["probing"] >= 0, "mist.candidates", m.candidates,
-             f"the scoring rollouts (candidates x factors x num_envs x rollout_length = {split['scoring']} steps) "
-             f"exceed the probing phase ({split['scoring'] + split['probing']} of budget.frames={b.frames}); "
-             f"lower mist.candidates / mist.rollout_length, use mist.scoring=joint or raise mist.probing_fraction")
+             f"the scoring rollouts (candidates x {'factors x ' if per_factor else ''}num_envs x rollout_length = "
+             f"{split['scoring']} steps) exceed the probing phase ({split['scoring'] + split['probing']} of "
+             f"budget.frames={b.frames}); lower mist.candidates / mist.rollout_length"
+             f"{', use mist.scoring=joint' if per_factor else ''} or raise mist.probing_fraction")
     if cfg.out is not None:
         try:
             check_writable_file(str(cfg.out))

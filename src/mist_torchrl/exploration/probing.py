@@ -621,18 +621,26 @@ def scoring_frames(scoring: str, *, candidates: int, factors: int, num_envs: int
 
 
 def resolve_mist_lengths(env, *, factors: Sequence[str], segment_length: int, rollout_length: int | str = "auto",
-                         segment_window: int | str | None = "auto") -> dict[str, int | None]:
+                         segment_window: int | str | None = "auto",
+                         episode_length: int | None = None) -> dict[str, int | None]:
     """mist's ``rollout_length`` and ``segment_window`` with ``"auto"`` resolved on the factored POMDP ``env`` (a
     :class:`~mist_torchrl.envs.FactoredPOMDPEnv`, or an env wrapping one as ``base_env``): from the
     :func:`reveal_horizon` ``h`` of ``factors`` through :func:`separability_lengths`; with an explicit
     ``rollout_length``, ``segment_window="auto"`` is ``rollout_length - h`` down to a multiple of ``segment_length``
-    (at least one segment). ``segment_window=None`` is the whole rollout.
+    (at least one segment). ``segment_window=None`` is the whole rollout. ``env=None`` (or an env without a
+    factored spec, such as the RoboSuite probing scene): no noise-free model gives ``h``, so ``auto`` is the whole
+    episode of ``episode_length`` steps (``h = None``).
 
     Returns ``{"rollout_length", "segment_window", "reveal_horizon"}``."""
     base = getattr(env, "base_env", env)
     k = check_int("segment_length", segment_length)
-    horizon = reveal_horizon(base, factors)
-    auto = separability_lengths(horizon, episode_length=base.spec_.episode_length, segment_length=k)
+    if base is None or not hasattr(base, "spec_"):
+        if episode_length is None:
+            raise ValueError("resolve_mist_lengths needs episode_length for an env without a factored spec")
+        horizon = None
+    else:
+        horizon, episode_length = reveal_horizon(base, factors), base.spec_.episode_length
+    auto = separability_lengths(horizon, episode_length=episode_length, segment_length=k)
     length = auto["rollout_length"] if rollout_length == "auto" else check_int("rollout_length", rollout_length)
     if segment_window == "auto":
         window = auto["segment_window"] if rollout_length == "auto" else max((length - (horizon or 0)) // k * k, k)
