@@ -63,6 +63,7 @@ from mist_torchrl.training import closing_env, seed_everything, write_json
 PROBING_CONFIG_DIR = CONFIG_DIR / "probing"
 PROBE_SEED_OFFSET = 10_000
 COVERAGE_SEED_OFFSET = 20_000
+OBS_NORM_SEED_OFFSET = 30_000
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,12 @@ def mist_lengths(cfg: DictConfig, spec: Scene) -> dict[str, int | None]:
     return probing.resolve_mist_lengths(env, factors=_probe_factors(cfg, spec), segment_length=m.segment_length,
                                         rollout_length=m.rollout_length, segment_window=m.segment_window,
                                         episode_length=spec.episode_length)
+
+
+def observation_norm(cfg: DictConfig) -> bool:
+    """``obs_norm.enabled`` with ``auto`` resolved: on for the RoboSuite scene, off for factored specs."""
+    enabled = cfg.obs_norm.enabled
+    return cfg.env.name == "robosuite" if enabled == "auto" else bool(enabled)
 
 
 def probe_init(cfg: DictConfig) -> str:
@@ -208,6 +215,9 @@ def validate_probing_config(cfg: DictConfig) -> None:
          f"no env row would reach world_model.seq_len={seq_len} steps: at least {b.num_envs * seq_len}")
     need(cfg.probe.steps <= spec.episode_length, "probe.steps", cfg.probe.steps,
          f"valid 1..{spec.episode_length} (one episode of {spec.name})")
+    need(cfg.obs_norm.enabled in ("auto", True, False), "obs_norm.enabled", cfg.obs_norm.enabled,
+         "valid choices: auto, true, false")
+    positive_int(cfg, "obs_norm.episodes", minimum=2)
     need(cfg.probe.init in ("auto", *probing.PROBE_INITS), "probe.init", cfg.probe.init,
          f"valid choices: auto, {', '.join(probing.PROBE_INITS)}")
     need(cfg.mist.library in probing.SKILL_LIBRARIES, "mist.library", cfg.mist.library,
@@ -313,8 +323,17 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         with open_dict(env_cfg):
             env_cfg.env.batched = True
 
+    norm = None
+    if observation_norm(cfg):  # one standardiser for every env of every method, from its own random episodes
+        ref = build_env(env_cfg, num_envs=cfg.obs_norm.episodes, seed=cfg.seed + OBS_NORM_SEED_OFFSET)
+        with closing_env(ref):
+            norm = probing.observation_standardizer(ref, steps=spec.episode_length)
+
     def env(num_envs: int, seed: int):
-        return envs.enter_context(closing_env(build_env(env_cfg, num_envs=num_envs, seed=seed)))
+        built = build_env(env_cfg, num_envs=num_envs, seed=seed)
+        if norm is not None:
+            built.append_transform(norm.clone())
+        return envs.enter_context(closing_env(built))
 
     def bar(desc: str, total: int, unit: str):
         return tqdm(total=total, desc=desc, unit=unit, disable=not cfg.progress, dynamic_ncols=True, leave=False)
@@ -452,6 +471,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                **({"per_factor": per_factor} if per_factor else {}),
                "setup": {"env": spec.name, "seed": cfg.seed, "frames_per_method": b.frames,
                          "world_model_updates": w.updates, "controllable_factors": list(controllable),
+                         "observation_norm": observation_norm(cfg),
                          "probe": {"episodes": cfg.probe.episodes, "steps": cfg.probe.steps,
                                    "init": probe_init(cfg), "hidden_factors": list(spec.hidden_factors)},
                          "wall_time_s": round(time.perf_counter() - start, 1)}}

@@ -226,10 +226,11 @@ def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
     pytest.importorskip("robosuite")
     out = tmp_path / "table.json"
     proc = run(tmp_path, *ROBOSUITE_TINY, "methods=[random,mist]", "budget.frames=800", "world_model.updates=10",
-               "probe.episodes=4", "coverage.episodes=2", f"out={out}", "progress=false")
+               "probe.episodes=4", "coverage.episodes=2", "obs_norm.episodes=2", f"out={out}", "progress=false")
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = json.loads(out.read_text())
     assert table["setup"]["env"] == "robosuite/probe" and table["setup"]["probe"]["init"] == "env"
+    assert table["setup"]["observation_norm"] is True  # obs_norm.enabled=auto: on for the scene
     columns = ["Size", "C-pos", "C-orient", "G-pos", "G-orient", "G-openness", "C-mass", "C-friction"]
     paper = ["C-pos", "C-orient", "G-pos", "G-orient", "G-openness", "C-mass"]
     for method in ("random", "mist"):
@@ -253,6 +254,7 @@ def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
     ("mist.scoring=per_factor", "mist.scoring='per_factor' is out of range: must be joint on the RoboSuite scene"),
     ("mist.factors=[eef_x]", "mist.factors=['eef_x'] is out of range: no probe variant changes any of ['eef_x']"),
     ("env.probe_variant=3", "env.probe_variant=3 is out of range: must be null"),
+    ("obs_norm.enabled=maybe", "obs_norm.enabled='maybe' is out of range: valid choices: auto, true, false"),
 ])
 def test_robosuite_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
     proc = run(tmp_path, *ROBOSUITE_TINY, *override.split())

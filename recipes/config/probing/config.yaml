@@ -103,6 +103,10 @@ probe:
   steps: 200            # steps per probe episode
   fit_steps: 1500       # probe MLP (2 layers, 128 hidden) Adam steps; 40% of episodes fit, 60% held out
 
+obs_norm:               # per-dimension standardisation of "observation" (TorchRL ObservationNorm) for every env of
+  enabled: auto         # every method, from uniform-random episodes of its own: auto (on for the RoboSuite scene,
+  episodes: 32          # whose joint velocities dwarf its cube positions; off for factored specs) | true | false
+
 coverage:
   episodes: 16          # rollouts (skill policy vs random actions) for the coverage of the controllable factors
 

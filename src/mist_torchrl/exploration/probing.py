@@ -46,7 +46,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
-from torchrl.envs import CatTensors, Compose, EnvBase, TransformedEnv
+from torchrl.envs import CatTensors, Compose, EnvBase, ObservationNorm, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss, SoftUpdate
 
@@ -87,6 +87,7 @@ __all__ = [
     "library_phase",
     "mist_phase_frames",
     "mist_probing",
+    "observation_standardizer",
     "paired_intervention_reset",
     "paired_reset",
     "posterior_features",
@@ -964,6 +965,20 @@ def coverage(env: EnvBase, policy, factor_index: Sequence[int], *, steps: int) -
     rollout = rollout_policy(env, policy, steps)
     values = rollout.get(("next", keys.STATE_FACTORS))[..., list(factor_index)].reshape(-1, len(factor_index))
     return float(values.std(0).mean())
+
+
+@torch.no_grad()
+def observation_standardizer(env: EnvBase, *, steps: int, min_scale: float = 1e-2) -> ObservationNorm:
+    """TorchRL's ``ObservationNorm`` standardising ``"observation"`` per dimension with the mean and std of ``steps``
+    uniform-random steps of ``env`` (every env row; the std floored at ``min_scale``, so a dimension that barely
+    moves in those steps, a cube's quaternion before any rotation, is not blown up later). The probing table puts
+    it on the RoboSuite scene, whose state mixes joint velocities (std about 10) with cube positions (about 0.08):
+    under DreamerV3's symlog reconstruction alone the world model leaves the small ones out."""
+    roll = rollout_policy(env, None, steps)
+    obs = roll.get(("next", keys.OBSERVATION))
+    obs = obs.reshape(-1, obs.shape[-1]).float()
+    return ObservationNorm(loc=obs.mean(0), scale=obs.std(0).clamp_min(min_scale), in_keys=[keys.OBSERVATION],
+                           standard_normal=True)
 
 
 def prior_skills(n: int, dim: int, seed: int) -> torch.Tensor:

@@ -1,7 +1,8 @@
 # @package _global_
 # The RoboSuite probing scene at a small budget (python recipes/probing_table.py env=robosuite env.task=probe
 # preset=robosuite_small): 12,000 env steps and 1,000 world-model updates per method, 100-step episodes, probes on
-# 40 episodes. The simulator runs at about 140 steps/s on one CPU core, so the env steps dominate.
+# 120 episodes, observations standardised per dimension (obs_norm.enabled=auto). The simulator runs at about 140
+# steps/s on one CPU core, so the env steps dominate.
 env:
   task: probe
   horizon: 100          # control steps per episode (5 s at 20 Hz)
@@ -15,7 +16,8 @@ mist:
 world_model:
   updates: 1000
 probe:
-  episodes: 40
+  episodes: 120         # the cubes' place, orientation and mass are static within an episode: 40 episodes left the
+                        # raw observation's probe at C-pos 0.61 (120: 0.90)
   steps: 100
 coverage:
   episodes: 8
