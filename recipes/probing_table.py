@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import gc
 import math
 import sys
 import time
@@ -117,6 +118,20 @@ def mist_lengths(cfg: DictConfig, spec: Scene) -> dict[str, int | None]:
                                         episode_length=spec.episode_length)
 
 
+def _standardizer(env_cfg: DictConfig, spec: Scene):
+    """The observation standardiser (:func:`~mist_torchrl.exploration.probing.observation_standardizer`) from
+    ``obs_norm.episodes`` random episodes of an env of its own, which is closed and freed before any other is built
+    (a RoboSuite simulator holds about 0.2 GB)."""
+    ref = build_env(env_cfg, num_envs=env_cfg.obs_norm.episodes, seed=env_cfg.seed + OBS_NORM_SEED_OFFSET)
+    with closing_env(ref):
+        norm = probing.observation_standardizer(ref, steps=spec.episode_length)
+    if hasattr(ref.base_env, "free"):
+        ref.base_env.free()
+    del ref
+    gc.collect()
+    return norm
+
+
 def observation_norm(cfg: DictConfig) -> bool:
     """``obs_norm.enabled`` with ``auto`` resolved: on for the RoboSuite scene, off for factored specs."""
     enabled = cfg.obs_norm.enabled
@@ -194,6 +209,10 @@ def validate_probing_config(cfg: DictConfig) -> None:
     number(cfg, "curious_replay.count_bonus", 0.0)
     number(cfg, "curious_replay.count_decay", 0.0, 1.0)
     positive_int(cfg, "probe.episodes", minimum=4)
+    if cfg.probe.envs is not None:
+        positive_int(cfg, "probe.envs", minimum=2)
+        need(cfg.probe.episodes % cfg.probe.envs == 0, "probe.envs", cfg.probe.envs,
+             f"must divide probe.episodes={cfg.probe.episodes} (the probe rolls probe.envs simulators out in rounds)")
     if cfg.skills.every is not None:
         positive_int(cfg, "skills.every")
     for key in ("skills.lr", "mist.encoder_lr", "world_model.model_lr"):
@@ -323,11 +342,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         with open_dict(env_cfg):
             env_cfg.env.batched = True
 
-    norm = None
-    if observation_norm(cfg):  # one standardiser for every env of every method, from its own random episodes
-        ref = build_env(env_cfg, num_envs=cfg.obs_norm.episodes, seed=cfg.seed + OBS_NORM_SEED_OFFSET)
-        with closing_env(ref):
-            norm = probing.observation_standardizer(ref, steps=spec.episode_length)
+    norm = _standardizer(env_cfg, spec) if observation_norm(cfg) else None
 
     def env(num_envs: int, seed: int):
         built = build_env(env_cfg, num_envs=num_envs, seed=seed)
@@ -338,7 +353,8 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     def bar(desc: str, total: int, unit: str):
         return tqdm(total=total, desc=desc, unit=unit, disable=not cfg.progress, dynamic_ncols=True, leave=False)
 
-    probe_env = env(cfg.probe.episodes, cfg.seed + PROBE_SEED_OFFSET)
+    probe_envs = cfg.probe.envs or cfg.probe.episodes  # simulators at once; the probe rolls them out in rounds
+    probe_env = env(probe_envs, cfg.seed + PROBE_SEED_OFFSET)
     cover_env = env(cfg.coverage.episodes, cfg.seed + COVERAGE_SEED_OFFSET)
     obs_dim = int(probe_env.observation_spec[keys.OBSERVATION].shape[-1])
     keep = replay_keys(build_agent(wm_cfg, probe_env, "cpu").loss)
@@ -438,6 +454,8 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         if data.frames != b.frames:
             raise RuntimeError(f"{method} collected {data.frames} env steps, not budget.frames={b.frames}")
         explore_s = time.perf_counter() - t0
+        if hasattr(train_env.base_env, "free"):  # the RoboSuite scene: this method's simulators are done
+            train_env.base_env.free()
         if spec.spec is not None:
             stats["revealed_fraction"] = probing.revealed_fraction(probe_env.base_env, data)
         if library is not None:
@@ -456,9 +474,13 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                                                            if method == "curious_replay" else None))
         pbar.close()
         wm_s = time.perf_counter() - t0 - explore_s
+        # The RoboSuite scene is re-seeded so that every method is probed on the same episodes (factored specs
+        # keep the stream they always had).
         results[method] = probing.probe_world_model(parts, probe_env, steps=cfg.probe.steps, seed=cfg.seed,
                                                     probe_steps=cfg.probe.fit_steps, init=probe_init(cfg),
-                                                    device=device)
+                                                    device=device, rounds=cfg.probe.episodes // probe_envs,
+                                                    env_seed=cfg.seed + PROBE_SEED_OFFSET if spec.spec is None
+                                                    else None)
         if spec.spec is None:  # the paper's columns (cube position, orientation, ... mass)
             per_factor[method] = results[method]
             results[method] = probe_groups(results[method])

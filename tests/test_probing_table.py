@@ -226,7 +226,8 @@ def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
     pytest.importorskip("robosuite")
     out = tmp_path / "table.json"
     proc = run(tmp_path, *ROBOSUITE_TINY, "methods=[random,mist]", "budget.frames=800", "world_model.updates=10",
-               "probe.episodes=4", "coverage.episodes=2", "obs_norm.episodes=2", f"out={out}", "progress=false")
+               "probe.episodes=4", "probe.envs=2", "coverage.episodes=2", "obs_norm.episodes=2", f"out={out}",
+               "progress=false")
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = json.loads(out.read_text())
     assert table["setup"]["env"] == "robosuite/probe" and table["setup"]["probe"]["init"] == "env"
@@ -255,6 +256,7 @@ def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
     ("mist.factors=[eef_x]", "mist.factors=['eef_x'] is out of range: no probe variant changes any of ['eef_x']"),
     ("env.probe_variant=3", "env.probe_variant=3 is out of range: must be null"),
     ("obs_norm.enabled=maybe", "obs_norm.enabled='maybe' is out of range: valid choices: auto, true, false"),
+    ("probe.envs=3", "probe.envs=3 is out of range: must divide probe.episodes=8"),
 ])
 def test_robosuite_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
     proc = run(tmp_path, *ROBOSUITE_TINY, *override.split())

@@ -101,6 +101,7 @@ probe:
   episodes: 256         # fresh random-action episodes from random factor configurations (static hidden
                         # factors: one value per episode, so 64 gave probes that swing by +-0.5)
   steps: 200            # steps per probe episode
+  envs: null            # simulators at once (rolled out probe.episodes / probe.envs times); null: probe.episodes
   fit_steps: 1500       # probe MLP (2 layers, 128 hidden) Adam steps; 40% of episodes fit, 60% held out
 
 obs_norm:               # per-dimension standardisation of "observation" (TorchRL ObservationNorm) for every env of

@@ -258,6 +258,10 @@ class _RobosuiteGym:
         # shut down must reset again (the batched path reuses its simulators); the sim goes with the object.
         self.env._destroy_viewer()
 
+    def free(self):
+        """robosuite's own close: viewer and simulator freed for good (the env cannot reset after it)."""
+        self.env.close()
+
 
 def _objects(env, task: str) -> list[tuple[str, object, int]]:
     """(name, robosuite object, body id) of the task's objects."""
@@ -436,6 +440,12 @@ class ProbeSceneEnv(BatchedAdapterEnv):
             return super()._reset(tensordict, **kwargs)
         finally:
             self._options = None
+
+    def free(self) -> None:
+        """Free every simulator for good (about 0.2 GB each); the env cannot reset after it. ``close`` keeps them,
+        because a TorchRL collector's shutdown closes its env and the env may collect again."""
+        for adapter in self._adapters:
+            adapter.env.free()
 
     def _reset_one(self, i: int, views: dict, **kwargs) -> None:
         if self._options is not None and self._options[i] is not None:

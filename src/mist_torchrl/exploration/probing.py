@@ -915,21 +915,30 @@ def uniform_factor_reset(num_envs: int, num_factors: int) -> TensorDict:
 
 
 def probe_world_model(parts, env: EnvBase, *, steps: int, seed: int = 0, probe_steps: int = 1500,
-                      init: str = "env", device: torch.device | str = "cpu") -> dict[str, float]:
+                      init: str = "env", device: torch.device | str = "cpu", rounds: int = 1,
+                      env_seed: int | None = None) -> dict[str, float]:
     """R^2 per factor of the trained world model on fresh random-action rollouts of ``env`` (each row one
     episode from a random factor configuration: the env's reset draw, ``init="env"``, or every factor
     uniform on ``[-1, 1]``, ``init="uniform"``, which reaches the states a scaffold's spec starts away
     from), plus ``"average"`` (their mean over the factors with an R^2: a factor constant on the held-out
-    episodes has none)."""
+    episodes has none). ``rounds``: roll ``env`` out that many times (``rounds x num_envs`` episodes from
+    ``num_envs`` simulators, for simulators too heavy to hold one per episode). ``env_seed``: re-seed ``env``
+    first, so every call probes the same episodes."""
     check_choice("init", init, PROBE_INITS)
+    check_int("rounds", rounds)
     torch.manual_seed(seed)
-    reset = None
-    if init == "uniform":
-        base = getattr(env, "base_env", env)  # the factored POMDP under the suite's transforms
-        if not hasattr(base, "reset_with"):
-            raise ValueError(f"init='uniform' needs a factored POMDP (reset_with), got {type(base).__name__}")
-        reset = uniform_factor_reset(env.batch_size[0], base.spec_.num_factors)
-    rollout = rollout_policy(env, None, steps, reset)
+    if env_seed is not None:
+        env.set_seed(env_seed)
+    rollouts = []
+    for _ in range(rounds):
+        reset = None
+        if init == "uniform":
+            base = getattr(env, "base_env", env)  # the factored POMDP under the suite's transforms
+            if not hasattr(base, "reset_with"):
+                raise ValueError(f"init='uniform' needs a factored POMDP (reset_with), got {type(base).__name__}")
+            reset = uniform_factor_reset(env.batch_size[0], base.spec_.num_factors)
+        rollouts.append(rollout_policy(env, None, steps, reset))
+    rollout = rollouts[0] if rounds == 1 else torch.cat(rollouts, 0)
     features = posterior_features(parts, rollout, device)
     factors = rollout.get(("next", keys.STATE_FACTORS)).reshape(features.shape[0], -1)
     episode = torch.arange(rollout.shape[0]).unsqueeze(-1).expand(rollout.shape[:2]).reshape(-1)

@@ -18,6 +18,7 @@ world_model:
 probe:
   episodes: 120         # the cubes' place, orientation and mass are static within an episode: 40 episodes left the
                         # raw observation's probe at C-pos 0.61 (120: 0.90)
+  envs: 40              # in 3 rounds of 40 simulators (each holds about 0.2 GB)
   steps: 100
 coverage:
   episodes: 8
