@@ -24,7 +24,12 @@ def _check(result, suite, task, names_prefix=None):
     assert result["mist_factors"] is None and result["mask_f1"] is None
     assert result["instruction"] and result["sim_errors"] == 0
     r2 = result["factor_r2_full"]
-    assert r2 and r2 == result["r2_rows"]["full latent"] and all(math.isfinite(v) for v in r2.values())
+    # nan: a factor constant on the held-out probe episodes (an object that 50 random steps never move)
+    assert r2 and any(math.isfinite(v) for v in r2.values())
+    assert all(math.isfinite(v) or math.isnan(v) for v in r2.values())
+    row = result["r2_rows"]["full latent"]
+    assert row.keys() == r2.keys() and all(a == b or (math.isnan(a) and math.isnan(b)) for a, b in
+                                           zip(r2.values(), row.values()))
     if names_prefix:
         assert all(name.startswith(names_prefix) for name in r2)
 
