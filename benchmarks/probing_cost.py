@@ -102,8 +102,7 @@ def main() -> None:
     obs_dim = int(env.observation_spec[keys.OBSERVATION].shape[-1])
     wm_cfg = world_model_config(cfg)
     keep = replay_keys(build_agent(wm_cfg, env, "cpu").loss)
-    factors = (list(spec.hidden_factors) if m.factors == "hidden" else
-               list(spec.factor_names) if m.factors == "all" else list(m.factors))
+    factors = probing.choose_factors(m.factors, spec)
     lengths = probing.resolve_mist_lengths(env, factors=factors, segment_length=m.segment_length,
                                            rollout_length=m.rollout_length, segment_window=m.segment_window)
     encoder = probing.resolve_scoring_encoder(m.scoring_encoder, scoring=m.scoring, separability_weight=0.0)

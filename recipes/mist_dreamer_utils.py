@@ -239,12 +239,9 @@ def exploration_frames(cfg: DictConfig) -> int:
 
 def mist_probe_factors(cfg: DictConfig, spec) -> list[str]:
     """``exploration.mist.factors`` as a list of the factored spec's factors."""
-    factors = cfg.exploration.mist.factors
-    if factors == "all":
-        return list(spec.factor_names)
-    if factors == "hidden":
-        return list(spec.hidden_factors)
-    return list(factors)
+    from mist_torchrl.exploration.probing import choose_factors
+
+    return choose_factors(cfg.exploration.mist.factors, spec)
 
 
 def mist_lengths(cfg: DictConfig, env) -> dict:

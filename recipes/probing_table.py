@@ -99,11 +99,7 @@ def _probe_factors(cfg: DictConfig, spec: Scene) -> list[str]:
     """The factors mist intervenes on to score skills: ``all``, ``hidden`` (the spec's hidden factors, what a
     probing scaffold is built to show) or a list. On the RoboSuite scene the interventions are the scene's
     variants that change these factors (hidden: mass and friction; all: the rotations too)."""
-    if cfg.mist.factors == "all":
-        return list(spec.factor_names)
-    if cfg.mist.factors == "hidden":
-        return list(spec.hidden_factors)
-    return list(cfg.mist.factors)
+    return probing.choose_factors(cfg.mist.factors, spec)
 
 
 def mist_lengths(cfg: DictConfig, spec: Scene) -> dict[str, int | None]:

@@ -79,6 +79,7 @@ __all__ = [
     "ExplorationData",
     "SkillLibrary",
     "SkillSetTransform",
+    "choose_factors",
     "collect",
     "controllable_factors",
     "coverage",
@@ -621,6 +622,17 @@ def scoring_frames(scoring: str, *, candidates: int, factors: int, num_envs: int
     return candidates * (factors if scoring == "per_factor" else 1) * num_envs * rollout_length
 
 
+def choose_factors(choice, spec) -> list[str]:
+    """mist's ``factors`` setting as a list: ``"all"`` (every factor of ``spec``), ``"hidden"`` (its hidden ones,
+    what a probing scaffold is built to show) or the given names; ``spec`` has ``factor_names`` and
+    ``hidden_factors`` (a factored spec, or the probing recipe's description of the RoboSuite scene)."""
+    if choice == "all":
+        return list(spec.factor_names)
+    if choice == "hidden":
+        return list(spec.hidden_factors)
+    return list(choice)
+
+
 def resolve_mist_lengths(env, *, factors: Sequence[str], segment_length: int, rollout_length: int | str = "auto",
                          segment_window: int | str | None = "auto",
                          episode_length: int | None = None) -> dict[str, int | None]:
@@ -929,14 +941,12 @@ def probe_world_model(parts, env: EnvBase, *, steps: int, seed: int = 0, probe_s
     torch.manual_seed(seed)
     if env_seed is not None:
         env.set_seed(env_seed)
+    base = getattr(env, "base_env", env)  # the factored POMDP under the suite's transforms
+    if init == "uniform" and not hasattr(base, "reset_with"):
+        raise ValueError(f"init='uniform' needs a factored POMDP (reset_with), got {type(base).__name__}")
     rollouts = []
     for _ in range(rounds):
-        reset = None
-        if init == "uniform":
-            base = getattr(env, "base_env", env)  # the factored POMDP under the suite's transforms
-            if not hasattr(base, "reset_with"):
-                raise ValueError(f"init='uniform' needs a factored POMDP (reset_with), got {type(base).__name__}")
-            reset = uniform_factor_reset(env.batch_size[0], base.spec_.num_factors)
+        reset = uniform_factor_reset(env.batch_size[0], base.spec_.num_factors) if init == "uniform" else None
         rollouts.append(rollout_policy(env, None, steps, reset))
     rollout = rollouts[0] if rounds == 1 else torch.cat(rollouts, 0)
     features = posterior_features(parts, rollout, device)
