@@ -95,7 +95,7 @@ def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
         mist = {"probing_fraction": m.probing_fraction, "candidates": m.candidates, "keep_skills": m.keep,
                 "factors": mist_probe_factors(cfg, env.base_env.spec_), "rollout_length": lengths["rollout_length"],
                 "segment_length": m.segment_length, "segment_window": lengths["segment_window"],
-                "scoring": m.scoring, "encoder_updates": m.encoder_updates,
+                "scoring": m.scoring, "encoder_updates": m.encoder_updates, "scoring_split": m.scoring_split,
                 "scoring_encoder": probing.resolve_scoring_encoder(m.scoring_encoder, scoring=m.scoring,
                                                                    separability_weight=m.separability_weight)}
     t0 = time.perf_counter()
@@ -104,7 +104,8 @@ def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
     stats["seconds"] = round(time.perf_counter() - t0, 2)
     stats["frames"] = data.frames
     if method == "mist":
-        stats["resolved"] = {**lengths, "scoring": mist["scoring"], "scoring_encoder": mist["scoring_encoder"]}
+        stats["resolved"] = {**lengths, "scoring": mist["scoring"], "scoring_encoder": mist["scoring_encoder"],
+                             "scoring_split": mist["scoring_split"]}
     return data, stats
 
 

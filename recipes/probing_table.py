@@ -254,6 +254,12 @@ def validate_probing_config(cfg: DictConfig) -> None:
          f"valid choices: {', '.join(probing.SCORINGS)}")
     need(cfg.mist.scoring_encoder in ("auto", *probing.SCORING_ENCODERS), "mist.scoring_encoder",
          cfg.mist.scoring_encoder, f"valid choices: auto, {', '.join(probing.SCORING_ENCODERS)}")
+    need(cfg.mist.scoring_split in probing.SCORING_SPLITS, "mist.scoring_split", cfg.mist.scoring_split,
+         f"valid choices: {', '.join(probing.SCORING_SPLITS)}")
+    if cfg.mist.scoring_split == "heldout":
+        need(cfg.mist.scoring == "joint", "mist.scoring_split", "heldout", "needs mist.scoring=joint")
+        need(cfg.budget.num_envs >= 8 and cfg.budget.num_envs % 4 == 0, "budget.num_envs", cfg.budget.num_envs,
+             "mist.scoring_split=heldout needs a multiple of 4, at least 8 (two paired rollout sets per candidate)")
     if cfg.mist.scoring_encoder == "library":
         need(cfg.mist.separability_weight > 0 and cfg.mist.scoring == "joint", "mist.scoring_encoder", "library",
              "needs mist.separability_weight > 0 (the library's encoder) and mist.scoring=joint (its segments)")
@@ -389,12 +395,16 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             libraries[name] = (library, data)
         else:
             pbar.update(split["library"])
+        # what follows draws the same whether the first part ran now or before (in another method's row)
+        torch.manual_seed(cfg.seed + 1)
+        train_env.set_seed(cfg.seed + 1)
         return libraries[name]
 
     results, skill_stats, phases, per_factor = {}, {}, {}, {}
     random_cover = probing.coverage(cover_env, None, [names.index(f) for f in controllable], steps=spec.episode_length)
     for method in cfg.methods:
         t0 = time.perf_counter()
+        torch.manual_seed(cfg.seed)  # a method's row does not depend on the methods before it
         train_env = env(b.num_envs, cfg.seed)
         pbar = bar(f"{method}: explore", b.frames, "frame")
         stats: dict = {}
@@ -435,7 +445,8 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 segment_length=m.segment_length, segment_at=m.segment_at, keep_skills=m.keep, encoder_dim=m.encoder_dim,
                 encoder_hidden=m.encoder_hidden, encoder_updates=m.encoder_updates, encoder_lr=m.encoder_lr,
                 seed=cfg.seed, frames_per_batch=b.frames_per_batch, keep=keep, scoring=m.scoring,
-                scoring_encoder=scoring_encoder(cfg), segment_window=lengths["segment_window"], progress=pbar)
+                scoring_encoder=scoring_encoder(cfg), segment_window=lengths["segment_window"],
+                scoring_split=m.scoring_split, progress=pbar)
             skills, scores, order, sep = phase["skills"], phase["scores"], phase["order"], phase["separability"]
             scored = len(first_data.batches) + phase["scoring_batches"]
             for part, batches in (("scoring", data.batches[len(first_data.batches):scored]),
@@ -445,7 +456,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                                                                                    probing.ExplorationData(batches))
             stats.update(sep, candidate_scores=[round(float(x), 4) for x in scores],
                          kept=[int(i) for i in order[:m.keep]], phase_frames=split, lengths=lengths,
-                         scoring=m.scoring, scoring_encoder=scoring_encoder(cfg))
+                         scoring=m.scoring, scoring_encoder=scoring_encoder(cfg), scoring_split=m.scoring_split)
         pbar.close()
         if data.frames != b.frames:
             raise RuntimeError(f"{method} collected {data.frames} env steps, not budget.frames={b.frames}")
@@ -455,6 +466,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         if spec.spec is not None:
             stats["revealed_fraction"] = probing.revealed_fraction(probe_env.base_env, data)
         if library is not None:
+            cover_env.set_seed(cfg.seed + COVERAGE_SEED_OFFSET)  # the same start states for every method
             cover_skill_env = library.make_env(cover_env, skills)
             roll = probing.rollout_policy(cover_skill_env, library.actor, spec.episode_length)
             stats.update(library.stats(roll))
@@ -470,13 +482,11 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                                                            if method == "curious_replay" else None))
         pbar.close()
         wm_s = time.perf_counter() - t0 - explore_s
-        # The RoboSuite scene is re-seeded so that every method is probed on the same episodes (factored specs
-        # keep the stream they always had).
+        # The probe env is re-seeded so that every method is probed on the same episodes.
         results[method] = probing.probe_world_model(parts, probe_env, steps=cfg.probe.steps, seed=cfg.seed,
                                                     probe_steps=cfg.probe.fit_steps, init=probe_init(cfg),
                                                     device=device, rounds=cfg.probe.episodes // probe_envs,
-                                                    env_seed=cfg.seed + PROBE_SEED_OFFSET if spec.spec is None
-                                                    else None)
+                                                    env_seed=cfg.seed + PROBE_SEED_OFFSET)
         if spec.spec is None:  # the paper's columns (cube position, orientation, ... mass)
             per_factor[method] = results[method]
             results[method] = probe_groups(results[method])

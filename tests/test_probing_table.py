@@ -84,6 +84,10 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
     ("mist.scoring_encoder=library", "mist.scoring_encoder='library' is out of range: needs "
                                      "mist.separability_weight > 0"),
     ("mist.scoring_encoder=own", "mist.scoring_encoder='own' is out of range: valid choices: auto, fresh, library"),
+    ("mist.scoring_split=crossfit", "mist.scoring_split='crossfit' is out of range: valid choices: heldout, in_sample"),
+    ("mist.scoring_split=heldout", "budget.num_envs=4 is out of range: mist.scoring_split=heldout needs a multiple of 4"),
+    ("mist.scoring_split=heldout mist.scoring=per_factor", "mist.scoring_split='heldout' is out of range: needs "
+                                                           "mist.scoring=joint"),
     ("env.task=default", "mist.factors='lift' is out of range: unknown factor; valid factors of factored/default"),
     ("preset=huge", "unknown preset 'huge'; valid choices for preset: debug, default"),
 ])
@@ -264,3 +268,48 @@ def test_robosuite_bad_override_fails_in_one_line_before_compute(tmp_path, overr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], proc.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_reseeded_probe_sees_the_same_episodes_whatever_ran_before():
+    """The table probes every method on the same episodes: ``probe_world_model(env_seed=...)`` re-seeds the probe
+    env, so the same world model scores the same R^2 after the env's stream has moved on (without it, not)."""
+    from hydra import compose, initialize_config_dir
+    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env
+
+    from mist_torchrl.exploration import probing
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=["preset=debug", "device=cpu", "env.task=probe_mass"])
+    env = build_env(cfg, num_envs=6, seed=3)
+    torch.manual_seed(0)
+    parts = build_agent(cfg, env, torch.device("cpu"))
+    kwargs = {"steps": 20, "seed": 0, "probe_steps": 20, "init": "uniform"}
+    first = probing.probe_world_model(parts, env, env_seed=11, **kwargs)
+    probing.rollout_policy(env, None, 7)  # another method's use of the env in between
+    assert probing.probe_world_model(parts, env, env_seed=11, **kwargs) == first
+    probing.rollout_policy(env, None, 7)
+    assert probing.probe_world_model(parts, env, **kwargs) != first
+
+
+def test_a_methods_row_does_not_depend_on_the_methods_before_it(debug_table, tmp_path):
+    """mist alone gives the row it gets after random, diayn and metra (whose library's first part it shares):
+    every method starts from the same seed and is probed on the same episodes."""
+    out = tmp_path / "mist.json"
+    proc = run(tmp_path, "preset=debug", "methods=[mist]", f"out={out}", "progress=false")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    alone = json.loads(out.read_text())
+    assert alone["mist"] == debug_table[0]["mist"]
+    assert alone["skill_stats"]["mist"]["candidate_scores"] == debug_table[0]["skill_stats"]["mist"]["candidate_scores"]
+
+
+def test_debug_mist_scores_its_candidates_on_heldout_rollouts(tmp_path):
+    """``mist.scoring_split=heldout``: each candidate rolls out two paired sets at the same values (num_envs / 4
+    each: one negative per anchor), and is scored on the set its encoder did not train on."""
+    out = tmp_path / "heldout.json"
+    proc = run(tmp_path, "preset=debug", "methods=[mist]", "budget.num_envs=8", "mist.scoring_split=heldout",
+               f"out={out}", "progress=false")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    mist = json.loads(out.read_text())["skill_stats"]["mist"]
+    assert mist["scoring_split"] == "heldout" and mist["infonce_identical"] == pytest.approx(math.log(2))
+    assert mist["phase_frames"]["scoring"] == 2 * 8 * 16 and len(mist["candidate_scores"]) == 2
+    assert mist["kept"] == [min(range(2), key=lambda i: mist["candidate_scores"][i])]

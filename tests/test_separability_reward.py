@@ -193,3 +193,47 @@ def test_paired_segments_and_scoring_with_the_librarys_encoder():
                              segment_length=3, frames_per_batch=40, scoring="joint", scoring_encoder="library")
     assert probing.scoring_frames("joint", candidates=3, factors=2, num_envs=8, rollout_length=92) == 3 * 8 * 92
     assert probing.scoring_frames("per_factor", candidates=3, factors=2, num_envs=8, rollout_length=48) == 2304
+
+
+
+def _pair_sets(informative: bool, *, v=4, t=24, d=6, k=4, generator=None):
+    """Two sets of paired rollouts [2V, T] at the same V factor values, cut into segment sets [2, W, 2V]:
+    ``informative`` rows carry their value in every observation, plus noise; the others a random code per
+    rollout, which an encoder can pair up only by memorising it."""
+    sets = []
+    for _ in range(2):
+        if informative:
+            value = torch.linspace(-1, 1, v).repeat(2)[:, None, None]
+            obs = value.expand(2 * v, t + 1, d) + 0.05 * torch.randn(2 * v, t + 1, d, generator=generator)
+        else:
+            code = torch.randn(2 * v, 1, d, generator=generator)
+            obs = code.expand(2 * v, t + 1, d) + 0.05 * torch.randn(2 * v, t + 1, d, generator=generator)
+        sets.append(SeparabilityRewardTransform(torch.nn.Identity(), k).segments(_rollouts(obs)))
+    return torch.stack(sets)
+
+
+def test_heldout_scoring_sees_through_memorised_segments():
+    """In-sample, an encoder that memorises a candidate's few segments scores it as separable as one whose
+    segments carry the factor (here a little better); on rollouts it did not train on, only the informative
+    candidate scores below Eq. 5's floor (log 4 for three negatives)."""
+    g = torch.Generator().manual_seed(0)
+    segments = torch.stack([_pair_sets(True, generator=g), _pair_sets(False, generator=g)])  # [C=2, 2, W, 2V]
+    floor = math.log(4)
+    in_sample, stats_in = probing.score_skills(segments[:, 0], updates=300, hidden=64, split="in_sample")
+    heldout, stats_out = probing.score_skills(segments, updates=300, hidden=64, split="heldout")
+    assert stats_in["infonce_identical"] == stats_out["infonce_identical"] == pytest.approx(floor)
+    assert in_sample[1] < in_sample[0] + 0.05 < 0.5 * floor  # memorised: no worse in-sample
+    assert heldout[0] < 0.5 * floor and heldout[1] > 0.9 * floor  # held out: the code is no better than chance
+
+
+def test_heldout_scoring_checks_its_input_and_leaves_the_given_encoder_alone():
+    g = torch.Generator().manual_seed(1)
+    segments = torch.stack([_pair_sets(True, generator=g)])
+    with pytest.raises(ValueError, match=r"split='heldout' takes segments \[C, 2"):
+        probing.score_skills(segments[:, 0], updates=1, split="heldout")
+    with pytest.raises(ValueError, match="split"):
+        probing.score_skills(segments, updates=1, split="crossfit")
+    encoder = SegmentEncoder(6, 5, 32, hidden=64)
+    before = [p.detach().clone() for p in encoder.parameters()]
+    scores, _ = probing.score_skills(segments, updates=3, encoder=encoder, split="heldout")
+    assert scores.shape == (1,) and all(torch.equal(a, b) for a, b in zip(before, encoder.parameters()))

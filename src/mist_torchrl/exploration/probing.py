@@ -38,6 +38,7 @@ probabilities, belief]``, as :func:`~mist_torchrl.report.structure_report`), and
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable, Sequence
 
@@ -104,6 +105,7 @@ __all__ = [
     "scoring_frames",
     "SCORINGS",
     "SCORING_ENCODERS",
+    "SCORING_SPLITS",
     "train_world_model",
     "uniform_factor_reset",
 ]
@@ -505,43 +507,81 @@ def intervention_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tenso
                        (SEGMENTS, "negatives"): torch.stack(negatives)}, [c, f, n])
 
 
-def score_skills(segments: TensorDict, *, encoder_dim: int = 32, hidden: int = 256, updates: int = 200,
-                 lr: float = 1e-3, seed: int = 0, encoder: nn.Module | None = None,
-                 optimizer: torch.optim.Optimizer | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-    """Train a :class:`SegmentEncoder` on every segment set (Eq. 5, ``tau = 1``), then score each skill by its
-    mean per-anchor ``L_cl`` over the other dimensions (factors or segment windows, and anchors): ``[C]``,
-    lower = more informative. ``encoder`` (with its ``optimizer``): fine-tune that encoder (e.g. the one a
-    :class:`SkillLibrary` trained on its separability rounds) instead of a fresh one."""
-    anchor = segments.get((SEGMENTS, "anchor"))
-    k, d = anchor.shape[-2:]
-    if encoder is None:
-        with torch.random.fork_rng():
-            torch.manual_seed(seed)
-            encoder = SegmentEncoder(d, k, encoder_dim, hidden=hidden)
-    parameter = next(encoder.parameters())
-    segments = segments.to(parameter.device)
-    loss = SegmentSeparabilityLoss(encoder)
-    if optimizer is None:
-        optimizer = torch.optim.Adam(encoder.parameters(), lr=lr)
-    flat = segments.reshape(-1)
-    out = None
+SCORING_SPLITS = ("heldout", "in_sample")
+"""Which segments score the candidates once the encoder has trained: ``heldout``, rollouts it did not train on
+(two sets of paired rollouts at the same factor values, each fitted on and the other scored), or ``in_sample``, the
+very segments it trained on (an encoder that memorises its few segments can score every candidate near Eq. 5's
+floor, whatever the segments show of the factor)."""
+
+
+def _fit_encoder(loss: SegmentSeparabilityLoss, optimizer: torch.optim.Optimizer, segments: TensorDict,
+                 updates: int) -> TensorDictBase | None:
+    flat, out = segments.reshape(-1), None
     for _ in range(updates):
         out = loss(flat)
         optimizer.zero_grad(set_to_none=True)
         out["loss_separability"].backward()
         optimizer.step()
-    scores = loss.scores(segments)  # [C, F, N]
-    stats = {"separability_loss": float(scores.mean()),
-             "separability_accuracy": float(out["separability_accuracy"]) if out is not None else float("nan"),
+    return out
+
+
+def score_skills(segments: TensorDict, *, encoder_dim: int = 32, hidden: int = 256, updates: int = 200,
+                 lr: float = 1e-3, seed: int = 0, encoder: nn.Module | None = None,
+                 optimizer: torch.optim.Optimizer | None = None,
+                 split: str = "in_sample") -> tuple[torch.Tensor, dict[str, float]]:
+    """Train a :class:`SegmentEncoder` on every segment set (Eq. 5, ``tau = 1``), then score each skill by its
+    mean per-anchor ``L_cl`` over the other dimensions (factors or segment windows, and anchors): ``[C]``,
+    lower = more informative. ``encoder`` (with its ``optimizer``): fine-tune that encoder (e.g. the one a
+    :class:`SkillLibrary` trained on its separability rounds) instead of a fresh one.
+
+    ``split`` (:data:`SCORING_SPLITS`): ``"in_sample"`` scores the segments the encoder trained on. ``"heldout"``
+    takes ``segments`` as ``[C, 2, ...]``: two sets of rollouts at the same factor values (as
+    :func:`paired_segments` makes them with ``heldout=True``); an encoder trains on one set and scores the other,
+    both ways, and each candidate's score is the mean of the two. Each held-out encoder starts from a copy of
+    ``encoder`` with a fresh Adam of ``lr`` (``encoder`` itself is left as it was), or from the same fresh one."""
+    check_choice("split", split, SCORING_SPLITS)
+    if split == "heldout" and (segments.ndim < 3 or segments.shape[1] != 2):
+        raise ValueError(f"split='heldout' takes segments [C, 2, ..., 2V] (two rollout sets at the same values), "
+                         f"got batch size {tuple(segments.shape)}")
+    anchor = segments.get((SEGMENTS, "anchor"))
+    k, d = anchor.shape[-2:]
+
+    def fresh() -> nn.Module:
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            return SegmentEncoder(d, k, encoder_dim, hidden=hidden)
+
+    if split == "in_sample":
+        encoder = fresh() if encoder is None else encoder
+        segments = segments.to(next(encoder.parameters()).device)
+        loss = SegmentSeparabilityLoss(encoder)
+        out = _fit_encoder(loss, optimizer or torch.optim.Adam(encoder.parameters(), lr=lr), segments, updates)
+        scores = loss.scores(segments).mean((-1, -2))  # [C]
+        accuracy = float(out["separability_accuracy"]) if out is not None else float("nan")
+    else:
+        scores, accuracies = 0.0, []
+        for fit, held in ((0, 1), (1, 0)):
+            fold_encoder = fresh() if encoder is None else copy.deepcopy(encoder)
+            device = next(fold_encoder.parameters()).device
+            loss = SegmentSeparabilityLoss(fold_encoder)
+            _fit_encoder(loss, torch.optim.Adam(fold_encoder.parameters(), lr=lr), segments[:, fit].to(device),
+                         updates)
+            held_out = segments[:, held].to(device)
+            scores = scores + loss.scores(held_out).mean((-1, -2)) / 2
+            with torch.no_grad():
+                accuracies.append(float(loss(held_out.reshape(-1))["separability_accuracy"]))
+        accuracy = sum(accuracies) / 2
+    stats = {"separability_loss": float(scores.mean()), "separability_accuracy": accuracy,
              "infonce_identical": math.log(1 + segments.get((SEGMENTS, "negatives")).shape[-3])}
-    return scores.mean((-1, -2)).cpu(), stats
+    return scores.cpu(), stats
 
 
 def paired_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tensor], EnvBase], skills: torch.Tensor,
                     factors: Sequence[str], *, length: int,
                     transform: SeparabilityRewardTransform, generator: torch.Generator | None = None,
                     factor_names: Sequence[str] | None = None, ranges: dict | None = None,
-                    data: ExplorationData | None = None, keep: Sequence | None = None, progress=None) -> TensorDict:
+                    data: ExplorationData | None = None, keep: Sequence | None = None, heldout: bool = False,
+                    progress=None) -> TensorDict:
     """Eq. 5's segment sets for every skill from one set of paired rollouts each, as the separability rounds
     make them: ``[C, W, 2V]`` anchors / positives / negatives under ``("segments", ...)``.
 
@@ -550,14 +590,26 @@ def paired_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tensor], En
     when given: rows ``j`` and ``V + j`` share them) and roll ``length`` steps
     under ``z``; ``transform`` (a :class:`~mist_torchrl.exploration.SeparabilityRewardTransform`, its
     ``segment_length`` and ``window``) cuts the ``W`` segments and pairs them. ``C x 2V x length`` env steps,
-    whatever the number of factors; the rollouts are appended to ``data`` (each row one trajectory)."""
+    whatever the number of factors; the rollouts are appended to ``data`` (each row one trajectory).
+
+    ``heldout=True`` (``num_envs`` a multiple of 4, at least 8): the first and the second half of the envs get the
+    same paired reset of ``V = num_envs / 4`` values, so each skill has two rollout sets at the same values:
+    ``[C, 2, W, 2V]`` (for :func:`score_skills` with ``split="heldout"``)."""
     n = env.batch_size[0]
+    if heldout and (n < 8 or n % 4):
+        raise ValueError(f"heldout paired segments need a multiple of 4 envs, at least 8 (two paired sets of "
+                         f">= 2 values), got {n}")
+    rows = n // 2 if heldout else n
     sets = []
     for z in skills:
-        reset = (paired_reset(env, factors, generator) if ranges is None
-                 else paired_intervention_reset(n, factor_names, factors, ranges, generator))
+        reset = (paired_reset(env, factors, generator, num_envs=rows) if ranges is None
+                 else paired_intervention_reset(rows, factor_names, factors, ranges, generator))
+        if heldout:
+            reset = torch.cat([reset, reset])
         roll = rollout_policy(skill_env(z.unsqueeze(0)), policy, length, reset)
-        sets.append(transform.segments(roll).cpu())
+        cut = (torch.stack([transform.segments(roll[:rows]), transform.segments(roll[rows:])]) if heldout
+               else transform.segments(roll))
+        sets.append(cut.cpu())
         _store(data, roll, keep, progress)
     return torch.stack(sets)
 
@@ -673,15 +725,16 @@ def resolve_scoring_encoder(scoring_encoder: str, *, scoring: str, separability_
     return "library" if separability_weight > 0 and scoring == "joint" else "fresh"
 
 
-def paired_reset(env: EnvBase, factors: Sequence[str], generator: torch.Generator | None = None) -> TensorDict:
+def paired_reset(env: EnvBase, factors: Sequence[str], generator: torch.Generator | None = None, *,
+                 num_envs: int | None = None) -> TensorDict:
     """The paired intervention reset of ``env`` (batched, even ``num_envs >= 4``: rows ``j`` and ``V + j`` share
     their values) that :func:`paired_segments` and the separability rounds roll out from: the factored POMDP's
     ``factors`` drawn in their ``init`` ranges (:func:`paired_intervention_reset`), or the base env's own
     ``paired_intervention(num_envs, generator)`` when it has one (the RoboSuite probing scene,
     :class:`~mist_torchrl.envs.robosuite.ProbeSceneEnv`: one variant per pair, among those that change
-    ``factors``)."""
+    ``factors``). ``num_envs``: a reset of that many rows (default: ``env``'s batch)."""
     base = getattr(env, "base_env", env)
-    n = env.batch_size[0]
+    n = env.batch_size[0] if num_envs is None else num_envs
     if hasattr(base, "paired_intervention"):
         return base.paired_intervention(n, generator, factors=factors)
     if not hasattr(base, "spec_"):
@@ -773,19 +826,24 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
                  keep_skills: int = 1, encoder_dim: int = 32, encoder_hidden: int = 256, encoder_updates: int = 200,
                  encoder_lr: float = 1e-3, seed: int = 0, frames_per_batch: int, keep: Sequence | None = None,
                  scoring: str = "per_factor", scoring_encoder: str = "fresh", segment_window: int | None = None,
-                 progress=None) -> dict:
+                 scoring_split: str = "in_sample", progress=None) -> dict:
     """MIST's probing phase on a trained skill ``library`` (``env``: the factored POMDP, batched, even
     ``num_envs >= 4``; or the RoboSuite probing scene with ``scoring="joint"``): ``candidates`` skills from the
     prior, rolled out from interventions on ``factors``
     (``scoring="per_factor"``: :func:`intervention_segments`, one segment at ``segment_at``; ``"joint"``:
     :func:`paired_segments`, the segments of the last ``segment_window`` steps; stored in ``data``), scored
     by segment separability (:func:`score_skills`; ``scoring_encoder="library"``: the library's own encoder,
-    fine-tuned), then ``frames`` more env steps under the best ``keep_skills`` of them (stored in ``data``).
+    fine-tuned; ``scoring_split``: on the segments the encoder trained on, or on held-out rollout pairs), then ``frames`` more env steps under the best ``keep_skills`` of them (stored in ``data``).
 
     Returns ``{"skills": [keep_skills, d_z], "scores": [candidates], "order": [candidates] (best first),
     "separability": {...}, "scoring_batches": the batches of ``data`` the scoring rollouts added}``."""
     check_choice("scoring", scoring, SCORINGS)
     check_choice("scoring_encoder", scoring_encoder, SCORING_ENCODERS)
+    check_choice("scoring_split", scoring_split, SCORING_SPLITS)
+    if scoring_split == "heldout" and (scoring != "joint" or env.batch_size[0] < 8 or env.batch_size[0] % 4):
+        raise ValueError(f"scoring_split='heldout' needs scoring='joint' and a multiple of 4 envs, at least 8 (two "
+                         f"paired rollout sets at the same values), got scoring={scoring!r} with "
+                         f"{env.batch_size[0]} envs; use scoring_split='in_sample'")
     if scoring_encoder == "library" and library.separability_weight <= 0:
         raise ValueError("scoring_encoder='library' needs a library with separability_weight > 0 (its encoder)")
     pool = prior_skills(candidates, library.skill_dim, seed)
@@ -811,11 +869,11 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
         segments = paired_segments(env, library.actor, skill_env, pool, factors, length=rollout_length,
                                    transform=transform,
                                    generator=torch.Generator().manual_seed(seed + 1), data=data, keep=keep,
-                                   progress=progress)
+                                   heldout=scoring_split == "heldout", progress=progress)
     scored = len(data.batches) - before
     own = {"encoder": library.encoder, "optimizer": library.encoder_optimizer} if scoring_encoder == "library" else {}
     scores, sep = score_skills(segments, encoder_dim=encoder_dim, hidden=encoder_hidden, updates=encoder_updates,
-                               lr=encoder_lr, seed=seed, **own)
+                               lr=encoder_lr, seed=seed, split=scoring_split, **own)
     order = torch.argsort(scores)
     skills = pool[order[:keep_skills]]
     collect(library.make_env(env, skills), library.actor, frames, frames_per_batch=frames_per_batch, data=data,

@@ -41,4 +41,4 @@ probe:
   steps: 50
   fit_steps: 200
 coverage:
-  episodes: 4
+  episodes: 16  # the skill stats' rollouts too: 4 gave DIAYN accuracies that swing by +-0.1
