@@ -25,9 +25,10 @@ Methods (``METHODS``):
   count against the budget and are stored in the dataset.
 
 Departures still to close (issue 11): the skill policy, discriminator and phi read the raw observation
-(concatenated with the skill for the policy), not the frozen world model's latent; the separability
-loss scores skills but does not update the skill policy; Plan2Explore's ensemble reads the raw observation
-and predicts the next one (not the world model's ``[state, belief]``).
+(concatenated with the skill for the policy), not the frozen world model's latent; the separability loss
+updates the skill policy only when asked (``SkillLibrary(separability_weight > 0)``: paired intervention rounds
+whose Eq. 5 score joins the skill reward); Plan2Explore's ensemble reads the raw observation and predicts the
+next one (not the world model's ``[state, belief]``).
 
 Probing: fresh rollouts under uniform random actions from random factor configurations (the env's own
 reset draw, or every factor uniform on ``[-1, 1]``: the probing scaffolds ``probe_mass`` / ``probe_switch``
