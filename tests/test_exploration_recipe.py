@@ -126,8 +126,8 @@ def _compose(*overrides):
         return compose("config", overrides=["device=cpu", *overrides])  # the default sizes (debug fixes the lengths)
 
 
-@pytest.mark.parametrize(("weight", "encoder"), [(0.0, "fresh"), (1.0, "library")])
-def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weight, encoder):
+@pytest.mark.parametrize(("weight", "encoder", "split"), [(0.0, "fresh", "in_sample"), (1.0, "library", "heldout")])
+def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weight, encoder, split):
     """exploration.method=mist with the default keys (rollout_length / segment_window auto, scoring joint,
     scoring_encoder auto) on probe_mass: explore_phase hands probing.explore the lengths derived from the reveal
     horizon (h = 42, k = 8: rollout 2h + k = 92, window the segments after h = 48), as the probing table does."""
@@ -137,7 +137,7 @@ def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weig
     from mist_torchrl.exploration import probing
 
     cfg = _compose("env.task=probe_mass", "exploration.method=mist", "exploration.fraction=0.3",
-                   f"exploration.mist.separability_weight={weight}")
+                   f"exploration.mist.separability_weight={weight}", f"exploration.mist.scoring_split={split}")
     validate_config(cfg)  # the joint scoring rollouts (3 x 8 envs x 92 steps) fit mist's share of the phase
     seen = {}
 
@@ -154,9 +154,9 @@ def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weig
     mist = seen["mist"]
     assert seen["method"] == "mist" and mist["factors"] == ["agent_x", "lift", "mass_a", "mass_b"]
     assert (mist["rollout_length"], mist["segment_window"], mist["segment_length"]) == (92, 48, 8)
-    assert mist["scoring"] == "joint" and mist["scoring_encoder"] == encoder
+    assert mist["scoring"] == "joint" and mist["scoring_encoder"] == encoder and mist["scoring_split"] == split
     assert stats["resolved"] == {"rollout_length": 92, "segment_window": 48, "reveal_horizon": 42,
-                                 "scoring": "joint", "scoring_encoder": encoder}
+                                 "scoring": "joint", "scoring_encoder": encoder, "scoring_split": split}
     library = seen["library"]
     assert library.separability_weight == weight
     if weight > 0:  # the library's separability rounds cut the same window (mist_probing refuses a mismatch)
