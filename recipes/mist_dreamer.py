@@ -95,7 +95,9 @@ def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
         mist = {"probing_fraction": m.probing_fraction, "candidates": m.candidates, "keep_skills": m.keep,
                 "factors": mist_probe_factors(cfg, env.base_env.spec_), "rollout_length": lengths["rollout_length"],
                 "segment_length": m.segment_length, "segment_window": lengths["segment_window"],
-                "scoring": m.scoring, "encoder_updates": m.encoder_updates, "scoring_split": m.scoring_split,
+                "scoring": m.scoring, "encoder_updates": m.encoder_updates,
+                "scoring_split": probing.resolve_scoring_split(m.scoring_split, scoring=m.scoring,
+                                                               num_envs=env.batch_size[0]),
                 "scoring_encoder": probing.resolve_scoring_encoder(m.scoring_encoder, scoring=m.scoring,
                                                                    separability_weight=m.separability_weight)}
     t0 = time.perf_counter()

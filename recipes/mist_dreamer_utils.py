@@ -304,8 +304,8 @@ def validate_exploration(cfg: DictConfig) -> None:
          f"valid choices: {', '.join(probing.SCORINGS)}")
     need(m.scoring_encoder in ("auto", *probing.SCORING_ENCODERS), "exploration.mist.scoring_encoder",
          m.scoring_encoder, f"valid choices: auto, {', '.join(probing.SCORING_ENCODERS)}")
-    need(m.scoring_split in probing.SCORING_SPLITS, "exploration.mist.scoring_split", m.scoring_split,
-         f"valid choices: {', '.join(probing.SCORING_SPLITS)}")
+    need(m.scoring_split in ("auto", *probing.SCORING_SPLITS), "exploration.mist.scoring_split", m.scoring_split,
+         f"valid choices: auto, {', '.join(probing.SCORING_SPLITS)}")
     if m.scoring_split == "heldout":
         need(m.scoring == "joint", "exploration.mist.scoring_split", "heldout", "needs exploration.mist.scoring=joint")
         need(c.num_envs >= 8 and c.num_envs % 4 == 0, "collector.num_envs", c.num_envs,

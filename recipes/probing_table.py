@@ -150,6 +150,12 @@ def scoring_encoder(cfg: DictConfig) -> str:
                                            separability_weight=m.separability_weight)
 
 
+def scoring_split(cfg: DictConfig) -> str:
+    """``mist.scoring_split`` with ``auto`` resolved (:func:`~mist_torchrl.exploration.probing.resolve_scoring_split`:
+    ``heldout`` where the scoring is joint and ``budget.num_envs`` a multiple of 4, at least 8)."""
+    return probing.resolve_scoring_split(cfg.mist.scoring_split, scoring=cfg.mist.scoring, num_envs=cfg.budget.num_envs)
+
+
 def budget_split(cfg: DictConfig, spec) -> dict[str, int]:
     """Env steps of mist's phases: ``library`` (skill training), ``scoring`` (intervention rollouts) and
     ``probing`` (the kept skills), summing to ``budget.frames``."""
@@ -254,8 +260,8 @@ def validate_probing_config(cfg: DictConfig) -> None:
          f"valid choices: {', '.join(probing.SCORINGS)}")
     need(cfg.mist.scoring_encoder in ("auto", *probing.SCORING_ENCODERS), "mist.scoring_encoder",
          cfg.mist.scoring_encoder, f"valid choices: auto, {', '.join(probing.SCORING_ENCODERS)}")
-    need(cfg.mist.scoring_split in probing.SCORING_SPLITS, "mist.scoring_split", cfg.mist.scoring_split,
-         f"valid choices: {', '.join(probing.SCORING_SPLITS)}")
+    need(cfg.mist.scoring_split in ("auto", *probing.SCORING_SPLITS), "mist.scoring_split", cfg.mist.scoring_split,
+         f"valid choices: auto, {', '.join(probing.SCORING_SPLITS)}")
     if cfg.mist.scoring_split == "heldout":
         need(cfg.mist.scoring == "joint", "mist.scoring_split", "heldout", "needs mist.scoring=joint")
         need(cfg.budget.num_envs >= 8 and cfg.budget.num_envs % 4 == 0, "budget.num_envs", cfg.budget.num_envs,
@@ -446,7 +452,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                 encoder_hidden=m.encoder_hidden, encoder_updates=m.encoder_updates, encoder_lr=m.encoder_lr,
                 seed=cfg.seed, frames_per_batch=b.frames_per_batch, keep=keep, scoring=m.scoring,
                 scoring_encoder=scoring_encoder(cfg), segment_window=lengths["segment_window"],
-                scoring_split=m.scoring_split, progress=pbar)
+                scoring_split=scoring_split(cfg), progress=pbar)
             skills, scores, order, sep = phase["skills"], phase["scores"], phase["order"], phase["separability"]
             scored = len(first_data.batches) + phase["scoring_batches"]
             for part, batches in (("scoring", data.batches[len(first_data.batches):scored]),
@@ -456,7 +462,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                                                                                    probing.ExplorationData(batches))
             stats.update(sep, candidate_scores=[round(float(x), 4) for x in scores],
                          kept=[int(i) for i in order[:m.keep]], phase_frames=split, lengths=lengths,
-                         scoring=m.scoring, scoring_encoder=scoring_encoder(cfg), scoring_split=m.scoring_split)
+                         scoring=m.scoring, scoring_encoder=scoring_encoder(cfg), scoring_split=scoring_split(cfg))
         pbar.close()
         if data.frames != b.frames:
             raise RuntimeError(f"{method} collected {data.frames} env steps, not budget.frames={b.frames}")

@@ -92,7 +92,7 @@ def test_none_leaves_the_run_unchanged(tmp_path, plain):
         ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring=both",
          "exploration.mist.scoring='both' is out of range: valid choices: per_factor, joint"),
         ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring_split=folds",
-         "exploration.mist.scoring_split='folds' is out of range: valid choices: heldout, in_sample"),
+         "exploration.mist.scoring_split='folds' is out of range: valid choices: auto, heldout, in_sample"),
         ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring_split=heldout",
          "collector.num_envs=4 is out of range: exploration.mist.scoring_split=heldout needs a multiple of 4"),
         ("exploration.method=mist exploration.fraction=0.5 exploration.mist.scoring_encoder=mine",
@@ -126,8 +126,9 @@ def _compose(*overrides):
         return compose("config", overrides=["device=cpu", *overrides])  # the default sizes (debug fixes the lengths)
 
 
-@pytest.mark.parametrize(("weight", "encoder", "split"), [(0.0, "fresh", "in_sample"), (1.0, "library", "heldout")])
-def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weight, encoder, split):
+@pytest.mark.parametrize(("weight", "encoder", "given", "split"), [(0.0, "fresh", "auto", "heldout"),
+                                                                  (1.0, "library", "in_sample", "in_sample")])
+def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weight, encoder, given, split):
     """exploration.method=mist with the default keys (rollout_length / segment_window auto, scoring joint,
     scoring_encoder auto) on probe_mass: explore_phase hands probing.explore the lengths derived from the reveal
     horizon (h = 42, k = 8: rollout 2h + k = 92, window the segments after h = 48), as the probing table does."""
@@ -137,7 +138,7 @@ def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weig
     from mist_torchrl.exploration import probing
 
     cfg = _compose("env.task=probe_mass", "exploration.method=mist", "exploration.fraction=0.3",
-                   f"exploration.mist.separability_weight={weight}", f"exploration.mist.scoring_split={split}")
+                   f"exploration.mist.separability_weight={weight}", f"exploration.mist.scoring_split={given}")
     validate_config(cfg)  # the joint scoring rollouts (3 x 8 envs x 92 steps) fit mist's share of the phase
     seen = {}
 

@@ -50,6 +50,7 @@ def test_debug_table_has_every_method_and_factor(debug_table):
     mist = table["skill_stats"]["mist"]
     assert sum(mist["phase_frames"].values()) == 2400 and len(mist["candidate_scores"]) == 2
     assert mist["kept"] == [min(range(2), key=lambda i: mist["candidate_scores"][i])]  # lowest L_cl is kept
+    assert mist["scoring_split"] == "in_sample"  # auto on the debug preset's 4 envs
     for method in ("diayn", "metra", "mist"):
         assert table["skill_stats"][method]["coverage"] > 0
 
@@ -84,7 +85,8 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
     ("mist.scoring_encoder=library", "mist.scoring_encoder='library' is out of range: needs "
                                      "mist.separability_weight > 0"),
     ("mist.scoring_encoder=own", "mist.scoring_encoder='own' is out of range: valid choices: auto, fresh, library"),
-    ("mist.scoring_split=crossfit", "mist.scoring_split='crossfit' is out of range: valid choices: heldout, in_sample"),
+    ("mist.scoring_split=crossfit", "mist.scoring_split='crossfit' is out of range: valid choices: auto, heldout, "
+                                     "in_sample"),
     ("mist.scoring_split=heldout", "budget.num_envs=4 is out of range: mist.scoring_split=heldout needs a multiple of 4"),
     ("mist.scoring_split=heldout mist.scoring=per_factor", "mist.scoring_split='heldout' is out of range: needs "
                                                            "mist.scoring=joint"),
@@ -303,11 +305,10 @@ def test_a_methods_row_does_not_depend_on_the_methods_before_it(debug_table, tmp
 
 
 def test_debug_mist_scores_its_candidates_on_heldout_rollouts(tmp_path):
-    """``mist.scoring_split=heldout``: each candidate rolls out two paired sets at the same values (num_envs / 4
+    """``mist.scoring_split=auto`` is ``heldout`` on 8 envs: each candidate rolls out two paired sets at the same values (num_envs / 4
     each: one negative per anchor), and is scored on the set its encoder did not train on."""
     out = tmp_path / "heldout.json"
-    proc = run(tmp_path, "preset=debug", "methods=[mist]", "budget.num_envs=8", "mist.scoring_split=heldout",
-               f"out={out}", "progress=false")
+    proc = run(tmp_path, "preset=debug", "methods=[mist]", "budget.num_envs=8", f"out={out}", "progress=false")
     assert proc.returncode == 0, proc.stderr[-3000:]
     mist = json.loads(out.read_text())["skill_stats"]["mist"]
     assert mist["scoring_split"] == "heldout" and mist["infonce_identical"] == pytest.approx(math.log(2))

@@ -237,3 +237,14 @@ def test_heldout_scoring_checks_its_input_and_leaves_the_given_encoder_alone():
     before = [p.detach().clone() for p in encoder.parameters()]
     scores, _ = probing.score_skills(segments, updates=3, encoder=encoder, split="heldout")
     assert scores.shape == (1,) and all(torch.equal(a, b) for a, b in zip(before, encoder.parameters()))
+
+
+def test_scoring_split_auto_is_heldout_where_it_can_run():
+    resolve = probing.resolve_scoring_split
+    assert resolve("auto", scoring="joint", num_envs=8) == "heldout"
+    assert resolve("auto", scoring="joint", num_envs=16) == "heldout"
+    for scoring, n in (("joint", 4), ("joint", 6), ("joint", 10), ("per_factor", 8)):
+        assert resolve("auto", scoring=scoring, num_envs=n) == "in_sample"
+    assert resolve("in_sample", scoring="joint", num_envs=8) == "in_sample"
+    with pytest.raises(ValueError, match="scoring_split"):
+        resolve("both", scoring="joint", num_envs=8)

@@ -92,7 +92,7 @@ exploration:            # a probing phase before DreamerV3's own collection (pap
     scoring: joint      # joint: one paired rollout set per candidate, every factor intervened, the window's segments
                         # | per_factor: one set per candidate and factor, one segment at the rollout's end
     scoring_encoder: auto # auto: the library's encoder when separability_weight > 0 (and joint), else fresh | fresh | library
-    scoring_split: in_sample  # in_sample | heldout (as recipes/config/probing: joint scoring, num_envs a multiple of 4 >= 8)
+    scoring_split: auto   # auto (heldout where it can run) | heldout | in_sample (as recipes/config/probing)
     encoder_updates: 200
     separability_weight: 0.0  # > 0: w x segment separability (paired intervention rounds) in the skill SAC reward
   plan2explore:

@@ -50,9 +50,9 @@ mist:
   scoring: joint        # joint: one paired rollout set per candidate, every factor intervened, the window's segments
                         # | per_factor: one set per candidate and factor, one segment (segment_at)
   scoring_encoder: auto # auto: the library's encoder when separability_weight > 0 (and joint), else fresh | fresh | library
-  scoring_split: in_sample  # in_sample: score the segments the encoder trained on | heldout: two rollout sets per
-                        # candidate at the same values (num_envs / 4 each), fit on one and score the other, both ways
-                        # (joint scoring, budget.num_envs a multiple of 4 >= 8)
+  scoring_split: auto   # heldout: two rollout sets per candidate at the same values (num_envs / 4 each), an encoder
+                        # fit on each scores the other (joint scoring, budget.num_envs a multiple of 4 >= 8) |
+                        # in_sample: score the segments the encoder trained on | auto: heldout where it can run
   encoder_dim: 32
   encoder_hidden: 256
   encoder_updates: 200

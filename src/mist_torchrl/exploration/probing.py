@@ -107,6 +107,7 @@ __all__ = [
     "SCORINGS",
     "SCORING_ENCODERS",
     "SCORING_SPLITS",
+    "resolve_scoring_split",
     "train_world_model",
     "uniform_factor_reset",
 ]
@@ -713,6 +714,17 @@ def resolve_mist_lengths(env, *, factors: Sequence[str], segment_length: int, ro
     else:
         window = None if segment_window is None else check_int("segment_window", segment_window)
     return {"rollout_length": length, "segment_window": window, "reveal_horizon": horizon}
+
+
+def resolve_scoring_split(scoring_split: str, *, scoring: str, num_envs: int) -> str:
+    """mist's ``scoring_split`` with ``"auto"`` resolved: ``"heldout"`` where it can run (``scoring="joint"`` and
+    ``num_envs`` a multiple of 4, at least 8: two paired rollout sets of ``num_envs / 4`` values), else
+    ``"in_sample"``; an explicit choice is returned as it is."""
+    check_choice("scoring_split", scoring_split, ("auto", *SCORING_SPLITS))
+    check_choice("scoring", scoring, SCORINGS)
+    if scoring_split != "auto":
+        return scoring_split
+    return "heldout" if scoring == "joint" and num_envs >= 8 and num_envs % 4 == 0 else "in_sample"
 
 
 def resolve_scoring_encoder(scoring_encoder: str, *, scoring: str, separability_weight: float) -> str:
