@@ -311,12 +311,75 @@ def test_pixels_debug_smoke(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known: on CPU (torch 2.13) the compiled step ends the debug run at 3.26 "
-                   "reconstruction loss against 1.02 eager (RESULTS.md, 'Compiled update'); cause not found")
+def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches():
+    """The recipe's learner step with optim.compile=true (CheckedOptimizationStepper(compile_train_step=True) after
+    compile_workarounds, about 3 minutes of compilation on CPU) takes the eager step's losses, gradients and weights
+    on the same batches, every parameter with a gradient of its own (before inplace_buffers=False, the encoder's and
+    the posterior's MLP biases shared one gradient buffer and the posterior's gradients were off by 100-250%)."""
+    import torch._inductor.config as inductor_config
+    from hydra import compose, initialize_config_dir
+    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer
+
+    from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=["preset=debug", "device=cpu"])
+    B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
+    env = build_env(cfg, num_envs=B, seed=0)
+    batches = [env.rollout(T) for _ in range(5)]
+    cpu = torch.device("cpu")
+
+    def agent(compiled):
+        torch.manual_seed(0)
+        parts = build_agent(cfg, env, cpu)
+        stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
+                                             compile_train_step=compiled, cudagraph=False)
+        return parts, stepper
+
+    def sample(parts, batch):
+        batch = batch.clone()
+        batch.update(parts.sample_template(B, T, cpu))
+        return batch
+
+    compile_workarounds()
+    with inductor_config.patch(fallback_random=True):  # inductor draws eager's random numbers
+        (eager, eager_stepper), (compiled, compiled_stepper) = agent(False), agent(True)
+        compiled_stepper.warmup(sample(compiled, batches[0]))  # restores RNG and buffers; the weights do not move
+        for i, batch in enumerate(batches[1:]):
+            runs = []
+            for parts, stepper in ((eager, eager_stepper), (compiled, compiled_stepper)):
+                parts.loss.structure_loss.set_progress(0.3 + 0.1 * i)
+                before = {k: p.detach().clone() for k, p in parts.loss.named_parameters()}
+                torch.manual_seed(100 + i)
+                losses = stepper.step(None, sample(parts, batch))
+                named = dict(parts.loss.named_parameters())
+                runs.append((losses, {k: p.grad.clone() for k, p in named.items()},
+                             {k: p.detach() - before[k] for k, p in named.items()}, named))
+            (e_loss, e_grad, e_step, e_param), (c_loss, c_grad, c_step, c_param) = runs
+            for key in (k for k in e_loss.keys() if isinstance(k, str) and k.startswith("loss_")):
+                assert torch.allclose(c_loss[key], e_loss[key], rtol=1e-4, atol=1e-6), (i, key, c_loss[key], e_loss[key])
+            storages = [g.untyped_storage().data_ptr() for g in c_grad.values()]
+            assert len(set(storages)) == len(storages)
+
+            def relative(got, want):
+                return {k: ((got[k] - w).norm() / (w.norm() + 1e-8)).item() for k, w in want.items()}
+
+            grads, steps = relative(c_grad, e_grad), relative(c_step, e_step)
+            values = {k: (c_param[k] - p).abs().max().item() for k, p in e_param.items()}
+            top = {name: sorted(d.items(), key=lambda kv: -kv[1])[:3] for name, d in
+                   (("grad", grads), ("step", steps), ("value", values))}
+            print(f"update {i}:", top, {k: e_grad[k].norm().item() for k, _ in top["step"]})
+            # The gradient of a parameter whose gradient is float noise (MINE's last bias, |g| ~ 1e-7) is left out.
+            assert not {k: v for k, v in grads.items() if v > 1e-3 and e_grad[k].norm() > 1e-5}, (i, grads)
+            assert not {k: v for k, v in steps.items() if v > 0.05}, (i, steps)
+            assert max(values.values()) < 1e-3, (i, values)
+    env.close()
+
+
+@pytest.mark.slow
 def test_compiled_learner_step_trains_like_the_eager_one(tmp_path):
     """optim.compile=true (several minutes of compilation on CPU): the same number of updates as the eager run,
-    finite losses, and a world model that learned as much (reconstruction loss within 20% of the eager run's).
-    Strict xfail: when the compiled step starts learning like the eager one, this fails and the note goes."""
+    finite losses, and a world model that learned as much (reconstruction loss within 20% of the eager run's)."""
     runs = {}
     for flag in ("false", "true"):
         out = tmp_path / f"{flag}.json"

@@ -42,12 +42,21 @@ def write_json(path: str | Path, payload: dict) -> None:
 
 
 def compile_workarounds() -> None:
-    """What ``torch.compile`` of the DreamerV3 learner step needs on this torch (2.13): inductor's pattern
-    matcher fails on the RSSM's slicing (``BackendCompilerFailed: Not all inputs to pattern found in
-    match.kwargs ... slice_shape``), so it is turned off for the process."""
+    """What ``torch.compile`` of the DreamerV3 learner step needs on this torch (2.13), set for the process:
+
+    - inductor's pattern matcher fails on the RSSM's slicing (``BackendCompilerFailed: Not all inputs to
+      pattern found in match.kwargs ... slice_shape``): ``pattern_matcher = False``.
+    - inductor's in-place buffer reuse (``inplace_buffers``) computes wrong world-model gradients. In the
+      compiled backward, the encoder's and the posterior's MLP biases and norm weights come out as one
+      buffer per pair (the two ``.grad`` tensors then share storage), and the posterior's other
+      gradients are wrong too (relative error 1-2.5 against eager). The forward losses are right. Eager,
+      ``aot_eager`` and ``aot_eager_decomp_partition`` give the eager gradients, and so does inductor with
+      ``inplace_buffers = False``, so it is turned off (tests/test_recipe.py checks the compiled step
+      against the eager one on the same batches)."""
     import torch._inductor.config as inductor_config
 
     inductor_config.pattern_matcher = False
+    inductor_config.inplace_buffers = False
 
 
 class NonFiniteLossError(RuntimeError):
