@@ -228,10 +228,12 @@ ROBOSUITE_TINY = ("preset=debug", "env=robosuite", "env.task=probe", "env.horizo
 @pytest.mark.robosuite
 def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
     """``env=robosuite env.task=probe``: the table in the paper's columns, ``Size`` undefined (the cubes never
-    change size), the average over the paper's six columns, the per-factor R^2 kept in the JSON."""
+    change size), the average over the paper's six columns, the per-factor R^2 kept in the JSON; mist scores its
+    candidates on held-out paired sets of the scene's variants."""
     pytest.importorskip("robosuite")
     out = tmp_path / "table.json"
-    proc = run(tmp_path, *ROBOSUITE_TINY, "methods=[random,mist]", "budget.frames=800", "world_model.updates=10",
+    proc = run(tmp_path, *ROBOSUITE_TINY, "methods=[random,mist]", "budget.frames=800", "budget.num_envs=8",
+               "world_model.updates=10",
                "probe.episodes=4", "probe.envs=2", "coverage.episodes=2", "obs_norm.episodes=2", f"out={out}",
                "progress=false")
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -250,6 +252,8 @@ def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
         assert f"| {method} |" in proc.stdout
     mist = table["skill_stats"]["mist"]
     assert mist["scoring"] == "joint" and mist["lengths"]["reveal_horizon"] is None
+    assert mist["scoring_split"] == "heldout"  # auto on 8 envs, as preset=robosuite_small: 2 variants per set
+    assert mist["infonce_identical"] == pytest.approx(math.log(2))
     assert sum(mist["phase_frames"].values()) == 800 and mist["coverage"] > 0
 
 
