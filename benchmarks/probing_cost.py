@@ -138,7 +138,9 @@ def main() -> None:
                 rollout_length=lengths["rollout_length"], segment_length=m.segment_length, segment_at=m.segment_at,
                 keep_skills=m.keep, encoder_dim=m.encoder_dim, encoder_hidden=m.encoder_hidden,
                 encoder_updates=m.encoder_updates, encoder_lr=m.encoder_lr, frames_per_batch=b.frames_per_batch,
-                keep=keep, scoring=m.scoring, scoring_encoder=encoder, segment_window=lengths["segment_window"])
+                keep=keep, scoring=m.scoring, scoring_encoder=encoder, segment_window=lengths["segment_window"],
+                scoring_split=probing.resolve_scoring_split(m.scoring_split, scoring=m.scoring,
+                                                            num_envs=env.batch_size[0]))
             return {"seconds": time.perf_counter() - start, "frames": data.frames,
                     "update_s": score_time.seconds - encoder_before, "updates": 0}
         library, timed = libraries[name], TimedUpdates(libraries[name])
