@@ -37,10 +37,11 @@ def test_probing_phase_fills_the_replay_buffer_and_trains_to_the_end(tmp_path, p
     assert result["final_losses"] and all(torch.isfinite(torch.tensor(v)) for v in result["final_losses"].values())
     if method in ("metra", "mist"):
         assert result["probing_stats"]["updates"] > 0  # the skill library trained during the phase
-    if method == "mist":  # preset=debug: rollout_length 16 (segment_length 4); default spec: nothing hidden, h = 0
+    if method == "mist":  # preset=debug: rollout_length 16 (segment_length 4); default spec: nothing hidden, h = 0;
+        # scoring_split auto is in_sample on the debug preset's 4 envs (heldout needs a multiple of 4, at least 8)
         assert result["probing_stats"]["resolved"] == {"rollout_length": 16, "segment_window": 16,
                                                        "reveal_horizon": 0, "scoring": "joint",
-                                                       "scoring_encoder": "fresh"}
+                                                       "scoring_encoder": "fresh", "scoring_split": "in_sample"}
         assert result["probing_stats"]["scoring"] == 2 * NUM_ENVS * 16  # joint: one paired set per candidate
     # The stored buffer (its storage is [time, num_envs]: each env's row written along time): the probing steps
     # first in every row, their trajectories never joined to a later one (every probing id below every later id).
