@@ -1,0 +1,103 @@
+"""Does ``optim.compile=true`` pay? Compile time, compiled and eager update time, and the break-even update count.
+
+Builds the recipe's learner step twice from the same seed at the same sizes (the recipe's default preset
+unless overridden): once eager, once compiled (``CheckedOptimizationStepper(compile_train_step=True)``
+after ``compile_workarounds``, as ``mist_dreamer.py`` does with ``optim.compile=true``). ``compile_s`` is
+the wall time of the compiled stepper's ``warmup`` (where torch.compile traces and builds its kernels)
+plus its first update; the two steppers are then stepped interleaved on the same sample, ``--repeats``
+each after 3 warm-up updates. Prints one JSON line with the medians ``eager_s`` and ``compiled_s``, their
+ratio, ``break_even_updates = compile_s / (eager_s - compiled_s)`` (null when compiling does not make an
+update faster), the update count of a run of the preset's length (``run_updates``, as the recipe's
+schedule gives it) and ``net_s``, what compiling saves on such a run (negative: it costs), with the sizes.
+
+    python benchmarks/compile_cost.py [--repeats 20] [overrides ...]
+    python benchmarks/compile_cost.py replay_buffer.seq_len=64 networks.hidden_dim=128 networks.rnn_hidden_dim=128 \
+        networks.obs_embed_dim=128 networks.num_categoricals=16      # a larger model
+"""
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+
+from hydra import compose, initialize_config_dir
+from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer
+from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3UpdateRatio
+
+from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
+
+
+def make(cfg, env, batch, compiled):
+    torch.manual_seed(0)
+    parts = build_agent(cfg, env, torch.device("cpu"))
+    stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
+                                         compile_train_step=compiled, cudagraph=False)
+    parts.loss.structure_loss.set_progress(0.5)  # every structure term active
+    sample = batch.clone()
+    sample.update(parts.sample_template(*batch.shape))
+    return stepper, sample
+
+
+def run_updates(cfg) -> int:
+    """The learner updates of a plain ``mist_dreamer.py`` run of ``cfg``'s length: the recipe's schedule
+    (TorchRL's ``DreamerV3UpdateRatio`` at ``optim.train_ratio``) called after every collector batch from the
+    warm-up frames on."""
+    B, T, c = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len, cfg.collector
+    schedule = DreamerV3UpdateRatio(cfg.optim.train_ratio / (B * T))
+    warmup = max(c.init_random_frames, B * T, T * c.num_envs)
+    frames = range(c.frames_per_batch, c.total_frames + 1, c.frames_per_batch)
+    return sum(schedule(f) for f in frames if f >= warmup)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. networks.hidden_dim=128")
+    args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats must be at least 1, got {args.repeats}")
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=[*args.overrides, "optim.compile=false"])
+    B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
+    env = build_env(cfg, num_envs=B, seed=0)
+    batch = env.rollout(T)
+    env.close()
+    compile_workarounds()
+    eager = make(cfg, env, batch, compiled=False)
+    compiled = make(cfg, env, batch, compiled=True)
+    start = time.perf_counter()
+    compiled[0].warmup(compiled[1].clone())
+    compiled[0].step(None, compiled[1].clone())
+    compile_s = time.perf_counter() - start
+    times = {"eager": [], "compiled": []}
+    for i in range(args.repeats + 3):
+        for name, (stepper, sample) in (("eager", eager), ("compiled", compiled)):
+            start = time.perf_counter()
+            stepper.step(None, sample.clone())
+            if i >= 3:
+                times[name].append(time.perf_counter() - start)
+    eager_s, compiled_s = (statistics.median(times[k]) for k in ("eager", "compiled"))
+    compile_overhead = compile_s - compiled_s  # the first update would have cost compiled_s anyway
+    saving = eager_s - compiled_s
+    updates = run_updates(cfg)
+    n = cfg.networks
+    print(json.dumps({
+        "benchmark": "compile_cost", "batch": B, "seq_len": T, "imagination_horizon": cfg.loss.imagination_horizon,
+        "hidden_dim": n.hidden_dim, "rnn_hidden_dim": n.rnn_hidden_dim,
+        "state_dim": n.num_categoricals * n.num_classes, "mist_enabled": cfg.mist.enabled,
+        "params": sum(p.numel() for p in eager[0].loss_module.parameters()), "repeats": args.repeats,
+        "compile_s": round(compile_s, 1), "eager_s": round(eager_s, 4), "compiled_s": round(compiled_s, 4),
+        "ratio": round(compiled_s / eager_s, 3),
+        "break_even_updates": round(compile_overhead / saving) if saving > 0 else None,
+        "run_updates": updates, "net_s": round(updates * saving - compile_overhead, 1),
+        "torch_threads": torch.get_num_threads(), "torch": torch.__version__}))
+
+
+if __name__ == "__main__":
+    main()
