@@ -21,6 +21,37 @@ def test_cosine_schedule_matches_paper():
     assert cosine_schedule(0.8, 0.0, 1.0, delay=0.1, until=0.6) == 1.0  # held at the end value after it
     values = [cosine_schedule(p / 20, 0.0, 2.0, delay=0.1) for p in range(21)]
     assert values == sorted(values)
+    # a tensor progress (what a compiled step reads) gives the float schedule's values, as a tensor
+    for window in ({"delay": 0.1}, {"delay": 0.1, "until": 0.6}, {"delay": 0.6, "until": 0.6}):
+        for start, end in ((0.0, 1.0), (1.0, 0.2)):
+            for p in (0.0, 0.05, 0.35, 0.6, 0.8, 1.0):
+                got = cosine_schedule(torch.tensor(p, dtype=torch.float64), start, end, **window)
+                assert isinstance(got, torch.Tensor) and got.dtype == torch.float64
+                assert got.item() == pytest.approx(cosine_schedule(p, start, end, **window), abs=1e-12)
+
+
+def test_structure_loss_compiles_once_for_every_progress():
+    """Inside torch.compile the MI and sparsity weights are tensors of the progress buffer: moving the progress
+    (the recipe does it every update) recompiles nothing. With float weights every new progress value failed a
+    guard (``sparsity_weight == 0.41...``) and recompiled, up to dynamo's recompile limit."""
+    torch._dynamo.reset()
+    structure = MistStructure(state_dim=3, belief_dim=3, action_dim=1, hidden_dim=16, mine_hidden=16)
+    loss = MistStructureLoss(structure, mi_weight_end=0.1, sparsity_end=1.0, schedule_start=0.1, schedule_end=0.9)
+    batch = _synthetic(32)
+    step = torch.compile(lambda td: loss(td)["loss_mist_sparsity"], backend="eager")
+    eager = {}
+    for p in (0.3, 0.3):  # the first calls flip one-time flags (the descriptor check, the progress warning)
+        loss.set_progress(p)
+        step(batch)
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        for p in (0.5, 0.7, 0.95):
+            loss.set_progress(p)
+            eager[p] = step(batch)
+    with torch.no_grad():
+        for p, compiled in eager.items():
+            loss.set_progress(p)
+            assert torch.allclose(compiled, loss(batch)["loss_mist_sparsity"], rtol=1e-6)  # the weights moved
+    assert not torch.allclose(eager[0.5], eager[0.95])
 
 
 def test_stock_torchrl_dreamer_plus_mist_loss_in_a_few_lines():

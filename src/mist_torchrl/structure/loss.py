@@ -37,18 +37,27 @@ from mist_torchrl.structure.networks import MistStructure
 __all__ = ["MistDreamerV3Loss", "MistStructureLoss", "cosine_schedule"]
 
 
-def cosine_schedule(progress: float, start: float, end: float, *, delay: float = 0.0, until: float = 1.0) -> float:
+def cosine_schedule(progress: float | torch.Tensor, start: float, end: float, *, delay: float = 0.0,
+                    until: float = 1.0) -> float | torch.Tensor:
     """Paper Eq. (mi-schedule): cosine from ``start`` to ``end`` over ``progress in [0, 1]``,
-    held at ``start`` for the first ``delay`` of training and at ``end`` after ``until``."""
-    if delay >= until:
-        return start if progress < delay else end
-    t = min(max((progress - delay) / (until - delay), 0.0), 1.0)
+    held at ``start`` for the first ``delay`` of training and at ``end`` after ``until``. A float ``progress``
+    gives a float; a tensor gives a tensor of its dtype, computed without reading it on the host."""
+    if isinstance(progress, torch.Tensor):
+        if delay >= until:
+            return torch.where(progress < delay, torch.full_like(progress, start), torch.full_like(progress, end))
+        t = ((progress - delay) / (until - delay)).clamp(0.0, 1.0)
+        cos = torch.cos(math.pi * t)
+    else:
+        if delay >= until:
+            return start if progress < delay else end
+        t = min(max((progress - delay) / (until - delay), 0.0), 1.0)
+        cos = math.cos(math.pi * t)
     if end > start:
-        return start + 0.5 * (end - start) * (1.0 - math.cos(math.pi * t))
-    return end + 0.5 * (start - end) * (1.0 + math.cos(math.pi * t))
+        return start + 0.5 * (end - start) * (1.0 - cos)
+    return end + 0.5 * (start - end) * (1.0 + cos)
 
 
-def _scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
+def _scale_grad(x: torch.Tensor, scale: float | torch.Tensor) -> torch.Tensor:
     """``x`` in the forward pass; its gradient multiplied by ``scale`` in the backward pass."""
     detached = x.detach()
     return detached + scale * (x - detached)
@@ -215,8 +224,11 @@ class MistStructureLoss(LossModule):
                            f"{sorted(map(str, tensordict.keys(True, True)))}); rename with set_keys(...)")
         return value.detach()
 
-    def weights(self) -> tuple[float, float]:
-        p = float(self.progress)
+    def weights(self) -> tuple[float, float] | tuple[torch.Tensor, torch.Tensor]:
+        """The MI and sparsity weights at the current progress: floats, or 0-dim tensors inside a compiled step.
+        A float read of the progress there would be a constant of the compiled graph, guarded, so every update
+        (the recipe moves the progress each one) would recompile until dynamo's recompile limit."""
+        p = self.progress if torch.compiler.is_compiling() else float(self.progress)
         window = dict(delay=self.schedule_start, until=self.schedule_end)
         return cosine_schedule(p, *self.mi_weights, **window), cosine_schedule(p, *self.sparsity_weights, **window)
 
@@ -268,8 +280,12 @@ class MistStructureLoss(LossModule):
             y = torch.cat([task, y], -1)
         # One MINE pass: the statistics network gets the full gradient of the DV surrogate (its
         # max over T), the mask gets it scaled by alpha_MI(t) (zero: no MI gradient on the mask).
-        mask_scale = mi_weight if s.use_mask else 0.0
-        x_in = _scale_grad(x, mask_scale) if mask_scale > 0 else x.detach()
+        if not s.use_mask:
+            x_in = x.detach()
+        elif isinstance(mi_weight, torch.Tensor):  # compiled: no branch on the weight's value (a zero scales to 0)
+            x_in = _scale_grad(x, mi_weight)
+        else:
+            x_in = _scale_grad(x, mi_weight) if mi_weight > 0 else x.detach()
         surrogate, estimate = s.mine(x_in, y)
         loss_mi = -surrogate
         out["loss_mist_mi"] = loss_mi
@@ -287,8 +303,8 @@ class MistStructureLoss(LossModule):
             mist_mi_estimate=estimate,
             mist_sufficiency=sufficiency.detach(),
             mist_active_fraction=active.mean().detach() if active.numel() else gate.new_ones(()),
-            mist_mi_weight=masked.new_tensor(mi_weight),
-            mist_sparsity_weight=masked.new_tensor(sparsity_weight),
+            mist_mi_weight=torch.as_tensor(mi_weight, dtype=masked.dtype, device=masked.device).detach(),
+            mist_sparsity_weight=torch.as_tensor(sparsity_weight, dtype=masked.dtype, device=masked.device).detach(),
         )
         return TensorDict(out, [])
 
