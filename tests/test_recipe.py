@@ -381,8 +381,14 @@ def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches():
 
 @pytest.mark.slow
 def test_compiled_learner_step_trains_like_the_eager_one(tmp_path):
-    """optim.compile=true (several minutes of compilation on CPU): the same number of updates as the eager run,
-    finite losses, and a world model that learned as much (reconstruction loss within 20% of the eager run's)."""
+    """optim.compile=true (about 11 minutes on 2 CPU cores, most of it compiling): the same number of updates as the
+    eager run, finite losses, and a world model that learned as much: the mean reconstruction loss of the last three
+    collector batches within 25% of the eager run's, and below 0.3x its own first batch's.
+
+    The compiled run draws other random numbers than the eager one, so the two are one seed apart in effect: the
+    final batch alone swings too much between seeds to compare (eager debug runs, seeds 0 / 1 / 2: 1.85 / 2.98 /
+    1.94; the mean of the last three: 2.53 / 3.03 / 2.67). Before inductor_config.inplace_buffers=False, a
+    compiled run ended at 3.26 against 1.02 eager (72f1a00, the last batch)."""
     runs = {}
     for flag in ("false", "true"):
         out = tmp_path / f"{flag}.json"
@@ -394,8 +400,11 @@ def test_compiled_learner_step_trains_like_the_eager_one(tmp_path):
     (eager, _), (compiled, _) = runs["false"], runs["true"]
     assert compiled["updates"] == eager["updates"] > 0 and compiled["frames"] == 1200
     assert math.isfinite(compiled["eval_return"])
-    reco = {flag: r["final_losses"]["loss_model_reco"] for flag, (r, _) in runs.items()}
-    assert reco["true"] < 1.2 * reco["false"], reco
+    curves = {flag: r["loss_curve"]["loss_model_reco"] for flag, (r, _) in runs.items()}
+    late = {flag: sum(curve[-3:]) / 3 for flag, curve in curves.items()}
+    assert all(len(curve) >= 4 for curve in curves.values()), curves
+    assert late["true"] < 1.25 * late["false"], curves
+    assert late["true"] < 0.3 * curves["true"][0], curves
 
 
 @pytest.mark.slow

@@ -105,10 +105,10 @@ optim:
   agc: 0.3              # adaptive gradient clip (DreamerV3Optimizer)
   foreach: true         # true: mist_torchrl.optim.ForeachDreamerV3Optimizer (same numerics, fewer kernel launches);
                         # false: TorchRL's DreamerV3Optimizer
-  compile: false        # true: torch.compile the learner step (TorchRL's stepper, compile_train_step=True). Experimental:
-                        # on 2 CPU cores it compiled in ~290 s for 0.81x the eager update (pays after ~4,900 updates;
-                        # the default run takes ~2,500), and the compiled debug run learned worse (final reconstruction
-                        # loss 3.26 against 1.02 eager; RESULTS.md, "Compiled update")
+  compile: false        # true: torch.compile the learner step (TorchRL's stepper, compile_train_step=True). On CPU at
+                        # the default sizes it compiles in ~9 min for 0.71x the eager update, so it pays after ~4,900
+                        # updates (the default run takes 2,376); it learns as eager does since compile_workarounds turns
+                        # off inductor's inplace_buffers (RESULTS.md, "Compiled update")
   warmup_steps: 100     # learning-rate warm-up, in updates
   train_ratio: 16       # replayed steps per env step (updates = frames * train_ratio / (batch_size * seq_len))
 
