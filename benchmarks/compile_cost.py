@@ -6,8 +6,8 @@ after ``compile_workarounds``, as ``mist_dreamer.py`` does with ``optim.compile=
 the wall time of the compiled stepper's ``warmup`` (where torch.compile traces and builds its kernels)
 plus its first update; the two steppers are then stepped interleaved on the same sample, ``--repeats``
 each after 3 warm-up updates. Prints one JSON line with the medians ``eager_s`` and ``compiled_s``, their
-ratio, ``break_even_updates = compile_s / (eager_s - compiled_s)`` (null when compiling does not make an
-update faster), the update count of a run of the preset's length (``run_updates``, as the recipe's
+ratio, ``break_even_updates = (compile_s - compiled_s) / (eager_s - compiled_s)`` (the first update's own cost
+left out of the compile time; null when compiling does not make an update faster), the update count of a run of the preset's length (``run_updates``, as the recipe's
 schedule gives it) and ``net_s``, what compiling saves on such a run (negative: it costs), with the sizes.
 
     python benchmarks/compile_cost.py [--repeats 20] [overrides ...]
