@@ -27,7 +27,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer
+from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer, warmup_frames
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3UpdateRatio
 
 from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
@@ -50,9 +50,8 @@ def run_updates(cfg) -> int:
     warm-up frames on."""
     B, T, c = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len, cfg.collector
     schedule = DreamerV3UpdateRatio(cfg.optim.train_ratio / (B * T))
-    warmup = max(c.init_random_frames, B * T, T * c.num_envs)
     frames = range(c.frames_per_batch, c.total_frames + 1, c.frames_per_batch)
-    return sum(schedule(f) for f in frames if f >= warmup)
+    return sum(schedule(f) for f in frames if f >= warmup_frames(cfg))
 
 
 def main() -> None:

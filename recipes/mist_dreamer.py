@@ -48,6 +48,7 @@ from mist_dreamer_utils import (
     run_job,
     task_descriptor_in_use,
     validate_config,
+    warmup_frames as first_update_frames,
 )
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3UpdateRatio
 
@@ -182,8 +183,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             average_return(eval_env, OraclePolicy(eval_env.base_env), max_steps=episode_length, seed=eval_seed)
             if info.suite == "factored" else None
         )
-    # The first update needs one trajectory of seq_len steps in some env row.
-    warmup_frames = max(cfg.collector.init_random_frames, B * T, T * cfg.collector.num_envs)
+    warmup_frames = first_update_frames(cfg)  # one trajectory of seq_len steps in some env row
     eval_every = cfg.eval.every or cfg.collector.total_frames
     ckpt_every = cfg.checkpoint.every
     ckpt_dir = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"

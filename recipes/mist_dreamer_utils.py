@@ -228,6 +228,13 @@ def validate_env(cfg: DictConfig) -> None:
 EXPLORATION = ("none", "random", "diayn", "metra", "mist", "plan2explore", "curious_replay")
 
 
+def warmup_frames(cfg: DictConfig) -> int:
+    """The env steps collected before the first update: one trajectory of ``seq_len`` steps in some env row, at
+    least ``collector.init_random_frames`` and one batch's worth of steps."""
+    B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
+    return max(cfg.collector.init_random_frames, B * T, T * cfg.collector.num_envs)
+
+
 def exploration_frames(cfg: DictConfig) -> int:
     """Env steps of the probing phase: ``exploration.fraction`` of ``collector.total_frames`` in whole collector
     batches (0 for ``exploration.method=none``)."""
@@ -308,7 +315,7 @@ def validate_exploration(cfg: DictConfig) -> None:
          f"valid choices: auto, {', '.join(probing.SCORING_SPLITS)}")
     if m.scoring_split == "heldout":
         need(m.scoring == "joint", "exploration.mist.scoring_split", "heldout", "needs exploration.mist.scoring=joint")
-        need(c.num_envs >= 8 and c.num_envs % 4 == 0, "collector.num_envs", c.num_envs,
+        need(probing.heldout_envs_ok(c.num_envs), "collector.num_envs", c.num_envs,
              "exploration.mist.scoring_split=heldout needs a multiple of 4, at least 8 (two paired rollout sets "
              "per candidate)")
     if m.scoring_encoder == "library":

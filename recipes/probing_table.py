@@ -264,7 +264,7 @@ def validate_probing_config(cfg: DictConfig) -> None:
          f"valid choices: auto, {', '.join(probing.SCORING_SPLITS)}")
     if cfg.mist.scoring_split == "heldout":
         need(cfg.mist.scoring == "joint", "mist.scoring_split", "heldout", "needs mist.scoring=joint")
-        need(cfg.budget.num_envs >= 8 and cfg.budget.num_envs % 4 == 0, "budget.num_envs", cfg.budget.num_envs,
+        need(probing.heldout_envs_ok(cfg.budget.num_envs), "budget.num_envs", cfg.budget.num_envs,
              "mist.scoring_split=heldout needs a multiple of 4, at least 8 (two paired rollout sets per candidate)")
     if cfg.mist.scoring_encoder == "library":
         need(cfg.mist.separability_weight > 0 and cfg.mist.scoring == "joint", "mist.scoring_encoder", "library",

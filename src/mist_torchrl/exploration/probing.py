@@ -107,6 +107,7 @@ __all__ = [
     "SCORINGS",
     "SCORING_ENCODERS",
     "SCORING_SPLITS",
+    "heldout_envs_ok",
     "resolve_scoring_split",
     "train_world_model",
     "uniform_factor_reset",
@@ -598,7 +599,7 @@ def paired_segments(env: EnvBase, policy, skill_env: Callable[[torch.Tensor], En
     same paired reset of ``V = num_envs / 4`` values, so each skill has two rollout sets at the same values:
     ``[C, 2, W, 2V]`` (for :func:`score_skills` with ``split="heldout"``)."""
     n = env.batch_size[0]
-    if heldout and (n < 8 or n % 4):
+    if heldout and not heldout_envs_ok(n):
         raise ValueError(f"heldout paired segments need a multiple of 4 envs, at least 8 (two paired sets of "
                          f">= 2 values), got {n}")
     rows = n // 2 if heldout else n
@@ -716,6 +717,12 @@ def resolve_mist_lengths(env, *, factors: Sequence[str], segment_length: int, ro
     return {"rollout_length": length, "segment_window": window, "reveal_horizon": horizon}
 
 
+def heldout_envs_ok(num_envs: int) -> bool:
+    """Whether ``num_envs`` envs can roll out held-out scoring's two paired sets at the same values (each of
+    ``num_envs / 4 >= 2`` values): a multiple of 4, at least 8."""
+    return num_envs >= 8 and num_envs % 4 == 0
+
+
 def resolve_scoring_split(scoring_split: str, *, scoring: str, num_envs: int) -> str:
     """mist's ``scoring_split`` with ``"auto"`` resolved: ``"heldout"`` where it can run (``scoring="joint"`` and
     ``num_envs`` a multiple of 4, at least 8: two paired rollout sets of ``num_envs / 4`` values), else
@@ -724,7 +731,7 @@ def resolve_scoring_split(scoring_split: str, *, scoring: str, num_envs: int) ->
     check_choice("scoring", scoring, SCORINGS)
     if scoring_split != "auto":
         return scoring_split
-    return "heldout" if scoring == "joint" and num_envs >= 8 and num_envs % 4 == 0 else "in_sample"
+    return "heldout" if scoring == "joint" and heldout_envs_ok(num_envs) else "in_sample"
 
 
 def resolve_scoring_encoder(scoring_encoder: str, *, scoring: str, separability_weight: float) -> str:
@@ -853,7 +860,7 @@ def mist_probing(library: SkillLibrary, env: EnvBase, frames: int, *, data: Expl
     check_choice("scoring", scoring, SCORINGS)
     check_choice("scoring_encoder", scoring_encoder, SCORING_ENCODERS)
     check_choice("scoring_split", scoring_split, SCORING_SPLITS)
-    if scoring_split == "heldout" and (scoring != "joint" or env.batch_size[0] < 8 or env.batch_size[0] % 4):
+    if scoring_split == "heldout" and (scoring != "joint" or not heldout_envs_ok(env.batch_size[0])):
         raise ValueError(f"scoring_split='heldout' needs scoring='joint' and a multiple of 4 envs, at least 8 (two "
                          f"paired rollout sets at the same values), got scoring={scoring!r} with "
                          f"{env.batch_size[0]} envs; use scoring_split='in_sample'")
