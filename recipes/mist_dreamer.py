@@ -39,6 +39,7 @@ from mist_dreamer_utils import (
     build_replay_buffer,
     distributed_collection,
     exploration_frames,
+    explorer_latent,
     in_run_folder,
     mist_lengths,
     mist_probe_factors,
@@ -80,6 +81,10 @@ def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
     sac = {"num_cells": s.num_cells, "depth": s.depth, "lr": s.lr, "batch_size": s.batch_size,
            "utd_ratio": s.utd_ratio, "device": device}
     library, mist, lengths = None, None, None
+    if s.input == "latent" and method in ("diayn", "metra", "mist", "plan2explore"):
+        sac["latent"] = explorer_latent(cfg, env, device, updates_per_frame=s.latent_updates_per_frame,
+                                        batch_size=cfg.replay_buffer.batch_size, seq_len=cfg.replay_buffer.seq_len,
+                                        model_lr=cfg.optim.model_lr, size=frames + 1)
     if method == "mist":  # rollout_length / segment_window: auto resolved from the spec's reveal horizon
         lengths = mist_lengths(cfg, env)
     if method in ("diayn", "metra", "mist"):
@@ -104,6 +109,8 @@ def explore_phase(cfg: DictConfig, env, frames: int, *, keep, device) -> tuple:
     t0 = time.perf_counter()
     data, stats = probing.explore(method, env, frames, frames_per_batch=cfg.collector.frames_per_batch,
                                   library=library, mist=mist, keep=keep, seed=cfg.seed)
+    if "latent" in sac:
+        stats["latent_world_model_updates"] = sac["latent"].updates
     stats["seconds"] = round(time.perf_counter() - t0, 2)
     stats["frames"] = data.frames
     if method == "mist":

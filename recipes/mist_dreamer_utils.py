@@ -285,6 +285,9 @@ def validate_exploration(cfg: DictConfig) -> None:
     positive_int(cfg, "exploration.plan2explore.members", minimum=2)
     number(cfg, "exploration.skills.lr", 0.0, 1.0, open_low=True)
     number(cfg, "exploration.skills.utd_ratio", 0.0, open_low=True)
+    need(e.skills.input in SKILL_INPUTS, "exploration.skills.input", e.skills.input,
+         f"valid choices: {', '.join(SKILL_INPUTS)}")
+    number(cfg, "exploration.skills.latent_updates_per_frame", 0.0, open_low=True)
     if e.method != "mist":
         return
     need(cfg.env.name == "factored", "exploration.method", e.method,
@@ -718,6 +721,34 @@ def agent_spec(cfg: DictConfig, env) -> dict:
 
 def build_agent(cfg: DictConfig, env, device: torch.device):
     return make_agent(agent_spec(cfg, env), device=device)
+
+
+def plain_world_model_config(cfg: DictConfig) -> DictConfig:
+    """The subset of ``mist_dreamer``'s config that :func:`build_agent` reads, for a plain DreamerV3 world model
+    (MIST off) of ``cfg.networks`` / ``cfg.loss``: the probing table's world model, and an explorer's with
+    ``skills.input=latent``."""
+    return OmegaConf.create({
+        "networks": OmegaConf.to_container(cfg.networks), "loss": OmegaConf.to_container(cfg.loss),
+        "mist": {"enabled": False, "latent": "stock", "imagination_reward": "world_model",
+                 "decoder_task_grad": True, "task_kl": 0.0, "world_model_heads": "task"},
+    })
+
+
+SKILL_INPUTS = ("observation", "latent")
+"""What the explorers' networks read (``skills.input``): the raw observation, or a world model's latent."""
+
+
+def explorer_latent(cfg: DictConfig, env, device: torch.device, *, updates_per_frame: float, batch_size: int,
+                    seq_len: int, model_lr: float, size: int):
+    """The world model an explorer reads with ``skills.input=latent``
+    (:class:`~mist_torchrl.exploration.latent.LatentWorldModel`): its own plain DreamerV3 instance of
+    ``cfg.networks`` / ``cfg.loss`` (initialised from the global RNG), trained on the batches the explorer trains
+    on, ``updates_per_frame`` updates per env step."""
+    from mist_torchrl.exploration.latent import LatentWorldModel
+
+    parts = build_agent(plain_world_model_config(cfg), env, device)
+    return LatentWorldModel(parts, updates_per_frame=updates_per_frame, batch_size=batch_size, seq_len=seq_len,
+                            model_lr=model_lr, size=size, device=device)
 
 
 def build_optimizer(cfg: DictConfig, parts, optimizer_class=None) -> torch.optim.Optimizer:

@@ -12,10 +12,10 @@ updates on them, then probe its posterior on fresh random-action episodes from r
 configurations (two-layer MLP, 128 hidden, 40% of episodes fitted, 60% held out). Prints a markdown
 table and writes ``{method: {factor: r2, ..., "average": r2}, "skill_stats": {...}, ...}`` to ``out``.
 
-Departures (issue 11 still to close): the skill policy and the skill networks read the raw
-observation (concatenated with the skill), not the frozen world model's latent; the separability
-score selects skills, and trains the skill policy only with ``mist.separability_weight > 0``; Plan2Explore's ensemble reads the raw observation
-and predicts the next one (not the world model's latent).
+The explorers' networks read the raw observation (``skills.input=observation``, the default) or the latent of a
+world model of their own, trained on their batches (``skills.input=latent``, paper Appendix C; not the probed
+world model, which starts fresh for every method). Departure (issue 11 still to close): the separability
+score selects skills, and trains the skill policy only with ``mist.separability_weight > 0``.
 
 On the RoboSuite probing scene (``env=robosuite env.task=probe``, ``preset=robosuite_small``) the interventions are
 the scene's variants (:class:`~mist_torchrl.envs.robosuite.ProbeSceneEnv`) and the table has the paper's columns.
@@ -41,13 +41,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from mist_dreamer_utils import (
     CONFIG_DIR,
+    SKILL_INPUTS,
     ConfigError,
     build_agent,
     build_env,
     check_writable_file,
+    explorer_latent,
     in_run_folder,
     need,
     number,
+    plain_world_model_config,
     positive_int,
     resolve_device,
     run_cli,
@@ -223,6 +226,8 @@ def validate_probing_config(cfg: DictConfig) -> None:
     number(cfg, "skills.tau", 0.0, 1.0, open_low=True)
     number(cfg, "skills.alpha_init", 0.0, open_low=True)
     number(cfg, "skills.utd_ratio", 0.0, open_low=True)
+    need(cfg.skills.input in SKILL_INPUTS, "skills.input", cfg.skills.input, f"valid choices: {', '.join(SKILL_INPUTS)}")
+    number(cfg, "skills.latent_updates_per_frame", 0.0, open_low=True)
     b = cfg.budget
     need(b.frames_per_batch % b.num_envs == 0, "budget.frames_per_batch", b.frames_per_batch,
          f"must be a multiple of budget.num_envs={b.num_envs}")
@@ -326,12 +331,8 @@ def train(cfg: DictConfig, run_dir: Path | None = None) -> dict:
 
 
 def world_model_config(cfg: DictConfig) -> DictConfig:
-    """The subset of ``mist_dreamer``'s config that :func:`build_agent` reads: plain DreamerV3 (MIST off)."""
-    return OmegaConf.create({
-        "networks": OmegaConf.to_container(cfg.networks), "loss": OmegaConf.to_container(cfg.loss),
-        "mist": {"enabled": False, "latent": "stock", "imagination_reward": "world_model",
-                 "decoder_task_grad": True, "task_kl": 0.0, "world_model_heads": "task"},
-    })
+    """The world model every method's data trains (plain DreamerV3, MIST off)."""
+    return plain_world_model_config(cfg)
 
 
 def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
@@ -370,9 +371,17 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     lengths = mist_lengths(cfg, spec)
     libraries: dict[str, tuple] = {}
 
+    def latent():
+        """The explorer's own world model with skills.input=latent (after the library's seed), else None."""
+        if s.input != "latent":
+            return None
+        return explorer_latent(cfg, probe_env, device, updates_per_frame=s.latent_updates_per_frame,
+                               batch_size=w.batch_size, seq_len=w.seq_len, model_lr=w.model_lr, size=b.frames + 1)
+
     def new_library(name: str, separability_weight: float = 0.0) -> probing.SkillLibrary:
         torch.manual_seed(cfg.seed)
         return probing.SkillLibrary(name, obs_dim, probe_env.action_spec, skill_dim=s.dim, every=s.every,
+                                    latent=latent(),
                                     num_cells=s.num_cells, depth=s.depth, lr=s.lr, gamma=s.gamma, tau=s.tau,
                                     alpha_init=s.alpha_init, batch_size=s.batch_size, buffer_size=s.buffer_size,
                                     utd_ratio=s.utd_ratio, device=device, separability_weight=separability_weight,
@@ -383,7 +392,7 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     def new_explorer() -> probing.DisagreementExplorer:
         torch.manual_seed(cfg.seed)
         p = cfg.plan2explore
-        return probing.DisagreementExplorer(obs_dim, probe_env.action_spec, members=p.members,
+        return probing.DisagreementExplorer(obs_dim, probe_env.action_spec, members=p.members, latent=latent(),
                                             ensemble_hidden=p.hidden, ensemble_depth=p.depth, num_cells=s.num_cells,
                                             depth=s.depth, lr=s.lr, gamma=s.gamma, tau=s.tau,
                                             alpha_init=s.alpha_init, batch_size=s.batch_size,

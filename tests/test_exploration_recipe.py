@@ -25,11 +25,16 @@ def plain(tmp_path_factory):
     return run_json(tmp_path_factory.mktemp("plain"))
 
 
-@pytest.mark.parametrize("method", ["metra", "random", "mist"])
-def test_probing_phase_fills_the_replay_buffer_and_trains_to_the_end(tmp_path, plain, method):
+@pytest.mark.parametrize("method, skill_input", [("metra", "observation"), ("random", "observation"),
+                                                  ("mist", "observation"), ("mist", "latent")])
+def test_probing_phase_fills_the_replay_buffer_and_trains_to_the_end(tmp_path, plain, method, skill_input):
     result = run_json(tmp_path, f"exploration.method={method}", "exploration.fraction=0.5",
-                      f"checkpoint.every={TOTAL}")
+                      f"checkpoint.every={TOTAL}", f"exploration.skills.input={skill_input}")
     assert result["exploration"] == method and result["probing_frames"] == PROBING
+    if skill_input == "latent":  # the explorer's own world model trained on the library's batches
+        assert result["probing_stats"]["latent_world_model_updates"] > 0
+    else:
+        assert "latent_world_model_updates" not in result["probing_stats"]
     assert result["probing_stats"]["frames"] == PROBING
     assert result["frames"] == TOTAL and result["replay_frames"] == TOTAL  # the probing steps count in the total
     assert result["updates"] == plain["updates"]  # the same train_ratio over the same env steps
@@ -67,6 +72,8 @@ def test_none_leaves_the_run_unchanged(tmp_path, plain):
         ("exploration.method=rnd", "exploration.method='rnd' is out of range: valid choices: none, random, diayn, "
          "metra, mist, plan2explore, curious_replay"),
         ("exploration.fraction=1.0", "exploration.fraction=1.0 is out of range: must be a number in [0, 1)"),
+        ("exploration.method=metra exploration.fraction=0.5 exploration.skills.input=pixels",
+         "exploration.skills.input='pixels' is out of range: valid choices: observation, latent"),
         ("exploration.fraction=-0.1", "exploration.fraction=-0.1 is out of range"),
         ("exploration.method=metra exploration.fraction=0.1",
          "exploration.fraction=0.1 is out of range: leaves no collector batch"),

@@ -92,6 +92,8 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
                                                            "mist.scoring=joint"),
     ("env.task=default", "mist.factors='lift' is out of range: unknown factor; valid factors of factored/default"),
     ("preset=huge", "unknown preset 'huge'; valid choices for preset: debug, default"),
+    ("skills.input=pixels", "skills.input='pixels' is out of range: valid choices: observation, latent"),
+    ("skills.latent_updates_per_frame=0", "skills.latent_updates_per_frame=0 is out of range"),
 ])
 def test_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
     proc = run(tmp_path, "preset=debug", *override.split())

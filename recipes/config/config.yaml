@@ -79,6 +79,10 @@ exploration:            # a probing phase before DreamerV3's own collection (pap
     lr: 3.0e-4
     batch_size: 256
     utd_ratio: 0.25
+    input: observation  # observation | latent: the explorers read the posterior [s, h] of a world model of their own
+                        # (plain DreamerV3 of networks.*, replay_buffer.batch_size / seq_len, optim.model_lr), trained
+                        # on their batches (recipes/config/probing: skills.input)
+    latent_updates_per_frame: 0.05  # input=latent: that world model's updates per env step the explorer trains on
   mist:                 # mist: the metra library trains on 1 - probing_fraction of the phase, then skill scoring
     probing_fraction: 0.25  # (interventions on the factored POMDP) and the best skills' rollouts spend the rest
     candidates: 3

@@ -33,6 +33,10 @@ skills:                 # the diayn / metra skill library (also mist's), SAC on 
   batch_size: 256
   buffer_size: 100000
   utd_ratio: 0.25       # SAC (+ skill loss) updates per env step
+  input: observation    # what the skill policy, Q-functions and discriminator / phi (and plan2explore's SAC and
+                        # ensemble) read: observation (raw) | latent (the posterior [s, h] of an explorer world model
+                        # of its own, world_model.* sizes, trained on the explorer's batches; paper Appendix C)
+  latent_updates_per_frame: 0.05  # input=latent: that world model's updates per env step the explorer trains on
 
 mist:
   library: metra        # the library mist refines: metra (paper default outside DMC) | diayn

@@ -21,6 +21,8 @@ Plan2Explore ensemble         :class:`EnsembleMLP`,                ``("next", "i
                              :class:`DisagreementRewardTransform`
 Curious Replay               :class:`CuriousReplayAdapter`,      TorchRL ``PrioritizedSliceSampler``
                              :func:`prioritized_sequence_replay_buffer`
+s_t ~ q(s | o_t, h_t) read    :class:`WorldModelLatent`,           ``"wm_latent"``
+  by the explorers           :class:`LatentWorldModel`
 pi(a | s, z) + SAC, probing  :class:`SkillLibrary`,              ``"skill_input"``
 table (tab:representation)   :mod:`~.probing`
 ===========================  ==================================  ===================================
@@ -35,6 +37,7 @@ from mist_torchrl.exploration.curious_replay import (
 )
 from mist_torchrl.exploration.diayn import DIAYNLoss, DIAYNRewardTransform, SkillDiscriminator, vmf_log_normalizer
 from mist_torchrl.exploration.ensemble import DisagreementRewardTransform, EnsembleLoss, EnsembleMLP, disagreement
+from mist_torchrl.exploration.latent import LATENT, LatentWorldModel, WorldModelLatent
 from mist_torchrl.exploration.metra import METRALoss, METRARewardTransform, mean_pairwise_distance, metra_reward
 from mist_torchrl.exploration.probing import (
     METHODS,
@@ -69,6 +72,7 @@ from mist_torchrl.exploration.skills import (
 
 __all__ = [
     "INTRINSIC_REWARD",
+    "LATENT",
     "METHODS",
     "SEGMENTS",
     "SEPARABILITY_REWARD",
@@ -84,6 +88,7 @@ __all__ = [
     "EnsembleLoss",
     "EnsembleMLP",
     "ExplorationData",
+    "LatentWorldModel",
     "METRALoss",
     "METRARewardTransform",
     "SegmentEncoder",
@@ -94,6 +99,7 @@ __all__ = [
     "SkillRewardTransform",
     "SkillSetTransform",
     "SkillTransform",
+    "WorldModelLatent",
     "controllable_factors",
     "disagreement",
     "intervention_segments",

@@ -11,10 +11,9 @@ masks): every member fits the same batch (:class:`EnsembleLoss`), as in Plan2Exp
 
 What ``x`` and ``y'`` are is the caller's choice of keys. In the probing table
 (:mod:`~mist_torchrl.exploration.probing`) ``x`` is the raw observation and the target the next
-observation, the same departure as DIAYN / METRA there (their networks read the raw observation, not
-the frozen world model's ``[state, belief]``, which only exists after the data is collected); with a
-latent transform in the env, ``feature_key=[state, belief]`` and ``target_key`` the next features give
-the paper's latent version without changing these classes.
+observation by default, as DIAYN / METRA's networks read there; with ``DisagreementExplorer(latent=...)``
+(:class:`~mist_torchrl.exploration.latent.WorldModelLatent` in the env) ``x`` is the world model's ``[s, h]``
+and the target the next one, the paper's latent version, through these classes' keys.
 """
 
 from __future__ import annotations

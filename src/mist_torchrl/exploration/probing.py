@@ -24,11 +24,13 @@ Methods (``METHODS``):
   of the phase is collected with the best ``keep`` skills. The scoring rollouts are env steps too: they
   count against the budget and are stored in the dataset.
 
-Departures still to close (issue 11): the skill policy, discriminator and phi read the raw observation
-(concatenated with the skill for the policy), not the frozen world model's latent; the separability loss
+What the networks read: the raw observation (concatenated with the skill for the policy), or with
+``latent=`` (:class:`~mist_torchrl.exploration.latent.LatentWorldModel`) the posterior ``[s, h]`` of a world model of
+the explorer's own, trained on the explorer's batches and never by a skill loss (paper Appendix C). Departures still
+to close (issue 11): the separability loss
 updates the skill policy only when asked (``SkillLibrary(separability_weight > 0)``: paired intervention rounds
 whose Eq. 5 score joins the skill reward); Plan2Explore's ensemble reads the raw observation and predicts the
-next one (not the world model's ``[state, belief]``).
+next one unless it gets ``latent=`` too.
 
 Probing: fresh rollouts under uniform random actions from random factor configurations (the env's own
 reset draw, or every factor uniform on ``[-1, 1]``: the probing scaffolds ``probe_mass`` / ``probe_switch``
@@ -58,6 +60,7 @@ from mist_torchrl.exploration._checks import check_choice, check_int
 from mist_torchrl.exploration.curious_replay import CuriousReplayAdapter
 from mist_torchrl.exploration.diayn import DIAYNLoss, DIAYNRewardTransform, SkillDiscriminator
 from mist_torchrl.exploration.ensemble import DisagreementRewardTransform, EnsembleLoss, EnsembleMLP
+from mist_torchrl.exploration.latent import LATENT, LatentWorldModel
 from mist_torchrl.exploration.metra import METRALoss, METRARewardTransform
 from mist_torchrl.exploration.separability import (
     SEGMENTS,
@@ -172,11 +175,16 @@ class ExplorationData:
         """The next batches come from a new collector (or rollouts): number them after every stored one."""
         self._base = self.next_traj
 
-    def extend(self, batch: TensorDictBase) -> None:
+    def number(self, batch: TensorDictBase) -> TensorDictBase:
+        """Renumber ``batch``'s trajectory ids (in place) after every stored one of an earlier source."""
         ids = batch.get(TRAJ_KEY) + self._base
         batch.set(TRAJ_KEY, ids)
         self.next_traj = max(self.next_traj, int(ids.max()) + 1)
-        self.batches.append(batch)
+        return batch
+
+    def extend(self, batch: TensorDictBase, *, numbered: bool = False) -> None:
+        """Store ``batch`` (renumbered first unless ``numbered``: :meth:`number` already ran on it)."""
+        self.batches.append(batch if numbered else self.number(batch))
 
     @property
     def frames(self) -> int:
@@ -201,10 +209,11 @@ def collect(env: EnvBase, policy, frames: int, *, frames_per_batch: int, data: E
                               exploration_type=ExplorationType.RANDOM)
         try:
             for batch in collector:
+                data.number(batch)  # before on_batch: a latent explorer's world model needs distinct ids
                 if on_batch is not None:
                     on_batch(batch)
                     collector.update_policy_weights_()
-                data.extend(batch.select(*keep) if keep is not None else batch)
+                data.extend(batch.select(*keep) if keep is not None else batch, numbered=True)
                 if progress is not None:
                     progress.update(batch.numel())
         finally:
@@ -220,7 +229,8 @@ class SkillLibrary(nn.Module):
 
     Args:
         method: ``"diayn"`` or ``"metra"``.
-        obs_dim: observation features. action_spec: the env's bounded action spec.
+        obs_dim: observation features (what the networks read without ``latent``; the segment encoder's input).
+        action_spec: the env's bounded action spec.
 
     Keyword Args:
         skill_dim, every: the skill prior's ``d_z`` and the steps a skill is held.
@@ -238,6 +248,10 @@ class SkillLibrary(nn.Module):
         segment_window: cut the separability segments from the last ``segment_window`` steps of each paired
             rollout only (``None``, default: the whole rollout); see
             :class:`~mist_torchrl.exploration.SeparabilityRewardTransform` and :func:`separability_lengths`.
+        latent: a :class:`~mist_torchrl.exploration.latent.LatentWorldModel`: the policy, Q-functions and skill
+            network read its world model's latent (``"wm_latent"``) instead of ``"observation"``, and the world model trains on every batch :meth:`train_on` gets (the
+            segment encoder keeps reading observation segments, as the paper's Eq. 5). ``None`` (default): the
+            raw observation.
     """
 
     def __init__(self, method: str, obs_dim: int, action_spec, *, skill_dim: int = 8, every: int | None = 50,
@@ -245,26 +259,29 @@ class SkillLibrary(nn.Module):
                  alpha_init: float = 0.1, batch_size: int = 256, buffer_size: int = 100_000, utd_ratio: float = 0.25,
                  device: torch.device | str = "cpu", separability_weight: float = 0.0, segment_length: int = 8,
                  encoder_dim: int = 32, encoder_hidden: int = 256, encoder_lr: float = 1e-3,
-                 encoder_updates: int = 50, segment_window: int | None = None):
+                 encoder_updates: int = 50, segment_window: int | None = None, latent: LatentWorldModel | None = None):
         super().__init__()
         if not (isinstance(separability_weight, (int, float)) and separability_weight >= 0):
             raise ValueError(f"separability_weight must be a number >= 0, got {separability_weight!r}")
         self.separability_weight = float(separability_weight)
         self.method = check_choice("method", method, SKILL_LIBRARIES)
+        in_dim = self._set_input(obs_dim, latent)
         self.skill_dim, self.every = check_int("skill_dim", skill_dim, 2), every
         self.utd_ratio, self.device = float(utd_ratio), torch.device(device)
         if method == "diayn":
-            self.network = SkillDiscriminator(obs_dim, skill_dim, hidden=num_cells, depth=depth).to(device)
+            self.network = SkillDiscriminator(in_dim, skill_dim, hidden=num_cells, depth=depth).to(device)
             self.skill_loss = DIAYNLoss(self.network)
+            self.skill_loss.set_keys(observation=("next", self.obs_key))
             self._reward_class = DIAYNRewardTransform
             self._metric = "accuracy"
         else:
-            self.network = nn.Sequential(nn.Linear(obs_dim, num_cells), nn.ReLU(), nn.Linear(num_cells, num_cells),
+            self.network = nn.Sequential(nn.Linear(in_dim, num_cells), nn.ReLU(), nn.Linear(num_cells, num_cells),
                                          nn.ReLU(), nn.Linear(num_cells, skill_dim)).to(device)
             self.skill_loss = METRALoss(self.network)
+            self.skill_loss.set_keys(observation=self.obs_key, next_observation=("next", self.obs_key))
             self._reward_class = METRARewardTransform
             self._metric = "phi_spread"
-        self._init_sac(SKILL_INPUT, obs_dim + skill_dim, action_spec, num_cells=num_cells, depth=depth, lr=lr,
+        self._init_sac(SKILL_INPUT, in_dim + skill_dim, action_spec, num_cells=num_cells, depth=depth, lr=lr,
                        gamma=gamma, tau=tau, alpha_init=alpha_init, batch_size=batch_size, buffer_size=buffer_size)
         if self.separability_weight > 0:
             self.encoder = SegmentEncoder(obs_dim, check_int("segment_length", segment_length) + 1, encoder_dim,
@@ -276,6 +293,19 @@ class SkillLibrary(nn.Module):
             self.encoder_updates = check_int("encoder_updates", encoder_updates)
             self.segment_buffer = ReplayBuffer(storage=LazyTensorStorage(4096, device=device), batch_size=256)
             self.history.update(separability_loss=[], separability_accuracy=[], separability_reward=[])
+
+    def _set_input(self, obs_dim: int, latent) -> int:
+        """What the networks read: ``self.obs_key`` and its features (``latent``'s, else ``obs_dim``)."""
+        check_int("obs_dim", obs_dim)
+        if latent is not None and not isinstance(latent, LatentWorldModel):
+            raise TypeError(f"latent must be a LatentWorldModel or None, got {type(latent).__name__}")
+        self.latent = latent
+        self.obs_key = keys.OBSERVATION if latent is None else LATENT
+        return obs_dim if latent is None else latent.dim
+
+    def _input_transforms(self) -> list:
+        """The transforms before the skill's: the world model's latent, when the networks read it."""
+        return [] if self.latent is None else [self.latent.make_transform()]
 
     def _init_sac(self, in_key, in_dim: int, action_spec, *, num_cells: int, depth: int, lr: float, gamma: float,
                   tau: float, alpha_init: float, batch_size: int, buffer_size: int) -> None:
@@ -291,7 +321,7 @@ class SkillLibrary(nn.Module):
         self.sac.make_value_estimator(gamma=gamma)
         self.target = SoftUpdate(self.sac, tau=tau)
         self.optimizer = torch.optim.Adam(list(self.sac.parameters()) + list(self.skill_loss.parameters()), lr=lr)
-        self.reward = self._reward_class(self.network)  # relabels replayed batches
+        self.reward = self._reward_class(self.network, observation_key=self.obs_key)  # relabels replayed batches
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(buffer_size, device=device), batch_size=batch_size)
         self.batch_size, self._owed, self.updates = batch_size, 0.0, 0
         self.history: dict[str, list[float]] = {"intrinsic_reward": [], "skill_metric": []}
@@ -305,8 +335,9 @@ class SkillLibrary(nn.Module):
     def make_env(self, env: EnvBase, skills: torch.Tensor | None = None, generator=None) -> TransformedEnv:
         """``env`` with a skill (from the prior or from ``skills``), the intrinsic reward and ``skill_input``."""
         return TransformedEnv(env, Compose(
-            self.skill_transform(skills, generator), self._reward_class(self.network),  # a transform has one env
-            CatTensors(in_keys=[keys.OBSERVATION, SKILL], out_key=SKILL_INPUT, del_keys=False)), auto_unwrap=False)
+            *self._input_transforms(), self.skill_transform(skills, generator),
+            self._reward_class(self.network, observation_key=self.obs_key),  # a transform has one env
+            CatTensors(in_keys=[self.obs_key, SKILL], out_key=SKILL_INPUT, del_keys=False)), auto_unwrap=False)
 
     def relabel(self, batch: TensorDictBase) -> TensorDictBase:
         """The current networks' skill reward; with ``separability_weight`` plus ``w`` times the stored
@@ -318,9 +349,8 @@ class SkillLibrary(nn.Module):
             batch.set(("next", INTRINSIC_REWARD), reward)
         return batch
 
-    _STORED = (keys.OBSERVATION, SKILL, SKILL_INPUT, keys.ACTION, ("next", keys.OBSERVATION), ("next", SKILL),
-               ("next", SKILL_INPUT), ("next", INTRINSIC_REWARD), ("next", SEPARABILITY_REWARD), ("next", "done"),
-               ("next", "terminated"))
+    _STORED = (SKILL, SKILL_INPUT, keys.ACTION, ("next", SKILL), ("next", SKILL_INPUT), ("next", INTRINSIC_REWARD),
+               ("next", SEPARABILITY_REWARD), ("next", "done"), ("next", "terminated"))
 
     def train_separability(self, rollouts: TensorDictBase) -> dict[str, float]:
         """One set of paired intervention rollouts ``[2V, T]`` under one skill (rows ``j`` and ``V + j`` at the
@@ -346,12 +376,16 @@ class SkillLibrary(nn.Module):
         return stats
 
     def train_on(self, batch: TensorDictBase) -> dict[str, float]:
-        """Store a collector batch and take ``utd_ratio`` updates per env step in it (SAC + skill loss)."""
+        """Store a collector batch and take ``utd_ratio`` updates per env step in it (SAC + skill loss); with
+        ``latent``, its world model first takes its own updates on the batch (which must carry trajectory ids
+        distinct from earlier batches', as :func:`collect` and :class:`ExplorationData` number them)."""
+        if self.latent is not None:
+            self.latent.train_on(batch)
         self.history["intrinsic_reward"].append(batch.get(("next", INTRINSIC_REWARD)).float().mean().item())
         if self.separability_weight > 0:  # the SAC buffer holds both sources: one key set, r_sep = 0 if not scored
             if ("next", SEPARABILITY_REWARD) not in batch.keys(True):
                 batch.set(("next", SEPARABILITY_REWARD), torch.zeros_like(batch.get(("next", INTRINSIC_REWARD))))
-            batch = batch.select(*self._STORED)
+            batch = batch.select(*self._STORED, self.obs_key, ("next", self.obs_key))
         self.buffer.extend(batch.reshape(-1).to(self.device))
         if len(self.buffer) < self.batch_size:
             return {}
@@ -387,7 +421,8 @@ class DisagreementExplorer(SkillLibrary):
     disagreement of an :class:`~mist_torchrl.exploration.ensemble.EnsembleMLP` of one-step heads
     ``[o_t, a_t] -> o_{t+1}``, which :class:`~mist_torchrl.exploration.ensemble.EnsembleLoss` fits on the same
     batches (members differ by their independent initialisation). The actor and Q-functions read
-    ``"observation"``.
+    ``"observation"`` (with ``latent``: the world model's latent, and the heads predict the next latent,
+    ``[s_t, a_t] -> s_{t+1}`` as the paper's Plan2Explore).
 
     Args:
         obs_dim: observation features. action_spec: the env's bounded action spec.
@@ -400,17 +435,20 @@ class DisagreementExplorer(SkillLibrary):
     def __init__(self, obs_dim: int, action_spec, *, members: int = 5, ensemble_hidden: int = 256,
                  ensemble_depth: int = 2, num_cells: int = 256, depth: int = 2, lr: float = 3e-4,
                  gamma: float = 0.99, tau: float = 0.005, alpha_init: float = 0.1, batch_size: int = 256,
-                 buffer_size: int = 100_000, utd_ratio: float = 0.25, device: torch.device | str = "cpu"):
+                 buffer_size: int = 100_000, utd_ratio: float = 0.25, device: torch.device | str = "cpu",
+                 latent: LatentWorldModel | None = None):
         nn.Module.__init__(self)
         self.method, self.skill_dim, self.every = "plan2explore", None, None
         self.separability_weight = 0.0
         self.utd_ratio, self.device = float(utd_ratio), torch.device(device)
+        in_dim = self._set_input(obs_dim, latent)
         action_dim = int(action_spec.shape[-1])
-        self.network = EnsembleMLP(in_dim=obs_dim + action_dim, out_dim=obs_dim, members=members,
+        self.network = EnsembleMLP(in_dim=in_dim + action_dim, out_dim=in_dim, members=members,
                                    hidden=ensemble_hidden, depth=ensemble_depth).to(device)
-        self.skill_loss = EnsembleLoss(self.network)
+        self.skill_loss = EnsembleLoss(self.network, in_keys=(self.obs_key, keys.ACTION),
+                                       target_key=("next", self.obs_key))
         self._reward_class, self._metric = DisagreementRewardTransform, "disagreement"
-        self._init_sac(keys.OBSERVATION, obs_dim, action_spec, num_cells=num_cells, depth=depth, lr=lr, gamma=gamma,
+        self._init_sac(self.obs_key, in_dim, action_spec, num_cells=num_cells, depth=depth, lr=lr, gamma=gamma,
                        tau=tau, alpha_init=alpha_init, batch_size=batch_size, buffer_size=buffer_size)
 
     def skill_transform(self, skills=None, generator=None):
@@ -420,7 +458,8 @@ class DisagreementExplorer(SkillLibrary):
         """``env`` with the disagreement reward (``skills`` must be ``None``)."""
         if skills is not None:
             raise TypeError("plan2explore has no skills")
-        return TransformedEnv(env, DisagreementRewardTransform(self.network), auto_unwrap=False)
+        return TransformedEnv(env, Compose(*self._input_transforms(), DisagreementRewardTransform(
+            self.network, observation_key=self.obs_key)), auto_unwrap=False)
 
     @torch.no_grad()
     def stats(self, batch: TensorDictBase) -> dict[str, float]:
@@ -455,8 +494,8 @@ def _store(data: ExplorationData | None, rollout: TensorDictBase, keep: Sequence
     steps on ``progress``; either may be ``None``."""
     if data is not None:
         data.new_source()
-        rollout = _with_traj_ids(rollout)
-        data.extend(rollout.select(*keep) if keep is not None else rollout)
+        rollout = data.number(_with_traj_ids(rollout))  # in place: the caller may train on it next
+        data.extend(rollout.select(*keep) if keep is not None else rollout, numbered=True)
     if progress is not None:
         progress.update(rollout.numel())
 
@@ -805,8 +844,8 @@ def separability_library_phase(library: SkillLibrary, env: EnvBase, frames: int,
                 on_batch=library.train_on, keep=keep, progress=progress)
         reset = paired_reset(env, factors, generator)
         roll = rollout_policy(library.make_env(env, skills[i:i + 1]), library.actor, rollout_length, reset)
+        _store(data, roll, keep, progress)  # numbers the rollout's trajectories (a latent world model trains on it)
         library.train_separability(roll.clone())
-        _store(data, roll, keep, progress)
     collect(library.make_env(env), library.actor, frames - rounds * (chunk + round_frames),
             frames_per_batch=frames_per_batch, data=data, on_batch=library.train_on, keep=keep, progress=progress)
     h = library.history
