@@ -291,3 +291,60 @@ def test_rng_state_of_a_simulator_env_reseeds_instead_of_reading_a_generator():
     set_rng_state(rng_state(env), env, reseed=5)  # no generator: re-seeded
     env.close()  # the recipe's last checkpoint comes after the collector has closed the env: a closed
     assert rng_state(env)["env"] is None  # SerialEnv's attribute forwarding recursed on a generator lookup
+
+
+def _gymnasium_env(suite):
+    import gymnasium as gym
+
+    render = {"render_mode": "rgb_array", "width": 64, "height": 64}
+    if suite == "kitchen":
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        env = gym.make("FrankaKitchen-v1", tasks_to_complete=["microwave"], disable_env_checker=True, **render)
+        return env, env.unwrapped.robot_env.mujoco_renderer
+    import metaworld  # noqa: F401 (registers Meta-World/MT1)
+
+    env = gym.make("Meta-World/MT1", env_name="reach-v3", seed=0, disable_env_checker=True, camera_name="corner2",
+                   **render)
+    return env, env.unwrapped.mujoco_renderer
+
+
+@pytest.mark.dmc
+@pytest.mark.parametrize("suite", [pytest.param("kitchen", marks=pytest.mark.kitchen),
+                                   pytest.param("metaworld", marks=pytest.mark.metaworld)])
+def test_a_gymnasium_frame_is_drawn_in_its_own_context_after_another_renderer(suite):
+    """Gymnasium's renderer makes its GL context current only when it holds two viewers: after another MuJoCo
+    renderer in the process (here dm_control's) ``env.render()`` drew into that one's context (a blank frame
+    here). ``gymnasium_frame``, which the Kitchen and Meta-World pixel envs render with, gives the same frame of the
+    same state whatever rendered in between."""
+    from dm_control import suite as dmc_suite
+
+    from mist_torchrl.envs.common import gymnasium_frame
+
+    env, renderer = _gymnasium_env(suite)
+    env.reset(seed=0)
+    first = gymnasium_frame(env, renderer).copy()
+    assert first.std() > 1.0
+    other = dmc_suite.load("cartpole", "swingup")
+    other.reset()
+    assert other.physics.render(32, 32).std() > 1.0
+    again = gymnasium_frame(env, renderer)
+    np.testing.assert_array_equal(again, first)
+    env.close()
+
+
+@pytest.mark.kitchen
+@pytest.mark.metaworld
+def test_kitchen_pixels_stay_the_same_after_another_suite_renders():
+    """End to end: the Kitchen env's first frame from a seeded reset is the same before and after a Meta-World
+    pixel env (another gymnasium renderer) has rendered in the same process; it was all zeros before the fix."""
+    env = make_env("kitchen", task="microwave", num_envs=1, seed=0, from_pixels=True)
+    first = env.reset()[keys.PIXELS].clone()
+    other = make_env("metaworld", task="reach", num_envs=1, seed=0, from_pixels=True)
+    assert other.rollout(2)["next", keys.PIXELS].float().std() > 1.0
+    env.set_seed(0)
+    again = env.reset()[keys.PIXELS]
+    assert again.float().std() > 1.0 and torch.equal(again, first)
+    env.close()
+    other.close()

@@ -152,6 +152,20 @@ def fast_render_model(model) -> None:
     model.vis.quality.offsamples = 0
 
 
+def gymnasium_frame(env, renderer) -> np.ndarray:
+    """``env.render()`` with ``renderer``'s own GL context made current first (``renderer``: the gymnasium
+    ``MujocoRenderer`` that ``env.render()`` draws with).
+
+    Gymnasium's ``MujocoRenderer`` makes its context current only when it holds two viewers. With any other
+    MuJoCo renderer in the process (another suite's env, dm_control, robosuite, a second Meta-World task), the
+    frame is drawn into whichever context was made current last: a blank image, or a wrong one
+    (``tests/test_suites.py -k another_renderer``).
+    """
+    if renderer.viewer is not None:  # before the first render there is none: creating it makes it current
+        renderer.viewer.make_context_current()
+    return env.render()
+
+
 class SuiteObservation:
     """Gymnasium adapter: ``Dict`` observations with ground truth, pixels on request, success in ``info``.
 

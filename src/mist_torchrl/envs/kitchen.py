@@ -23,6 +23,7 @@ from mist_torchrl.envs.common import (
     SuiteObservation,
     check_task,
     fast_render_model,
+    gymnasium_frame,
     joint_coordinate_names,
     require,
     wrap_adapter,
@@ -103,7 +104,7 @@ def make_kitchen_worker(
         success_fn=lambda info: bool(subtask_flags(info).all()),
         subtask_fn=subtask_flags if len(subtasks) > 1 else None,
         num_subtasks=len(subtasks) if len(subtasks) > 1 else 0,
-        render_fn=(lambda raw: env.render()) if from_pixels else None,
+        render_fn=(lambda raw: gymnasium_frame(env, robot.mujoco_renderer)) if from_pixels else None,
         pixel_shape=(3, height, width),
         data_fn=lambda: robot.data,
     )

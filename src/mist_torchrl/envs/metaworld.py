@@ -23,6 +23,7 @@ from mist_torchrl.envs.common import (
     SuiteObservation,
     check_task,
     fast_render_model,
+    gymnasium_frame,
     require,
     wrap_adapter,
 )
@@ -117,7 +118,7 @@ def make_metaworld_worker(
         num_factors=len(names),
         success_fn=lambda info: info.get("success", 0.0) > 0,
         # Meta-World's corner cameras render upside down: flip rows.
-        render_fn=(lambda raw: env.render()[::-1]) if from_pixels else None,
+        render_fn=(lambda raw: gymnasium_frame(env, sim.mujoco_renderer)[::-1]) if from_pixels else None,
         pixel_shape=(3, height, width),
         data_fn=lambda: sim.data,
     )
