@@ -57,7 +57,8 @@ class WorldModelLatent(Transform):
     def __init__(self, parts, *, out_key: str = LATENT):
         for name in ("encoder", "posterior_net", "prior_net"):
             if getattr(parts, name, None) is None:
-                raise ValueError(f"WorldModelLatent needs the world model's {name} (DreamerV3Parts from make_dreamer_v3)")
+                raise ValueError(f"WorldModelLatent needs the world model's {name} "
+                                 "(DreamerV3Parts from make_dreamer_v3)")
         self.obs_key, self.out_key = parts.obs_key, out_key
         self._state_key, self._belief_key = (LATENT_STATE, "state"), (LATENT_STATE, "belief")
         super().__init__(in_keys=[self.obs_key], out_keys=[out_key, self._state_key, self._belief_key])

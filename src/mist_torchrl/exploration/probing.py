@@ -249,9 +249,9 @@ class SkillLibrary(nn.Module):
             rollout only (``None``, default: the whole rollout); see
             :class:`~mist_torchrl.exploration.SeparabilityRewardTransform` and :func:`separability_lengths`.
         latent: a :class:`~mist_torchrl.exploration.latent.LatentWorldModel`: the policy, Q-functions and skill
-            network read its world model's latent (``"wm_latent"``) instead of ``"observation"``, and the world model trains on every batch :meth:`train_on` gets (the
-            segment encoder keeps reading observation segments, as the paper's Eq. 5). ``None`` (default): the
-            raw observation.
+            network read its world model's latent (``"wm_latent"``) instead of ``"observation"``, and that world
+            model trains on every batch :meth:`train_on` gets (the segment encoder keeps reading observation
+            segments, as the paper's Eq. 5). ``None`` (default): the raw observation.
     """
 
     def __init__(self, method: str, obs_dim: int, action_spec, *, skill_dim: int = 8, every: int | None = 50,
