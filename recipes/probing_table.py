@@ -488,6 +488,9 @@ def _run(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             stats["coverage"] = probing.coverage(cover_skill_env, library.actor,
                                                  [names.index(f) for f in controllable], steps=spec.episode_length)
         stats["coverage_random"] = random_cover
+        if library is not None and library.latent is not None:  # skills.input=latent: the explorer's world model
+            stats["latent_world_model_updates"] = library.latent.updates
+            stats["latent_world_model_losses"] = {k: round(v, 4) for k, v in library.latent.losses[-1].items()}
         torch.manual_seed(cfg.seed)  # the same initial world model for every method
         parts = build_agent(wm_cfg, probe_env, device)
         pbar = bar(f"{method}: world model", w.updates, "update")

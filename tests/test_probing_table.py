@@ -320,3 +320,22 @@ def test_debug_mist_scores_its_candidates_on_heldout_rollouts(tmp_path):
     assert mist["scoring_split"] == "heldout" and mist["infonce_identical"] == pytest.approx(math.log(2))
     assert mist["phase_frames"]["scoring"] == 2 * 8 * 16 and len(mist["candidate_scores"]) == 2
     assert mist["kept"] == [min(range(2), key=lambda i: mist["candidate_scores"][i])]
+
+
+def test_latent_skill_input_trains_each_explorers_world_model_and_leaves_random_alone(debug_table, tmp_path):
+    """skills.input=latent: metra and plan2explore read the latent of a world model of their own, trained on their
+    batches (0.05 updates per env step of the debug preset's 2,400); the random row, which reads nothing, is the
+    one of the observation-input table, and metra's row is not."""
+    out = tmp_path / "latent.json"
+    proc = run(tmp_path, "preset=debug", "methods=[random,metra,plan2explore]", "skills.input=latent",
+               f"out={out}", "progress=false")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    latent = json.loads(out.read_text())
+    observation = debug_table[0]
+    assert latent["random"] == observation["random"]
+    assert latent["metra"] != observation["metra"]
+    for method in ("metra", "plan2explore"):
+        stats = latent["skill_stats"][method]
+        assert stats["latent_world_model_updates"] == 120
+        assert all(math.isfinite(v) for v in stats["latent_world_model_losses"].values())
+    assert "latent_world_model_updates" not in observation["skill_stats"]["metra"]
