@@ -8,6 +8,9 @@ overridden), every part through the code the probing table runs:
   TorchRL ``Collector`` path every method uses; also Curious Replay's collection);
 - ``diayn``, ``metra``, ``plan2explore``: the method's policy through the same path, with its per-batch skill
   updates (``SkillLibrary.train_on``: SAC + skill loss, ``skills.utd_ratio`` updates per env step);
+- ``metra_latent``: ``metra`` reading the latent of a world model of its own, trained in ``train_on`` at
+  ``skills.latent_updates_per_frame`` (the probing table's ``skills.input=latent``); its ``update_ms`` includes
+  those world-model updates, counted in ``latent_updates_per_batch``;
 - ``mist_probing``: mist's probing phase on the METRA library (:func:`~mist_torchrl.exploration.probing.
   mist_probing`: the joint scoring rollouts, the segment encoder's training, then the kept skill's steps), at
   its size in a ``budget.frames`` run (``mist.rollout_length`` / ``segment_window`` resolved as the recipes do);
@@ -39,7 +42,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env
+from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, explorer_latent
 from probing_table import world_model_config
 
 from mist_torchrl import keys
@@ -74,13 +77,15 @@ class TimedUpdates:
     """``on_batch`` for :func:`probing.collect`: the library's ``train_on``, with its wall time and update count."""
 
     def __init__(self, library):
-        self.library, self.seconds, self.updates = library, 0.0, 0
+        self.library, self.seconds, self.updates, self.latent_updates = library, 0.0, 0, 0
 
     def __call__(self, batch):
-        before, start = self.library.updates, time.perf_counter()
+        latent = self.library.latent
+        before, latent_before, start = self.library.updates, latent.updates if latent else 0, time.perf_counter()
         self.library.train_on(batch)
         self.seconds += time.perf_counter() - start
         self.updates += self.library.updates - before
+        self.latent_updates += (latent.updates - latent_before) if latent else 0
 
 
 def main() -> None:
@@ -118,6 +123,10 @@ def main() -> None:
     p = cfg.plan2explore
     libraries = {name: probing.SkillLibrary(name, obs_dim, env.action_spec, skill_dim=s.dim, every=s.every, **sac)
                  for name in probing.SKILL_LIBRARIES}
+    latent = explorer_latent(cfg, env, torch.device("cpu"), updates_per_frame=s.latent_updates_per_frame,
+                             batch_size=w.batch_size, seq_len=w.seq_len, model_lr=w.model_lr, size=b.frames + 1)
+    libraries["metra_latent"] = probing.SkillLibrary("metra", obs_dim, env.action_spec, skill_dim=s.dim, every=s.every,
+                                                     latent=latent, **sac)
     libraries["plan2explore"] = probing.DisagreementExplorer(obs_dim, env.action_spec, members=p.members,
                                                              ensemble_hidden=p.hidden, ensemble_depth=p.depth, **sac)
     frames = args.batches * b.frames_per_batch
@@ -148,9 +157,9 @@ def main() -> None:
         probing.collect(library.make_env(env), library.actor, frames, frames_per_batch=b.frames_per_batch,
                         data=probing.ExplorationData(), on_batch=timed, keep=keep)
         return {"seconds": time.perf_counter() - start, "frames": frames, "update_s": timed.seconds,
-                "updates": timed.updates}
+                "updates": timed.updates, "latent_updates": timed.latent_updates}
 
-    methods = ["random", "diayn", "metra", "mist_probing", "plan2explore"]
+    methods = ["random", "diayn", "metra", "metra_latent", "mist_probing", "plan2explore"]
     for name in methods:  # warm-up: one batch each (mist: its whole phase), untimed; the libraries start training
         collect(name, b.frames_per_batch)
     torch.manual_seed(0)
@@ -184,6 +193,8 @@ def main() -> None:
         if name in libraries:
             row["update_ms"] = round(med([1e3 * r["update_s"] / r["updates"] for r in reps]), 3)
             row["updates_per_batch"] = round(med([r["updates"] for r in reps]) / args.batches, 1)
+        if name == "metra_latent":
+            row["latent_updates_per_batch"] = round(med([r["latent_updates"] for r in reps]) / args.batches, 1)
         result[name] = row
     plain = result["random"]["steps_per_s"]
     for row in result.values():
@@ -197,6 +208,7 @@ def main() -> None:
                   "mist_scoring": m.scoring, "mist_scoring_encoder": encoder, "mist_candidates": m.candidates,
                   "mist_encoder_updates": m.encoder_updates, "skill_dim": s.dim, "skill_num_cells": s.num_cells,
                   "skill_batch_size": s.batch_size, "utd_ratio": s.utd_ratio,
+                  "latent_updates_per_frame": s.latent_updates_per_frame,
                   "plan2explore_members": p.members, "world_model_batch": w.batch_size,
                   "world_model_seq_len": w.seq_len, "hidden_dim": n.hidden_dim, "rnn_hidden_dim": n.rnn_hidden_dim,
                   "state_dim": n.num_categoricals * n.num_classes},

@@ -6,7 +6,7 @@ import sys
 
 from conftest import ROOT
 
-METHODS = ("random", "diayn", "metra", "mist_probing", "plan2explore")
+METHODS = ("random", "diayn", "metra", "metra_latent", "mist_probing", "plan2explore")
 
 
 def test_probing_cost_benchmark_prints_json():
@@ -17,7 +17,9 @@ def test_probing_cost_benchmark_prints_json():
     for name in METHODS:
         row = result[name]
         assert row["steps_per_s"] > 0 and row["env_steps_per_s"] >= row["steps_per_s"] and row["frames"] > 0
-    for name in ("diayn", "metra", "plan2explore"):  # their skill / SAC updates ran inside the collection
+    # the latent explorer's own world model took its updates inside train_on (4 per 80-step batch at 0.05)
+    assert result["metra_latent"]["latent_updates_per_batch"] == 4.0
+    for name in ("diayn", "metra", "metra_latent", "plan2explore"):  # skill / SAC updates ran inside the collection
         assert result[name]["update_ms"] > 0 and result[name]["updates_per_batch"] > 0
         assert result[name]["env_steps_per_s"] > result[name]["steps_per_s"]
     sizes = result["sizes"]
