@@ -139,7 +139,7 @@ class LatentWorldModel:
         if not (isinstance(updates_per_frame, (int, float)) and updates_per_frame > 0):
             raise ValueError(f"updates_per_frame must be a number > 0, got {updates_per_frame!r}")
         self.parts, self.updates_per_frame = parts, float(updates_per_frame)
-        self.dim = WorldModelLatent(parts).dim
+        self.dim = int(parts.state_dim) + int(parts.belief_dim)  # WorldModelLatent's features
         self.adapter = WorldModelAdapter(parts, batch_size=batch_size, seq_len=seq_len, size=size, model_lr=model_lr,
                                          device=device)
         self._owed = 0.0
