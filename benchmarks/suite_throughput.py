@@ -209,7 +209,7 @@ def measure_suite(suite: str, seconds: float) -> dict:
 VARIANTS = {suite: {"serial": ["env.batched=false"], "batched": ["env.batched=true"]} for suite in ("dmc", "metaworld")}
 
 
-def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3) -> dict:
+def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3, compiled: bool = False) -> dict:
     """The recipe's Collector at its default settings for ``env=<suite>``, medians of ``repeats`` rounds.
 
     Each round measures every env variant (``VARIANTS``: DMControl's
@@ -241,27 +241,33 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
     first = next(iter(cfgs.values()))
     torch.manual_seed(0)
     parts = build_agent(first, build_env(first, num_envs=1, seed=0), device)  # one agent for every variant
-    policies = {"dreamer_policy": (parts.policy, 0),
+    policies = {"dreamer_policy": (parts.policy, 0, False),
                 "dreamer_policy_sequence": (policy_sequence(encoder=parts.encoder, posterior=parts.posterior_net,
                                                             actor=parts.actor, prior=parts.prior_net,
-                                                            obs_key=parts.obs_key), 0)}
+                                                            obs_key=parts.obs_key), 0, False)}
+    if compiled:  # collector.compile_policy=true: the same policy through torch.compile (TorchRL's compile_policy)
+        policies["dreamer_policy_compiled"] = (parts.policy, 0, True)
     envs = {name: build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts) for name, cfg in cfgs.items()}
     fpb, repeat = first.collector.frames_per_batch, first.env.action_repeat
-    policies["random_policy"] = (parts.policy, fpb * (batches + 1))  # init_random_frames: random actions throughout
+    policies["random_policy"] = (parts.policy, fpb * (batches + 1), False)  # init_random_frames: random actions
     result = {"num_envs": first.collector.num_envs, "frames_per_batch": fpb, "action_repeat": repeat,
               "repeats": repeats, "raw_states_runs": []}
     runs: dict = {}
+    warmups: dict = {}
     raw_step = RAW[suite](False)
     for _ in range(repeats):
         for name, env in envs.items():
-            for label, (policy, random_frames) in policies.items():
+            for label, (policy, random_frames, compile_policy) in policies.items():
                 raw = _rate(raw_step, seconds)  # right before each measurement: the load of a shared machine moves
                 result["raw_states_runs"].append(round(raw, 1))
                 collector = Collector(env, policy, frames_per_batch=fpb, total_frames=fpb * (batches + 1),
                                       init_random_frames=random_frames, exploration_type=ExplorationType.RANDOM,
-                                      policy_device=device, env_device="cpu", storing_device="cpu")
+                                      policy_device=device, env_device="cpu", storing_device="cpu",
+                                      compile_policy=compile_policy)
                 it = iter(collector)
-                next(it)  # warm-up batch
+                start = time.perf_counter()
+                next(it)  # warm-up batch (with compile_policy: the compile)
+                warmups.setdefault(name, {}).setdefault(label, []).append(time.perf_counter() - start)
                 start = time.perf_counter()
                 for _ in range(batches):
                     next(it)
@@ -275,7 +281,8 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
             result.setdefault(name, {})[label] = {
                 "agent_steps_per_s": round(agent, 1), "sim_steps_per_s": round(agent * repeat, 1),
                 "fraction_of_raw": round(statistics.median(f for _, f in pairs), 3),
-                "fraction_of_raw_runs": [round(f, 3) for _, f in pairs]}
+                "fraction_of_raw_runs": [round(f, 3) for _, f in pairs],
+                "warmup_batch_s": [round(w, 2) for w in warmups[name][label]]}
     return result
 
 
@@ -423,6 +430,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="collector rounds (the medians are reported)")
     parser.add_argument("--no-collector", action="store_true")
     parser.add_argument("--only-collector", action="store_true", help="skip the per-suite env rates")
+    parser.add_argument("--compile-policy", action="store_true",
+                        help="add dreamer_policy_compiled: the recipe's policy with collector.compile_policy=true")
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--profile-collector", action="store_true", help="cProfile of the recipe's collector per suite")
     args = parser.parse_args()
@@ -440,7 +449,8 @@ def main() -> None:
         if not args.only_collector:
             report["suites"][suite] = measure_suite(suite, args.seconds)
         if not args.no_collector:
-            report["collector"][suite] = measure_collector(suite, args.batches, args.seconds, args.repeats)
+            report["collector"][suite] = measure_collector(suite, args.batches, args.seconds, args.repeats,
+                                                          compiled=args.compile_policy)
     if args.profile:
         report["profile"] = profile_dmc()
     if args.profile_collector:

@@ -507,7 +507,8 @@ def distributed_collection(cfg: DictConfig) -> bool:
 
 
 def validate_collector(cfg: DictConfig) -> None:
-    """Check ``collector.workers``, ``backend``, ``sync`` and ``ray_address``; raise :class:`ConfigError`."""
+    """Check ``collector.workers``, ``backend``, ``sync``, ``ray_address`` and ``compile_policy``; raise
+    :class:`ConfigError`."""
     c = cfg.collector
     positive_int(cfg, "collector.workers")
     need(c.num_envs % c.workers == 0, "collector.workers", c.workers,
@@ -515,6 +516,8 @@ def validate_collector(cfg: DictConfig) -> None:
     need(c.backend in COLLECTOR_BACKENDS, "collector.backend", c.backend,
          f"valid choices: {', '.join(COLLECTOR_BACKENDS)}")
     need(isinstance(c.sync, bool), "collector.sync", c.sync, "valid choices: true, false")
+    compile_policy = OmegaConf.select(cfg, "collector.compile_policy", default=False)
+    need(isinstance(compile_policy, bool), "collector.compile_policy", compile_policy, "valid choices: true, false")
     if not c.sync:
         # An async collector hands over one worker's [num_envs / workers, time] batch at a time, in arrival
         # order; the replay storage is one [env row, time] ring with a single time cursor, so each batch would
@@ -846,6 +849,9 @@ def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frame
         init_random_frames=max(0, c.init_random_frames - frames_done),
         exploration_type=ExplorationType.RANDOM,
     )
+    compile_policy = OmegaConf.select(cfg, "collector.compile_policy", default=False)
+    if compile_policy:  # TorchRL compiles the policy at its first call (torch.compile, inductor)
+        common["compile_policy"] = True
     if not distributed_collection(cfg):
         return Collector(env, policy, policy_device=device, env_device="cpu", storing_device="cpu", **common)
     seed = cfg.seed + frames_done if frames_done else cfg.seed
@@ -866,7 +872,9 @@ def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frame
         # A local cluster with a CPU slot per worker on any machine. Worker logs stay in Ray's log folder (each
         # remote collector prints its whole policy at start); a worker's error still reaches this process.
         ray_init.update(num_cpus=max(c.workers, os.cpu_count() or 1), include_dashboard=False, log_to_driver=False)
+    compile_kwargs = {"collector_kwargs": {"compile_policy": common.pop("compile_policy")}} if compile_policy else {}
     collector = RayCollector(env_fns, policy, sync=True, update_after_each_batch=True, postproc=merge_worker_rows,
+                             **compile_kwargs,
                              ray_init_config=ray_init, remote_configs={"num_cpus": 1, "num_gpus": 0},
                              policy_device="cpu", env_device="cpu", storing_device="cpu", **common)
     collector.update_policy_weights_()  # the first sync (RayWeightSyncScheme connects lazily)

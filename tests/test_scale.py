@@ -33,8 +33,9 @@ def _gate_key(policy):
 
 def _mask_reaches_workers(*overrides):
     """Collect with the learner's mask open, close every gate on the learner only, and collect again: the
-    workers' policies must write an all-zero masked latent from the next batch on."""
-    from mist_dreamer_utils import build_agent, build_collector, build_env, validate_config
+    workers' policies (or the one collector's, with workers=1) must write an all-zero masked latent from the next
+    batch on."""
+    from mist_dreamer_utils import build_agent, build_collector, build_env, distributed_collection, validate_config
 
     cfg = _cfg("collector.init_random_frames=0", *overrides)
     validate_config(cfg)
@@ -43,7 +44,8 @@ def _mask_reaches_workers(*overrides):
     probe.close()
     # The mask is a registered part of the collection policy: that is what a weight sync carries.
     assert _gate_key(parts.policy)
-    collector = build_collector(cfg, None, parts.policy, torch.device("cpu"), frames_done=0, parts=parts)
+    env = None if distributed_collection(cfg) else build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts)
+    collector = build_collector(cfg, env, parts.policy, torch.device("cpu"), frames_done=0, parts=parts)
     masked = []
     try:
         for i, data in enumerate(collector):
@@ -86,6 +88,7 @@ def test_debug_run_with_two_workers_trains_and_writes_its_result(tmp_path):
         ("collector.workers=2 collector.sync=false", "collector.sync=false is not supported"),
         ("collector.ray_address=auto", ("collector.ray_address='auto' is out of range: applies to "
                                         "collector.backend=ray only")),
+        ("collector.compile_policy=3", "collector.compile_policy=3 is out of range: valid choices: true, false"),
         pytest.param("env=dmc env.parallel=true collector.workers=2", "env.parallel=true with collector.workers > 1",
                      marks=pytest.mark.dmc),
     ],

@@ -199,8 +199,12 @@ class GatedMask(nn.Module):
 
         Paper gate: ``threshold = -bias`` (open where ``|s| > threshold``) and ``gate`` is ``None``.
         Input-independent gates: ``threshold`` is ``None``, ``gate`` is the fixed 0/1 gate, folded
-        into ``scale`` and ``shift``.
+        into ``scale`` and ``shift``. Inside ``torch.compile`` they are computed in the graph (a few
+        fused ops on ``[D]``), not cached: the cache's check reads tensor values (``torch.equal``),
+        which would break the graph at every call.
         """
+        if torch.compiler.is_compiling():
+            return self._coefficients_now()
         tracked = (self.b_gate, self.r_mag, self.b_mag, self.active, self.closed)
         tracked += (self.weight,) if self.projected else ()
         # Keyed on the weights' values, not their version counters: a weight sync into shared memory (TorchRL's
@@ -210,17 +214,19 @@ class GatedMask(nn.Module):
         if cached is not None and all(torch.equal(p, seen) for p, seen in zip(tracked, cached[0])):
             return cached[1]
         stamp = tuple(p.detach().clone() for p in tracked)
+        coefficients = self._coefficients_now()
+        self.__dict__["_coefficients"] = (stamp, coefficients)
+        return coefficients
+
+    def _coefficients_now(self):
         with torch.no_grad():
             bias = self._folded_bias()
             scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
             shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
             if self.gate == "paper":
-                coefficients = (scale, shift, -bias, None)
-            else:
-                open_ = (bias > 0).to(scale.dtype)
-                coefficients = (scale * open_, shift * open_, None, open_)
-        self.__dict__["_coefficients"] = (stamp, coefficients)
-        return coefficients
+                return scale, shift, -bias, None
+            open_ = (bias > 0).to(scale.dtype)
+            return scale * open_, shift * open_, None, open_
 
     def frozen(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`forward` with the weights held fixed: the actor's, value's and imagination's path.

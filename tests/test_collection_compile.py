@@ -1,0 +1,53 @@
+"""``collector.compile_policy=true``: the collection policy through ``torch.compile`` (TorchRL's ``compile_policy``).
+
+The policy must compile as one graph (a graph break puts eager Python back between the pieces and loses most of
+the gain), act as the eager policy does, and read the current weights: the mask's frozen coefficients are cached
+in eager, and a compiled graph must not keep a stale copy of them.
+"""
+
+import pytest
+import torch
+from test_scale import _cfg, _mask_reaches_workers
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+
+def _policy_and_input(*overrides):
+    from mist_dreamer_utils import build_agent, build_env
+
+    cfg = _cfg(*overrides)
+    probe = build_env(cfg, num_envs=1, seed=0)
+    parts = build_agent(cfg, probe, torch.device("cpu"))
+    probe.close()
+    env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts)
+    td = env.reset()
+    env.close()
+    return parts, td
+
+
+@pytest.mark.parametrize("overrides", [(), ("mist.enabled=false",)], ids=["mist", "plain"])
+def test_collection_policy_compiles_as_one_graph_and_acts_as_eager(overrides):
+    parts, td = _policy_and_input(*overrides)
+    policy = parts.policy
+    torch._dynamo.reset()
+    compiled = torch.compile(policy, fullgraph=True)  # raises on any graph break
+    with torch._inductor.config.patch(fallback_random=True), torch.no_grad(), \
+            set_exploration_type(ExplorationType.RANDOM):
+        for step in range(3):  # the belief moves, the weights too: the same graph, the same values
+            torch.manual_seed(step)
+            eager_out = policy(td.clone())
+            torch.manual_seed(step)
+            compiled_out = compiled(td.clone())
+            for key in ("action", "state", ("next", "belief")):
+                torch.testing.assert_close(compiled_out[key], eager_out[key], rtol=1e-4, atol=1e-5)
+            if "mist_state" in eager_out.keys():
+                torch.testing.assert_close(compiled_out["mist_state"], eager_out["mist_state"], rtol=1e-4, atol=1e-5)
+            td.set("belief", eager_out["next", "belief"])
+            with torch.no_grad():
+                for p in policy.parameters():
+                    p.add_(0.01 * torch.randn_like(p))
+
+
+def test_compiled_collection_policy_sees_a_mask_update():
+    # One Collector in this process with compile_policy: closing every gate on the learner's mask must close them
+    # in the compiled policy from the next batch on (no coefficients frozen into the graph).
+    _mask_reaches_workers("collector.compile_policy=true")
