@@ -51,3 +51,11 @@ def test_compiled_collection_policy_sees_a_mask_update():
     # One Collector in this process with compile_policy: closing every gate on the learner's mask must close them
     # in the compiled policy from the next batch on (no coefficients frozen into the graph).
     _mask_reaches_workers("collector.compile_policy=true")
+
+
+@pytest.mark.slow  # 20-30 s each on 2 cores: every worker compiles its own policy
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_compiled_worker_policies_see_a_mask_update(backend):
+    if backend == "ray":
+        pytest.importorskip("ray", reason='needs the scale extra: pip install -e ".[scale]"')
+    _mask_reaches_workers("collector.workers=2", f"collector.backend={backend}", "collector.compile_policy=true")
