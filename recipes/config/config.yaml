@@ -60,7 +60,7 @@ collector:
   sync: true            # true only: every batch holds one [num_envs / N, time] block per worker (see README, Scale-out)
   ray_address: null     # backend=ray: null starts a local Ray cluster; else an existing one's address (auto, ray://host:10001)
   compile_policy: false # true: the collector runs the policy through torch.compile (TorchRL's compile_policy);
-                        # the first batch pays the compile (README, Speed)
+                        # the first policy call pays the compile (README, "Tests and benchmarks")
 
 replay_buffer:
   size: 200000          # transitions kept
