@@ -1,8 +1,8 @@
 """``collector.compile_policy=true``: the collection policy through ``torch.compile`` (TorchRL's ``compile_policy``).
 
-The policy must compile as one graph (a graph break puts eager Python back between the pieces and loses most of
-the gain), act as the eager policy does, and read the current weights: the mask's frozen coefficients are cached
-in eager, and a compiled graph must not keep a stale copy of them.
+The policy must compile as one graph (with the two graph breaks it once had, a DMC call took 1.68 ms against 0.88 ms
+in one graph, after a compile four times as long), act as the eager policy does, and read the current weights: the
+mask's frozen coefficients are cached in eager, and a compiled graph must not keep a stale copy of them.
 """
 
 import pytest
