@@ -849,18 +849,19 @@ def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frame
         init_random_frames=max(0, c.init_random_frames - frames_done),
         exploration_type=ExplorationType.RANDOM,
     )
+    # TorchRL compiles the policy at its first call (torch.compile, inductor); on Ray, in each remote collector
     compile_policy = OmegaConf.select(cfg, "collector.compile_policy", default=False)
-    if compile_policy:  # TorchRL compiles the policy at its first call (torch.compile, inductor)
-        common["compile_policy"] = True
+    compiled = {"compile_policy": True} if compile_policy else {}
     if not distributed_collection(cfg):
-        return Collector(env, policy, policy_device=device, env_device="cpu", storing_device="cpu", **common)
+        return Collector(env, policy, policy_device=device, env_device="cpu", storing_device="cpu", **common,
+                         **compiled)
     seed = cfg.seed + frames_done if frames_done else cfg.seed
     env_fns = worker_envs(cfg, seed=seed, state_dim=parts.state_dim, belief_dim=parts.belief_dim)
     if c.backend == "local":
         from torchrl.collectors import MultiSyncCollector
 
         return MultiSyncCollector(env_fns, policy, policy_device=device, env_device="cpu", storing_device="cpu",
-                                  cat_results=0, update_at_each_batch=True, use_buffers=True, **common)
+                                  cat_results=0, update_at_each_batch=True, use_buffers=True, **common, **compiled)
     import ray.cloudpickle
     from torchrl.collectors.distributed import RayCollector
 
@@ -872,9 +873,8 @@ def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frame
         # A local cluster with a CPU slot per worker on any machine. Worker logs stay in Ray's log folder (each
         # remote collector prints its whole policy at start); a worker's error still reaches this process.
         ray_init.update(num_cpus=max(c.workers, os.cpu_count() or 1), include_dashboard=False, log_to_driver=False)
-    compile_kwargs = {"collector_kwargs": {"compile_policy": common.pop("compile_policy")}} if compile_policy else {}
     collector = RayCollector(env_fns, policy, sync=True, update_after_each_batch=True, postproc=merge_worker_rows,
-                             **compile_kwargs,
+                             **({"collector_kwargs": compiled} if compiled else {}),
                              ray_init_config=ray_init, remote_configs={"num_cpus": 1, "num_gpus": 0},
                              policy_device="cpu", env_device="cpu", storing_device="cpu", **common)
     collector.update_policy_weights_()  # the first sync (RayWeightSyncScheme connects lazily)

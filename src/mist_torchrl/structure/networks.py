@@ -100,7 +100,8 @@ class MistStructure(nn.Module):
         if not frozen:
             return self.mask(torch.cat([state, belief], -1))
         if torch.compiler.is_compiling() or state.is_inference() or belief.is_inference():
-            # no version counter to check (inference tensors); inside torch.compile the graph dedupes
+            # Inference tensors have no version counter to check; inside torch.compile the check (is_inference,
+            # _version) would break the graph, and the mask is a few ops of the graph.
             return self.mask.frozen(torch.cat([state, belief], -1))
         stamp = (state._version, belief._version, torch.is_grad_enabled(),
                  *(p._version for p in self.mask.parameters()))
