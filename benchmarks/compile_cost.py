@@ -1,16 +1,18 @@
-"""Does ``optim.compile=true`` pay? Compile time, compiled and eager update time, and the break-even update count.
+"""Does ``optim.compile`` pay? Compile time, compiled and eager update time, and the break-even update count.
 
 Builds the recipe's learner step twice from the same seed at the same sizes (the recipe's default preset
-unless overridden): once eager, once compiled (``CheckedOptimizationStepper(compile_train_step=True)``
-after ``compile_workarounds``, as ``mist_dreamer.py`` does with ``optim.compile=true``). ``compile_s`` is
-the wall time of the compiled stepper's ``warmup`` (where torch.compile traces and builds its kernels)
-plus its first update; the two steppers are then stepped interleaved on the same sample, ``--repeats``
+unless overridden): once eager, once compiled as ``mist_dreamer.py`` compiles it with ``optim.compile=<mode>``
+(``--mode``): ``true``, the whole step (``CheckedOptimizationStepper(compile_train_step=True)`` after
+``compile_workarounds``); ``networks`` / ``world_model``, each network on its own and the step eager
+(``compile_networks``). ``compile_s`` is the wall time of the compiled stepper's ``warmup`` (``true`` only:
+where torch.compile traces and builds its kernels) plus its first update (where the networks compile);
+the two steppers are then stepped interleaved on the same sample, ``--repeats``
 each after 3 warm-up updates. Prints one JSON line with the medians ``eager_s`` and ``compiled_s``, their
 ratio, ``break_even_updates = (compile_s - compiled_s) / (eager_s - compiled_s)`` (the first update's own cost
 left out of the compile time; null when compiling does not make an update faster), the update count of a run of the preset's length (``run_updates``, as the recipe's
 schedule gives it) and ``net_s``, what compiling saves on such a run (negative: it costs), with the sizes.
 
-    python benchmarks/compile_cost.py [--repeats 20] [overrides ...]
+    python benchmarks/compile_cost.py [--repeats 20] [--mode true|networks|world_model] [overrides ...]
     python benchmarks/compile_cost.py replay_buffer.seq_len=64 networks.hidden_dim=128 networks.rnn_hidden_dim=128 \
         networks.obs_embed_dim=128 networks.num_categoricals=16      # a larger model
 """
@@ -30,14 +32,19 @@ from hydra import compose, initialize_config_dir
 from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer, warmup_frames
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3UpdateRatio
 
-from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
+from mist_torchrl.training import CheckedOptimizationStepper, compile_networks, compile_workarounds
+
+MODES = ("true", "networks", "world_model")
 
 
-def make(cfg, env, batch, compiled):
+def make(cfg, env, batch, mode=None):
+    """The recipe's stepper, eager (``mode=None``) or compiled as ``optim.compile=<mode>`` compiles it."""
     torch.manual_seed(0)
     parts = build_agent(cfg, env, torch.device("cpu"))
     stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
-                                         compile_train_step=compiled, cudagraph=False)
+                                         compile_train_step=mode == "true", cudagraph=False)
+    if mode in ("networks", "world_model"):
+        compile_networks(parts.loss, world_model=mode == "world_model")
     parts.loss.structure_loss.set_progress(0.5)  # every structure term active
     sample = batch.clone()
     sample.update(parts.sample_template(*batch.shape))
@@ -57,6 +64,7 @@ def run_updates(cfg) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--mode", default="true", choices=MODES, help="optim.compile's value (default: true)")
     parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. networks.hidden_dim=128")
     args = parser.parse_args()
     if args.repeats < 1:
@@ -68,10 +76,11 @@ def main() -> None:
     batch = env.rollout(T)
     env.close()
     compile_workarounds()
-    eager = make(cfg, env, batch, compiled=False)
-    compiled = make(cfg, env, batch, compiled=True)
+    eager = make(cfg, env, batch)
+    compiled = make(cfg, env, batch, args.mode)
     start = time.perf_counter()
-    compiled[0].warmup(compiled[1].clone())
+    if args.mode == "true":  # the recipe warms the compiled step up; the networks compile in their first update
+        compiled[0].warmup(compiled[1].clone())
     compiled[0].step(None, compiled[1].clone())
     compile_s = time.perf_counter() - start
     times = {"eager": [], "compiled": []}
@@ -90,7 +99,7 @@ def main() -> None:
         "benchmark": "compile_cost", "batch": B, "seq_len": T, "imagination_horizon": cfg.loss.imagination_horizon,
         "hidden_dim": n.hidden_dim, "rnn_hidden_dim": n.rnn_hidden_dim,
         "state_dim": n.num_categoricals * n.num_classes, "mist_enabled": cfg.mist.enabled,
-        "params": sum(p.numel() for p in eager[0].loss_module.parameters()), "repeats": args.repeats,
+        "params": sum(p.numel() for p in eager[0].loss_module.parameters()), "mode": args.mode, "repeats": args.repeats,
         "compile_s": round(compile_s, 1), "eager_s": round(eager_s, 4), "compiled_s": round(compiled_s, 4),
         "ratio": round(compiled_s / eager_s, 3),
         "break_even_updates": round(compile_overhead / saving) if saving > 0 else None,

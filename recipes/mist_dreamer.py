@@ -63,6 +63,7 @@ from mist_torchrl.report import plot_active_fraction, plot_curve, plot_r2_matrix
 from mist_torchrl.training import (
     CheckedOptimizationStepper,
     closing_env,
+    compile_networks,
     compile_workarounds,
     seed_everything,
     write_json,
@@ -154,12 +155,15 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     optimizer = build_optimizer(cfg, parts)  # optim.foreach: ForeachDreamerV3Optimizer or TorchRL's
     # The stepper checks every loss term before the optimizer step: a NaN never reaches the weights
     # (eager only: inside a compiled step, optim.compile=true, the check is skipped).
+    compile_step = cfg.optim.compile is True
     stepper = CheckedOptimizationStepper(
-        parts.loss, optimizer, parts.target_updater, compile_train_step=cfg.optim.compile, cudagraph=False
+        parts.loss, optimizer, parts.target_updater, compile_train_step=compile_step, cudagraph=False
     )
-    warmed = not cfg.optim.compile
-    if cfg.optim.compile:
+    warmed = not compile_step
+    if compile_step:
         compile_workarounds()
+    elif cfg.optim.compile:  # networks / world_model: each network compiled on its own, the step eager
+        compile_networks(parts.loss, world_model=cfg.optim.compile == "world_model")
     schedule = DreamerV3UpdateRatio(cfg.optim.train_ratio / (B * T))
     replay_buffer = build_replay_buffer(cfg, obs_key=info.obs_key, episode_length=episode_length, run_dir=run_dir)
     counters = {"frames": 0, "updates": 0, "wall_time_s": 0.0, "sim_errors": 0}

@@ -471,7 +471,8 @@ def validate_config(cfg: DictConfig) -> None:
     number(cfg, "optim.model_lr", 0.0, 1.0, open_low=True)
     number(cfg, "optim.agc", 0.0)
     need(isinstance(cfg.optim.foreach, bool), "optim.foreach", cfg.optim.foreach, "valid choices: true, false")
-    need(isinstance(cfg.optim.compile, bool), "optim.compile", cfg.optim.compile, "valid choices: true, false")
+    need(isinstance(cfg.optim.compile, bool) or cfg.optim.compile in ("networks", "world_model"), "optim.compile",
+         cfg.optim.compile, "valid choices: false, true, networks, world_model")
     number(cfg, "optim.train_ratio", 0.0, open_low=True)
     number(cfg, "loss.gamma", 0.0, 1.0, open_low=True)
     number(cfg, "loss.lmbda", 0.0, 1.0)

@@ -196,7 +196,8 @@ def test_resume_loads_exact_weights(tmp_path):
         ("collector.total_frames=-5", "collector.total_frames=-5 is out of range"),
         ("optim.lr=0", "optim.lr=0 is out of range"),
         ("optim.foreach=maybe", "optim.foreach='maybe' is out of range: valid choices: true, false"),
-        ("optim.compile=maybe", "optim.compile='maybe' is out of range: valid choices: true, false"),
+        ("optim.compile=maybe",
+         "optim.compile='maybe' is out of range: valid choices: false, true, networks, world_model"),
         ("device=tpu", "valid choices: auto, cpu, cuda"),
         ("logger.backend=mlflow", "valid choices: wandb, tensorboard, csv, none"),
         ("loss.gamma=1.5", "loss.gamma=1.5 is out of range"),
@@ -311,16 +312,18 @@ def test_pixels_debug_smoke(tmp_path):
 
 
 @pytest.mark.slow
-def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches():
+@pytest.mark.parametrize("mode", ["true", "networks"])
+def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches(mode):
     """The recipe's learner step with optim.compile=true (CheckedOptimizationStepper(compile_train_step=True) after
-    compile_workarounds, about 3 minutes of compilation on CPU) takes the eager step's losses, gradients and weights
-    on the same batches, every parameter with a gradient of its own (before inplace_buffers=False, the encoder's and
-    the posterior's MLP biases shared one gradient buffer and the posterior's gradients were off by 100-250%)."""
+    compile_workarounds, about 3 minutes of compilation on CPU) or optim.compile=networks (compile_networks, the step
+    eager, about 1 minute) takes the eager step's losses, gradients and weights on the same batches, every parameter
+    with a gradient of its own (before inplace_buffers=False, the encoder's and the posterior's MLP biases shared one
+    gradient buffer and the posterior's gradients were off by 100-250%)."""
     import torch._inductor.config as inductor_config
     from hydra import compose, initialize_config_dir
     from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer
 
-    from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
+    from mist_torchrl.training import CheckedOptimizationStepper, compile_networks, compile_workarounds
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=["preset=debug", "device=cpu"])
@@ -333,7 +336,9 @@ def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches():
         torch.manual_seed(0)
         parts = build_agent(cfg, env, cpu)
         stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
-                                             compile_train_step=compiled, cudagraph=False)
+                                             compile_train_step=compiled and mode == "true", cudagraph=False)
+        if compiled and mode == "networks":
+            assert compile_networks(parts.loss)
         return parts, stepper
 
     def sample(parts, batch):
@@ -344,7 +349,8 @@ def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches():
     compile_workarounds()
     with inductor_config.patch(fallback_random=True):  # inductor draws eager's random numbers
         (eager, eager_stepper), (compiled, compiled_stepper) = agent(False), agent(True)
-        compiled_stepper.warmup(sample(compiled, batches[0]))  # restores RNG and buffers; the weights do not move
+        if mode == "true":
+            compiled_stepper.warmup(sample(compiled, batches[0]))  # restores RNG and buffers; the weights do not move
         # Two updates: the first from equal weights, the second after an optimizer step on each side. From the
         # third on, the actor's gradient drifted apart (18% in its last layer, measured with 5 batches); not run
         # down (a candidate: a rounding difference flipping a categorical sample of the imagined rollout).
@@ -380,31 +386,33 @@ def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches():
 
 
 @pytest.mark.slow
-def test_compiled_learner_step_trains_like_the_eager_one(tmp_path):
-    """optim.compile=true (about 11 minutes on 2 CPU cores, most of it compiling): the same number of updates as the
-    eager run, finite losses, and a world model that learned as much: the mean reconstruction loss of the last three
-    collector batches within 25% of the eager run's, and below 0.3x its own first batch's.
+@pytest.mark.parametrize("mode", ["true", "networks"])
+def test_compiled_learner_step_trains_like_the_eager_one(tmp_path, mode):
+    """optim.compile=true (about 11 minutes on 2 CPU cores, most of it compiling) or networks (about 2 minutes): the
+    same number of updates as the eager run, finite losses, and a world model that learned as much: the mean
+    reconstruction loss of the last three collector batches within 25% of the eager run's, and below 0.3x its own
+    first batch's.
 
     The compiled run draws other random numbers than the eager one, so the two are one seed apart in effect: the
     final batch alone swings too much between seeds to compare (eager debug runs, seeds 0 / 1 / 2: 1.85 / 2.98 /
     1.94; the mean of the last three: 2.53 / 3.03 / 2.67). Before inductor_config.inplace_buffers=False, a
     compiled run ended at 3.26 against 1.02 eager (72f1a00, the last batch)."""
     runs = {}
-    for flag in ("false", "true"):
+    for flag in ("false", mode):
         out = tmp_path / f"{flag}.json"
         proc = run_recipe(tmp_path, "preset=debug", f"optim.compile={flag}", "eval.probe_episodes=0",
                           "checkpoint.every=1200", f"checkpoint.dir={tmp_path / flag}", f"eval.out={out}",
                           "logger.backend=none", timeout=1500)
         assert proc.returncode == 0, proc.stderr[-3000:]
         runs[flag] = json.loads(out.read_text()), _state(tmp_path / flag / "frames_000001200")
-    (eager, _), (compiled, _) = runs["false"], runs["true"]
+    (eager, _), (compiled, _) = runs["false"], runs[mode]
     assert compiled["updates"] == eager["updates"] > 0 and compiled["frames"] == 1200
     assert math.isfinite(compiled["eval_return"])
     curves = {flag: r["loss_curve"]["loss_model_reco"] for flag, (r, _) in runs.items()}
     late = {flag: sum(curve[-3:]) / 3 for flag, curve in curves.items()}
     assert all(len(curve) >= 4 for curve in curves.values()), curves
-    assert late["true"] < 1.25 * late["false"], curves
-    assert late["true"] < 0.3 * curves["true"][0], curves
+    assert late[mode] < 1.25 * late["false"], curves
+    assert late[mode] < 0.3 * curves[mode][0], curves
 
 
 @pytest.mark.slow

@@ -114,7 +114,10 @@ optim:
   compile: false        # true: torch.compile the learner step (TorchRL's stepper, compile_train_step=True). On CPU at
                         # the default sizes it compiles in ~9 min for 0.71x the eager update, so it pays after ~4,900
                         # updates (the default run takes 2,376); it learns as eager does since compile_workarounds turns
-                        # off inductor's inplace_buffers (RESULTS.md, "Compiled update")
+                        # off inductor's inplace_buffers (RESULTS.md, "Compiled update").
+                        # networks: each network compiled on its own, the step eager (mist_torchrl.training.
+                        # compile_networks); world_model: the same with the world model's slice as one graph
+                        # (RESULTS.md, "Compiled networks")
   warmup_steps: 100     # learning-rate warm-up, in updates
   train_ratio: 16       # replayed steps per env step (updates = frames * train_ratio / (batch_size * seq_len))
 

@@ -13,8 +13,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper
 
-__all__ = ["CheckedOptimizationStepper", "NonFiniteLossError", "check_finite", "closing_env", "compile_workarounds",
-           "seed_everything", "write_json"]
+__all__ = ["CheckedOptimizationStepper", "NonFiniteLossError", "check_finite", "closing_env", "compile_networks",
+           "compile_workarounds", "seed_everything", "write_json"]
 
 
 def seed_everything(seed: int) -> None:
@@ -57,6 +57,60 @@ def compile_workarounds() -> None:
 
     inductor_config.pattern_matcher = False
     inductor_config.inplace_buffers = False
+
+
+def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **compile_kwargs) -> list[str]:
+    """Regional compilation of a DreamerV3 learner: each network of ``loss``, with the tensordict keys it reads
+    and writes, through ``torch.compile`` in place (``nn.Module.compile``); the losses' own code, TorchRL's
+    imagination rollout and the optimizer stay eager. Returns the names (in ``loss.named_modules()``) of the
+    modules compiled. Calls :func:`compile_workarounds` first.
+
+    Compiled, each as its own graph: every ``TensorDictModule`` and
+    :class:`~mist_torchrl.world_model.dreamer.KeyedModule` (one network and its keys),
+    :class:`~mist_torchrl.world_model.dreamer.FirstObservationPosterior`, the world model of each
+    model-based env in ``loss`` (the imagination's ``WorldModelWrapper``: one imagined step) and every
+    ``DreamerV3MLP`` a loss calls directly (the structure's reward head). A module inside one already
+    compiled is part of that graph. ``world_model=True`` compiles each ``DreamerV3ModelLoss``'s world model
+    (the encoder, the RSSM rollout over the whole slice, the heads) as one graph instead of its parts: a
+    longer compile for a faster update (RESULTS.md, "Compiled networks").
+
+    The modules stay shared: where the collection policy calls one of them (the actor's network), it runs
+    compiled there too, and each new input shape or grad mode compiles it once more. The weights, their
+    names and the state dict are unchanged. ``compile_kwargs`` go to ``torch.compile`` (default
+    ``dynamic=False``: the learner's shapes are fixed).
+
+    Examples:
+        >>> from mist_torchrl.envs import FactoredPOMDPEnv
+        >>> from mist_torchrl.world_model import make_dreamer_v3
+        >>> env = FactoredPOMDPEnv("default", num_envs=2)
+        >>> parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,),
+        ...                         action_spec=env.action_spec, hidden_dim=16, rnn_hidden_dim=16,
+        ...                         num_categoricals=4, num_classes=4, obs_embed_dim=16)
+        >>> compile_networks(parts.loss)[:2]
+        ['model_loss.world_model.module.0', 'model_loss.world_model.module.1']
+    """
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+    from torchrl.envs.model_based import ModelBasedEnvBase
+    from torchrl.modules.models.model_based import DreamerV3MLP
+    from torchrl.objectives import DreamerV3ModelLoss
+
+    from mist_torchrl.world_model.dreamer import FirstObservationPosterior, KeyedModule
+
+    compile_workarounds()
+    compile_kwargs.setdefault("dynamic", False)
+    graphs = {id(m.world_model) for m in loss.modules() if isinstance(m, ModelBasedEnvBase)}
+    if world_model:
+        graphs |= {id(m.world_model) for m in loss.modules() if isinstance(m, DreamerV3ModelLoss)}
+    kinds = (TensorDictModule, KeyedModule, FirstObservationPosterior, DreamerV3MLP)
+    compiled: list[str] = []
+    for name, module in loss.named_modules():
+        if any(name.startswith(f"{done}.") for done in compiled):
+            continue  # traced into its parent's graph
+        one_network = isinstance(module, kinds) and not isinstance(module, TensorDictSequential)
+        if id(module) in graphs or one_network:
+            module.compile(**compile_kwargs)
+            compiled.append(name)
+    return compiled
 
 
 class NonFiniteLossError(RuntimeError):

@@ -1,0 +1,97 @@
+"""``compile_networks`` (``optim.compile=networks`` / ``world_model``): which modules it compiles, and that an
+update through them is the eager update.
+
+These run dynamo with the ``aot_eager`` backend (AOTAutograd's graphs, eager kernels): seconds instead of
+inductor's minute. Inductor itself is checked by the slow
+``tests/test_recipe.py::test_compiled_learner_step_matches_the_eager_one_on_the_same_batches[networks]``.
+"""
+
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+
+from mist_torchrl.training import CheckedOptimizationStepper, compile_networks
+
+
+@pytest.fixture(scope="module")
+def setup():
+    from hydra import compose, initialize_config_dir
+    from mist_dreamer_utils import CONFIG_DIR, build_env
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("config", overrides=["preset=debug", "device=cpu"])
+    B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
+    env = build_env(cfg, num_envs=B, seed=0)
+    torch.manual_seed(0)
+    batches = [env.rollout(T) for _ in range(2)]
+    yield cfg, env, batches
+    env.close()
+
+
+def _agent(cfg, env):
+    from mist_dreamer_utils import build_agent, build_optimizer
+
+    torch.manual_seed(0)
+    parts = build_agent(cfg, env, torch.device("cpu"))
+    stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
+                                         compile_train_step=False, cudagraph=False)
+    return parts, stepper
+
+
+def test_each_network_compiles_once_and_the_state_dict_keeps_its_names(setup):
+    cfg, env, _ = setup
+    parts, _ = _agent(cfg, env)
+    before = list(parts.loss.state_dict())
+    names = compile_networks(parts.loss)
+    assert list(parts.loss.state_dict()) == before
+    for expected in ("model_loss.world_model.module.0",  # FirstObservationPosterior
+                     "model_loss.world_model.module.2.rssm_prior", "model_loss.world_model.module.2.rssm_posterior",
+                     "actor_loss.model_based_env.world_model",  # one imagined step
+                     "structure_loss.structure.reward_head"):  # a DreamerV3MLP the structure loss calls itself
+        assert expected in names, (expected, names)
+    assert not [n for n in names if any(n.startswith(f"{m}.") for m in names)], names  # none inside another
+    modules = dict(parts.loss.named_modules())
+    assert all(modules[n]._compiled_call_impl is not None for n in names)
+
+    parts, _ = _agent(cfg, env)
+    names = compile_networks(parts.loss, world_model=True)
+    assert "model_loss.world_model" in names
+    assert not [n for n in names if n.startswith("model_loss.world_model.")], names
+
+
+@pytest.mark.parametrize("world_model", [False, pytest.param(True, marks=pytest.mark.slow)])  # True: 40 s
+def test_an_update_through_the_compiled_networks_is_the_eager_update(setup, world_model):
+    """Two updates of the recipe's learner (debug preset, MIST on) with the networks compiled and without, from one
+    seed on the same batches: the same losses, gradients and weights, with graphs really built and none broken."""
+    import torch._dynamo
+
+    cfg, env, batches = setup
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    eager, eager_stepper = _agent(cfg, env)
+    compiled, compiled_stepper = _agent(cfg, env)
+    compile_networks(compiled.loss, world_model=world_model, backend="aot_eager")
+    for i, batch in enumerate(batches):
+        runs = []
+        for parts, stepper in ((eager, eager_stepper), (compiled, compiled_stepper)):
+            parts.loss.structure_loss.set_progress(0.3 + 0.1 * i)
+            sample = batch.clone()
+            sample.update(parts.sample_template(*batch.shape))
+            torch.manual_seed(100 + i)
+            losses = stepper.step(None, sample)
+            runs.append((losses, {k: p.grad.clone() for k, p in parts.loss.named_parameters() if p.grad is not None}))
+        (e_loss, e_grad), (c_loss, c_grad) = runs
+        for key in (k for k in e_loss.keys() if isinstance(k, str) and k.startswith("loss_")):
+            torch.testing.assert_close(c_loss[key], e_loss[key], rtol=1e-5, atol=1e-6, msg=f"{i} {key}")
+        assert c_grad.keys() == e_grad.keys()
+        for key, grad in e_grad.items():
+            torch.testing.assert_close(c_grad[key], grad, rtol=1e-4, atol=1e-6, msg=f"{i} {key}")
+    for (name, p), q in zip(compiled.loss.named_parameters(), eager.loss.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6, msg=name)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 5
+    assert not torch._dynamo.utils.counters["graph_break"], dict(torch._dynamo.utils.counters["graph_break"])
+    torch._dynamo.reset()
