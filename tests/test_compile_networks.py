@@ -51,11 +51,16 @@ def test_each_network_compiles_once_and_the_state_dict_keeps_its_names(setup):
     for expected in ("model_loss.world_model.module.0",  # FirstObservationPosterior
                      "model_loss.world_model.module.2.rssm_prior", "model_loss.world_model.module.2.rssm_posterior",
                      "actor_loss.model_based_env.world_model",  # one imagined step
-                     "structure_loss.structure.reward_head"):  # a DreamerV3MLP the structure loss calls itself
+                     "structure_loss.structure.reward_head",  # a DreamerV3MLP the structure loss calls itself
+                     "actor_loss.value_model.module.1"):  # kept out of the loss's submodules (swapped parameters)
         assert expected in names, (expected, names)
     assert not [n for n in names if any(n.startswith(f"{m}.") for m in names)], names  # none inside another
-    modules = dict(parts.loss.named_modules())
-    assert all(modules[n]._compiled_call_impl is not None for n in names)
+    assert len(set(names)) == len(names)
+    for name in names:  # the value model is an attribute of the actor loss, not a submodule
+        module = parts.loss
+        for attr in name.split("."):
+            module = getattr(module, attr)
+        assert module._compiled_call_impl is not None, name
 
     parts, _ = _agent(cfg, env)
     names = compile_networks(parts.loss, world_model=True)
@@ -63,7 +68,7 @@ def test_each_network_compiles_once_and_the_state_dict_keeps_its_names(setup):
     assert not [n for n in names if n.startswith("model_loss.world_model.")], names
 
 
-@pytest.mark.parametrize("world_model", [False, pytest.param(True, marks=pytest.mark.slow)])  # True: 40 s
+@pytest.mark.parametrize("world_model", [False, pytest.param(True, marks=pytest.mark.slow)])  # True: 40-85 s
 def test_an_update_through_the_compiled_networks_is_the_eager_update(setup, world_model):
     """Two updates of the recipe's learner (debug preset, MIST on) with the networks compiled and without, from one
     seed on the same batches: the same losses, gradients and weights, with graphs really built and none broken."""

@@ -66,7 +66,8 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **comp
     modules compiled. Calls :func:`compile_workarounds` first.
 
     Compiled, each as its own graph: every ``TensorDictModule`` and
-    :class:`~mist_torchrl.world_model.dreamer.KeyedModule` (one network and its keys),
+    :class:`~mist_torchrl.world_model.dreamer.KeyedModule` (one network and its keys; also in the networks
+    a loss keeps out of its submodules, such as the value model it calls with swapped-in parameters),
     :class:`~mist_torchrl.world_model.dreamer.FirstObservationPosterior`, the world model of each
     model-based env in ``loss`` (the imagination's ``WorldModelWrapper``: one imagined step) and every
     ``DreamerV3MLP`` a loss calls directly (the structure's reward head). A module inside one already
@@ -77,7 +78,8 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **comp
     The modules stay shared: where the collection policy calls one of them (the actor's network), it runs
     compiled there too, and each new input shape or grad mode compiles it once more. The weights, their
     names and the state dict are unchanged. ``compile_kwargs`` go to ``torch.compile`` (default
-    ``dynamic=False``: the learner's shapes are fixed).
+    ``dynamic=False``: the learner's shapes are fixed). Dynamo's per-function recompile limit is raised to
+    64 for the process (each compiled instance and shape is one entry of its class's ``forward``).
 
     Examples:
         >>> from mist_torchrl.envs import FactoredPOMDPEnv
@@ -89,6 +91,7 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **comp
         >>> compile_networks(parts.loss)[:2]
         ['model_loss.world_model.module.0', 'model_loss.world_model.module.1']
     """
+    import torch._dynamo
     from tensordict.nn import TensorDictModule, TensorDictSequential
     from torchrl.envs.model_based import ModelBasedEnvBase
     from torchrl.modules.models.model_based import DreamerV3MLP
@@ -97,19 +100,32 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **comp
     from mist_torchrl.world_model.dreamer import FirstObservationPosterior, KeyedModule
 
     compile_workarounds()
+    # Dynamo keeps its compiled graphs per function: every KeyedModule instance, input shape and grad mode is one
+    # entry of KeyedModule.forward, and past the default limit (8) a call runs eager with a warning.
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     compile_kwargs.setdefault("dynamic", False)
     graphs = {id(m.world_model) for m in loss.modules() if isinstance(m, ModelBasedEnvBase)}
     if world_model:
         graphs |= {id(m.world_model) for m in loss.modules() if isinstance(m, DreamerV3ModelLoss)}
+    # TorchRL's losses keep the networks they call with swapped-in parameters (the value model) outside their
+    # submodules, in their __dict__: those are walked too.
+    trees, seen = [("", loss)], {id(m) for m in loss.modules()}
+    for prefix, owner in loss.named_modules():
+        for attr, value in vars(owner).items():
+            if isinstance(value, torch.nn.Module) and id(value) not in seen:
+                trees.append((f"{prefix}.{attr}" if prefix else attr, value))
+                seen |= {id(m) for m in value.modules()}
     kinds = (TensorDictModule, KeyedModule, FirstObservationPosterior, DreamerV3MLP)
-    compiled: list[str] = []
-    for name, module in loss.named_modules():
-        if any(name.startswith(f"{done}.") for done in compiled):
-            continue  # traced into its parent's graph
-        one_network = isinstance(module, kinds) and not isinstance(module, TensorDictSequential)
-        if id(module) in graphs or one_network:
-            module.compile(**compile_kwargs)
-            compiled.append(name)
+    compiled, covered = [], set()  # names compiled; ids of the modules compiled and of those inside them
+    for prefix, tree in trees:
+        for name, module in tree.named_modules(prefix=prefix):
+            if id(module) in covered:
+                continue  # compiled already, or traced into its parent's graph
+            one_network = isinstance(module, kinds) and not isinstance(module, TensorDictSequential)
+            if id(module) in graphs or one_network:
+                module.compile(**compile_kwargs)
+                compiled.append(name)
+                covered |= {id(m) for m in module.modules()}
     return compiled
 
 
