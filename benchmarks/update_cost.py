@@ -11,11 +11,16 @@ optimizer choice), ``torchrl_s`` (the MIST update stepped by TorchRL's stock
 the ``mist`` and ``torchrl`` updates (``mist_optimizer_ms``, ``torchrl_optimizer_ms``: the
 whole update hides a difference of this size under its run-to-run noise), and the sizes
 measured (batch, sequence length, latent and network sizes, parameter counts). Eager, no
-compile.
+compile, unless ``optim.compile=networks`` or ``world_model`` is given: then ``mist_s`` and
+``baseline_s`` are updates with their networks compiled as the recipe compiles them
+(``compile_networks``; they compile in the warm-up updates) and ``torchrl_s`` stays the eager
+update with TorchRL's optimizer. ``optim.compile=true`` (the whole step) is measured by
+``benchmarks/compile_cost.py``.
 
     python benchmarks/update_cost.py [--repeats 30] [overrides ...]
     python benchmarks/update_cost.py replay_buffer.batch_size=32 mist.latent=stock
     python benchmarks/update_cost.py optim.foreach=false   # mist_s: TorchRL's optimizer too
+    python benchmarks/update_cost.py optim.compile=networks   # mist_s, baseline_s: compiled networks
 """
 
 import argparse
@@ -33,10 +38,15 @@ from hydra import compose, initialize_config_dir
 from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
+from mist_torchrl.training import compile_networks
 
-def make(cfg, env, batch, optimizer_class=None, step_times=None):
+
+def make(cfg, env, batch, optimizer_class=None, step_times=None, compiled=True):
+    """The recipe's stepper for ``cfg`` and a sample; ``compiled=False`` ignores ``optim.compile``."""
     torch.manual_seed(0)
     parts = build_agent(cfg, env, torch.device("cpu"))
+    if compiled and cfg.optim.compile in ("networks", "world_model"):
+        compile_networks(parts.loss, world_model=cfg.optim.compile == "world_model")
     optimizer = build_optimizer(cfg, parts, optimizer_class)  # None: the recipe's choice (optim.foreach)
     if step_times is not None:  # the duration of each optimizer.step()
         started = []
@@ -57,12 +67,15 @@ def main() -> None:
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         base = compose("config", overrides=[*args.overrides, "mist.enabled=false"])
         mist = compose("config", overrides=[*args.overrides, "mist.enabled=true"])
+    if mist.optim.compile is True:
+        parser.error("optim.compile=true (the whole learner step) is measured by benchmarks/compile_cost.py; "
+                     "valid here: false, networks, world_model")
     B, T = base.replay_buffer.batch_size, base.replay_buffer.seq_len
     env = build_env(base, num_envs=B, seed=0)
     batch = env.rollout(T)
     optimizer_times = {"mist": [], "torchrl": []}
     steppers = {"baseline": make(base, env, batch), "mist": make(mist, env, batch, None, optimizer_times["mist"]),
-                "torchrl": make(mist, env, batch, DreamerV3Optimizer, optimizer_times["torchrl"])}
+                "torchrl": make(mist, env, batch, DreamerV3Optimizer, optimizer_times["torchrl"], compiled=False)}
     for name in ("mist", "torchrl"):
         steppers[name][0].loss_module.structure_loss.set_progress(0.5)  # every term active
     times = {name: [] for name in steppers}
@@ -85,6 +98,7 @@ def main() -> None:
                       "mist_s": round(mist_s, 4), "baseline_s": round(baseline_s, 4),
                       "ratio": round(mist_s / baseline_s, 3), "torchrl_s": round(torchrl_s, 4),
                       "ratio_vs_torchrl": round(mist_s / torchrl_s, 3), "optim_foreach": mist.optim.foreach,
+                      "optim_compile": mist.optim.compile,
                       "mist_optimizer_ms": optimizer_ms["mist"], "torchrl_optimizer_ms": optimizer_ms["torchrl"],
                       "torch_threads": torch.get_num_threads()}))
 
