@@ -6,13 +6,8 @@ inductor's minute. Inductor itself is checked by the slow
 ``tests/test_recipe.py::test_compiled_learner_step_matches_the_eager_one_on_the_same_batches[networks]``.
 """
 
-import sys
-from pathlib import Path
-
 import pytest
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 from mist_torchrl.training import CheckedOptimizationStepper, compile_networks
 
