@@ -3,8 +3,8 @@
 Builds the recipe's learner step twice from the same seed at the same sizes (the recipe's default preset
 unless overridden): once eager, once compiled as ``mist_dreamer.py`` compiles it with ``optim.compile=<mode>``
 (``--mode``): ``true``, the whole step (``CheckedOptimizationStepper(compile_train_step=True)`` after
-``compile_workarounds``); ``networks`` / ``world_model``, each network on its own and the step eager
-(``compile_networks``). ``compile_s`` is the wall time of the compiled stepper's ``warmup`` (``true`` only:
+``compile_workarounds``); ``networks`` / ``world_model`` / ``losses``, parts of the learner on their own and the
+step eager (``compile_networks``). ``compile_s`` is the wall time of the compiled stepper's ``warmup`` (``true`` only:
 where torch.compile traces and builds its kernels) plus its first update (where the networks compile);
 the two steppers are then stepped interleaved on the same sample, ``--repeats``
 each after 3 warm-up updates. Prints one JSON line with the medians ``eager_s`` and ``compiled_s``, their
@@ -12,7 +12,7 @@ ratio, ``break_even_updates = (compile_s - compiled_s) / (eager_s - compiled_s)`
 left out of the compile time; null when compiling does not make an update faster), the update count of a run of the preset's length (``run_updates``, as the recipe's
 schedule gives it) and ``net_s``, what compiling saves on such a run (negative: it costs), with the sizes.
 
-    python benchmarks/compile_cost.py [--repeats 20] [--mode true|networks|world_model] [overrides ...]
+    python benchmarks/compile_cost.py [--repeats 20] [--mode true|networks|world_model|losses] [overrides ...]
     python benchmarks/compile_cost.py replay_buffer.seq_len=64 networks.hidden_dim=128 networks.rnn_hidden_dim=128 \
         networks.obs_embed_dim=128 networks.num_categoricals=16      # a larger model
 """
@@ -29,12 +29,13 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer, warmup_frames
+from mist_dreamer_utils import (CONFIG_DIR, REGIONAL_COMPILE, build_agent, build_env, build_optimizer,
+                                compile_regions, warmup_frames)
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3UpdateRatio
 
-from mist_torchrl.training import CheckedOptimizationStepper, compile_networks, compile_workarounds
+from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
 
-MODES = ("true", "networks", "world_model")
+MODES = ("true", *REGIONAL_COMPILE)
 
 
 def make(cfg, env, batch, mode=None):
@@ -43,8 +44,7 @@ def make(cfg, env, batch, mode=None):
     parts = build_agent(cfg, env, torch.device("cpu"))
     stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
                                          compile_train_step=mode == "true", cudagraph=False)
-    if mode in ("networks", "world_model"):
-        compile_networks(parts.loss, world_model=mode == "world_model")
+    compile_regions(mode, parts.loss)
     parts.loss.structure_loss.set_progress(0.5)  # every structure term active
     sample = batch.clone()
     sample.update(parts.sample_template(*batch.shape))

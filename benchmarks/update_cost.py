@@ -11,8 +11,8 @@ optimizer choice), ``torchrl_s`` (the MIST update stepped by TorchRL's stock
 the ``mist`` and ``torchrl`` updates (``mist_optimizer_ms``, ``torchrl_optimizer_ms``: the
 whole update hides a difference of this size under its run-to-run noise), and the sizes
 measured (batch, sequence length, latent and network sizes, parameter counts). Eager, no
-compile, unless ``optim.compile=networks`` or ``world_model`` is given: then ``mist_s`` and
-``baseline_s`` are updates with their networks compiled as the recipe compiles them
+compile, unless ``optim.compile=networks``, ``world_model`` or ``losses`` is given: then ``mist_s`` and
+``baseline_s`` are updates with their networks (and losses) compiled as the recipe compiles them
 (``compile_networks``; they compile in the warm-up updates) and ``torchrl_s`` stays the eager
 update with TorchRL's optimizer. ``optim.compile=true`` (the whole step) is measured by
 ``benchmarks/compile_cost.py``.
@@ -35,18 +35,17 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer
+from mist_dreamer_utils import CONFIG_DIR, REGIONAL_COMPILE, build_agent, build_env, build_optimizer, compile_regions
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
-from mist_torchrl.training import compile_networks
 
 
 def make(cfg, env, batch, optimizer_class=None, step_times=None, compiled=True):
     """The recipe's stepper for ``cfg`` and a sample; ``compiled=False`` ignores ``optim.compile``."""
     torch.manual_seed(0)
     parts = build_agent(cfg, env, torch.device("cpu"))
-    if compiled and cfg.optim.compile in ("networks", "world_model"):
-        compile_networks(parts.loss, world_model=cfg.optim.compile == "world_model")
+    if compiled:
+        compile_regions(cfg.optim.compile, parts.loss)
     optimizer = build_optimizer(cfg, parts, optimizer_class)  # None: the recipe's choice (optim.foreach)
     if step_times is not None:  # the duration of each optimizer.step()
         started = []
@@ -69,7 +68,7 @@ def main() -> None:
         mist = compose("config", overrides=[*args.overrides, "mist.enabled=true"])
     if mist.optim.compile is True:
         parser.error("optim.compile=true (the whole learner step) is measured by benchmarks/compile_cost.py; "
-                     "valid here: false, networks, world_model")
+                     f"valid here: false, {', '.join(REGIONAL_COMPILE)}")
     B, T = base.replay_buffer.batch_size, base.replay_buffer.seq_len
     env = build_env(base, num_envs=B, seed=0)
     batch = env.rollout(T)

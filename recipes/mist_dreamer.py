@@ -37,6 +37,7 @@ from mist_dreamer_utils import (
     build_logger,
     build_optimizer,
     build_replay_buffer,
+    compile_regions,
     distributed_collection,
     exploration_frames,
     explorer_latent,
@@ -63,7 +64,6 @@ from mist_torchrl.report import plot_active_fraction, plot_curve, plot_r2_matrix
 from mist_torchrl.training import (
     CheckedOptimizationStepper,
     closing_env,
-    compile_networks,
     compile_workarounds,
     seed_everything,
     write_json,
@@ -162,8 +162,8 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     warmed = not compile_step
     if compile_step:
         compile_workarounds()
-    elif cfg.optim.compile:  # networks / world_model: each network compiled on its own, the step eager
-        compile_networks(parts.loss, world_model=cfg.optim.compile == "world_model")
+    else:  # networks / world_model / losses: parts compiled on their own, the step eager (false: nothing)
+        compile_regions(cfg.optim.compile, parts.loss)
     schedule = DreamerV3UpdateRatio(cfg.optim.train_ratio / (B * T))
     replay_buffer = build_replay_buffer(cfg, obs_key=info.obs_key, episode_length=episode_length, run_dir=run_dir)
     counters = {"frames": 0, "updates": 0, "wall_time_s": 0.0, "sim_errors": 0}

@@ -34,6 +34,7 @@ from mist_torchrl.envs import (
 from mist_torchrl.optim import ForeachDreamerV3Optimizer
 from mist_torchrl.replay import sequence_replay_buffer
 from mist_torchrl.structure.mask import GATES
+from mist_torchrl.training import compile_networks
 from mist_torchrl.world_model import latent_blocks
 
 CONFIG_DIR = Path(__file__).resolve().parent / "config"
@@ -471,8 +472,8 @@ def validate_config(cfg: DictConfig) -> None:
     number(cfg, "optim.model_lr", 0.0, 1.0, open_low=True)
     number(cfg, "optim.agc", 0.0)
     need(isinstance(cfg.optim.foreach, bool), "optim.foreach", cfg.optim.foreach, "valid choices: true, false")
-    need(isinstance(cfg.optim.compile, bool) or cfg.optim.compile in ("networks", "world_model"), "optim.compile",
-         cfg.optim.compile, "valid choices: false, true, networks, world_model")
+    need(isinstance(cfg.optim.compile, bool) or cfg.optim.compile in REGIONAL_COMPILE, "optim.compile",
+         cfg.optim.compile, f"valid choices: false, true, {', '.join(REGIONAL_COMPILE)}")
     number(cfg, "optim.train_ratio", 0.0, open_low=True)
     number(cfg, "loss.gamma", 0.0, 1.0, open_low=True)
     number(cfg, "loss.lmbda", 0.0, 1.0)
@@ -753,6 +754,19 @@ def explorer_latent(cfg: DictConfig, env, device: torch.device, *, updates_per_f
     parts = build_agent(plain_world_model_config(cfg), env, device)
     return LatentWorldModel(parts, updates_per_frame=updates_per_frame, batch_size=batch_size, seq_len=seq_len,
                             model_lr=model_lr, size=size, device=device)
+
+
+#: optim.compile values that compile parts of the learner and leave the step eager (compile_regions).
+REGIONAL_COMPILE = ("networks", "world_model", "losses")
+
+
+def compile_regions(mode, loss) -> list[str]:
+    """Compile ``loss`` in place as ``optim.compile=<mode>`` asks, for ``mode`` in :data:`REGIONAL_COMPILE`
+    (:func:`~mist_torchrl.training.compile_networks`); ``false`` / ``true`` compile nothing here (``true`` is the
+    stepper's ``compile_train_step``). Returns the modules compiled."""
+    if mode not in REGIONAL_COMPILE:
+        return []
+    return compile_networks(loss, world_model=mode == "world_model", losses=mode == "losses")
 
 
 def build_optimizer(cfg: DictConfig, parts, optimizer_class=None) -> torch.optim.Optimizer:

@@ -62,9 +62,16 @@ def test_each_network_compiles_once_and_the_state_dict_keeps_its_names(setup):
     assert "model_loss.world_model" in names
     assert not [n for n in names if n.startswith("model_loss.world_model.")], names
 
+    parts, _ = _agent(cfg, env)  # losses: the world model's graph, and the imagination and value losses on top
+    names = compile_networks(parts.loss, losses=True)
+    assert {"model_loss.world_model", "actor_loss", "value_loss"} <= set(names), names
+    assert "actor_loss.value_model.module.1" in names  # still compiled for the calls from outside the losses
+    assert parts.loss._compiled_call_impl is None and parts.loss.model_loss._compiled_call_impl is None
 
-@pytest.mark.parametrize("world_model", [False, pytest.param(True, marks=pytest.mark.slow)])  # True: 40-85 s
-def test_an_update_through_the_compiled_networks_is_the_eager_update(setup, world_model):
+
+@pytest.mark.parametrize("mode", ["networks", pytest.param("world_model", marks=pytest.mark.slow),  # 40-85 s
+                                  pytest.param("losses", marks=pytest.mark.slow)])
+def test_an_update_through_the_compiled_networks_is_the_eager_update(setup, mode):
     """Two updates of the recipe's learner (debug preset, MIST on) with the networks compiled and without, from one
     seed on the same batches: the same losses, gradients and weights, with graphs really built and none broken."""
     import torch._dynamo
@@ -74,7 +81,7 @@ def test_an_update_through_the_compiled_networks_is_the_eager_update(setup, worl
     torch._dynamo.utils.counters.clear()
     eager, eager_stepper = _agent(cfg, env)
     compiled, compiled_stepper = _agent(cfg, env)
-    compile_networks(compiled.loss, world_model=world_model, backend="aot_eager")
+    compile_networks(compiled.loss, world_model=mode == "world_model", losses=mode == "losses", backend="aot_eager")
     for i, batch in enumerate(batches):
         runs = []
         for parts, stepper in ((eager, eager_stepper), (compiled, compiled_stepper)):

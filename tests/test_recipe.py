@@ -197,7 +197,7 @@ def test_resume_loads_exact_weights(tmp_path):
         ("optim.lr=0", "optim.lr=0 is out of range"),
         ("optim.foreach=maybe", "optim.foreach='maybe' is out of range: valid choices: true, false"),
         ("optim.compile=maybe",
-         "optim.compile='maybe' is out of range: valid choices: false, true, networks, world_model"),
+         "optim.compile='maybe' is out of range: valid choices: false, true, networks, world_model, losses"),
         ("device=tpu", "valid choices: auto, cpu, cuda"),
         ("logger.backend=mlflow", "valid choices: wandb, tensorboard, csv, none"),
         ("loss.gamma=1.5", "loss.gamma=1.5 is out of range"),

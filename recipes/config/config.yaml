@@ -116,8 +116,9 @@ optim:
                         # updates (the default run takes 2,376); it learns as eager does since compile_workarounds turns
                         # off inductor's inplace_buffers (RESULTS.md, "Compiled update").
                         # networks: each network compiled on its own, the step eager (mist_torchrl.training.
-                        # compile_networks); world_model: the same with the world model's slice as one graph
-                        # (RESULTS.md, "Compiled networks")
+                        # compile_networks); world_model: the same with the world model's slice as one graph;
+                        # losses: world_model plus the imagination and value losses as one graph each (the
+                        # fastest update, the longest compile; RESULTS.md, "Compiled networks")
   warmup_steps: 100     # learning-rate warm-up, in updates
   train_ratio: 16       # replayed steps per env step (updates = frames * train_ratio / (batch_size * seq_len))
 

@@ -59,10 +59,12 @@ def compile_workarounds() -> None:
     inductor_config.inplace_buffers = False
 
 
-def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **compile_kwargs) -> list[str]:
+def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, losses: bool = False,
+                     **compile_kwargs) -> list[str]:
     """Regional compilation of a DreamerV3 learner: each network of ``loss``, with the tensordict keys it reads
-    and writes, through ``torch.compile`` in place (``nn.Module.compile``); the losses' own code, TorchRL's
-    imagination rollout and the optimizer stay eager, so the stepper's non-finite-loss check still runs. Returns
+    and writes, through ``torch.compile`` in place (``nn.Module.compile``); the losses' own code and TorchRL's
+    imagination rollout (unless ``losses=True``), the top-level loss and the optimizer stay eager, so the stepper's
+    non-finite-loss check still runs. Returns
     the modules compiled, as attribute paths from ``loss``. Calls :func:`compile_workarounds` first.
 
     Compiled, each as its own graph: every ``TensorDictModule`` and
@@ -73,7 +75,12 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **comp
     ``DreamerV3MLP`` a loss calls directly (the structure's reward head). A module inside one already
     compiled is part of that graph. ``world_model=True`` compiles each ``DreamerV3ModelLoss``'s world model
     (the encoder, the RSSM rollout over the whole slice, the heads) as one graph instead of its parts: a
-    longer compile for a faster update (RESULTS.md, "Compiled networks").
+    longer compile for a faster update (RESULTS.md, "Compiled networks"). ``losses=True`` does what
+    ``world_model=True`` does and also compiles the imagination loss (``DreamerV3ActorLoss``: TorchRL's rollout
+    through the imagination env, the lambda returns) and the value loss (``DreamerV3ValueLoss``) as one graph
+    each: the longest compile and the fastest update. The networks those losses call stay compiled on their own
+    as well, for the calls from outside the two graphs (the collection policy, the replay-value term); inside a
+    compiled loss they are traced into its graph.
 
     The modules stay shared: where the collection policy calls one of them (the actor's network), it runs
     compiled there too, and each new input shape or grad mode compiles it once more. The weights, their
@@ -95,7 +102,7 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **comp
     from tensordict.nn import TensorDictModule, TensorDictSequential
     from torchrl.envs.model_based import ModelBasedEnvBase
     from torchrl.modules.models.model_based import DreamerV3MLP
-    from torchrl.objectives import DreamerV3ModelLoss
+    from torchrl.objectives import DreamerV3ActorLoss, DreamerV3ModelLoss, DreamerV3ValueLoss
 
     from mist_torchrl.world_model.dreamer import FirstObservationPosterior, KeyedModule
 
@@ -105,7 +112,7 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **comp
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     compile_kwargs.setdefault("dynamic", False)
     graphs = {id(m.world_model) for m in loss.modules() if isinstance(m, ModelBasedEnvBase)}
-    if world_model:
+    if world_model or losses:
         graphs |= {id(m.world_model) for m in loss.modules() if isinstance(m, DreamerV3ModelLoss)}
     # TorchRL's losses keep the networks they call with swapped-in parameters (the value model) outside their
     # submodules, in their __dict__: those are walked too.
@@ -126,6 +133,11 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, **comp
                 module.compile(**compile_kwargs)
                 compiled.append(name)
                 covered |= {id(m) for m in module.modules()}
+    if losses:
+        for name, module in loss.named_modules():
+            if isinstance(module, (DreamerV3ActorLoss, DreamerV3ValueLoss)):
+                module.compile(**compile_kwargs)
+                compiled.append(name)
     return compiled
 
 

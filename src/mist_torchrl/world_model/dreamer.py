@@ -266,6 +266,22 @@ class FirstObservationPosterior(TensorDictModuleBase):
         return tensordict
 
 
+class ImaginationEnv(DreamerEnv):
+    """TorchRL's ``DreamerEnv`` whose reset hands back the start states on the env's device.
+
+    ``DreamerV3Loss`` builds the imagination's start tensordict without a device, and ``EnvBase.reset`` returns
+    its input updated in place, so TorchRL's rollout moves it to the env's device at its first step, where
+    tensordict's ``to`` synchronises every available device (``_sync_all``): ``torch.compile`` cannot trace that,
+    and a compiled imagination loss (``compile_networks(losses=True)``) would break its graph there. Here the
+    input gets the env's device before the reset (no copy on the same device, no sync). The values are those of
+    ``DreamerEnv``."""
+
+    def reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None and self.device is not None and tensordict.device != self.device:
+            tensordict = tensordict.to(self.device, non_blocking=True)  # non_blocking: no device sync
+        return super().reset(tensordict, **kwargs)
+
+
 class SplitModelLoss(DreamerV3ModelLoss):
     """``DreamerV3ModelLoss`` plus an information bottleneck on the task part of a split latent.
 
@@ -336,7 +352,7 @@ class DreamerV3Parts:
     policy: DreamerCollectionPolicy  # collection/eval policy on real observations (recurrent)
     actor: ProbabilisticTensorDictSequential  # (state, belief) -> action
     value: TensorDictSequential  # (state, belief) -> state_value
-    imagination_env: DreamerEnv
+    imagination_env: ImaginationEnv  # TorchRL's DreamerEnv
     loss: DreamerV3Loss  # sum of every loss_* term is the learner objective
     target_updater: SoftUpdate
     state_dim: int
@@ -616,7 +632,7 @@ def make_dreamer_v3(
             MaskedReward(structure), in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["reward_logits", keys.REWARD]
         ),
     )
-    imagination_env = DreamerEnv(
+    imagination_env = ImaginationEnv(
         imagination, prior_shape=torch.Size([state_dim]), belief_shape=torch.Size([rnn_hidden_dim]), device=device
     )
     imagination_env.observation_spec = Composite(
