@@ -24,7 +24,12 @@ variant of the env (DMControl and Meta-World: ``serial``, the ``SerialEnv`` path
 
     MUJOCO_GL=egl python benchmarks/suite_throughput.py [--suites dmc,metaworld,kitchen,robosuite]
         [--seconds 3] [--repeats 3] [--no-collector | --only-collector] [--profile]
-        [--profile-collector]
+        [--profile-collector] [--env-paths serial,batched] [overrides ...]
+    MUJOCO_GL=egl python benchmarks/suite_throughput.py --suites dmc --only-collector --env-paths batched \
+        --compile-policy collector.num_envs=32   # the collector at another env count
+
+Recipe overrides (``collector.num_envs=32``) apply to the collector measurements and profiles; the
+JSON names them. ``--env-paths`` picks the env variants measured (default: both).
 
 ``--profile-collector`` adds ``collector_profile``: cProfile of the recipe's collector with its policy
 (policy / env step / collector shares, own time by package, top functions), per env variant.
@@ -209,7 +214,8 @@ def measure_suite(suite: str, seconds: float) -> dict:
 VARIANTS = {suite: {"serial": ["env.batched=false"], "batched": ["env.batched=true"]} for suite in ("dmc", "metaworld")}
 
 
-def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3, compiled: bool = False) -> dict:
+def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3, compiled: bool = False,
+                      overrides: tuple = (), env_paths: tuple | None = None) -> dict:
     """The recipe's Collector at its default settings for ``env=<suite>``, medians of ``repeats`` rounds.
 
     Each round measures every env variant (``VARIANTS``: DMControl's
@@ -230,12 +236,14 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
     from mist_torchrl.world_model.dreamer import policy_sequence
 
     variants = VARIANTS.get(suite, {"default": []})
+    if env_paths is not None and suite in VARIANTS:
+        variants = {name: variants[name] for name in env_paths}
     cfgs = {}
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        for name, overrides in variants.items():
+        for name, extra in variants.items():
             cfgs[name] = compose("config", overrides=[f"env={suite}", f"env.task={TASKS[suite]}", "device=cpu",
-                                                      *overrides])
+                                                      *extra, *overrides])
     GlobalHydra.instance().clear()
     device = torch.device("cpu")
     first = next(iter(cfgs.values()))
@@ -250,7 +258,8 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
     envs = {name: build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts) for name, cfg in cfgs.items()}
     fpb, repeat = first.collector.frames_per_batch, first.env.action_repeat
     policies["random_policy"] = (parts.policy, fpb * (batches + 1), False)  # init_random_frames: random actions
-    result = {"num_envs": first.collector.num_envs, "frames_per_batch": fpb, "action_repeat": repeat,
+    result = {"overrides": list(overrides), "num_envs": first.collector.num_envs, "frames_per_batch": fpb,
+              "action_repeat": repeat,
               "repeats": repeats, "raw_states_runs": []}
     runs: dict = {}
     warmups: dict = {}
@@ -434,7 +443,25 @@ def main() -> None:
                         help="add dreamer_policy_compiled: the recipe's policy with collector.compile_policy=true")
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--profile-collector", action="store_true", help="cProfile of the recipe's collector per suite")
+    parser.add_argument("overrides", nargs="*",
+                        help="recipe overrides for the collector measurements, e.g. collector.num_envs=32")
+    parser.add_argument("--env-paths", default=None,
+                        help="env variants to measure, comma-separated (DMControl, Meta-World): serial, batched")
     args = parser.parse_args()
+    env_paths = None
+    if args.env_paths is not None:
+        env_paths = tuple(p for p in args.env_paths.split(",") if p)
+        bad = [p for p in env_paths if p not in ("serial", "batched")]
+        if bad or not env_paths:
+            parser.error(f"--env-paths {args.env_paths!r}: valid names are serial, batched")
+    if args.overrides:  # before any measurement: a bad key or value fails here, in one line
+        sys.path.insert(0, str(ROOT / "recipes"))
+        from mist_dreamer_utils import ConfigError, check_overrides
+
+        try:
+            check_overrides(args.overrides)
+        except ConfigError as err:
+            parser.error(str(err))
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     report = {
         "benchmark": "suite_throughput",
@@ -450,12 +477,15 @@ def main() -> None:
             report["suites"][suite] = measure_suite(suite, args.seconds)
         if not args.no_collector:
             report["collector"][suite] = measure_collector(suite, args.batches, args.seconds, args.repeats,
-                                                          compiled=args.compile_policy)
+                                                          compiled=args.compile_policy, overrides=args.overrides,
+                                                          env_paths=env_paths)
     if args.profile:
         report["profile"] = profile_dmc()
     if args.profile_collector:
         report["collector_profile"] = {
-            suite: [profile_collector(suite, overrides) for overrides in VARIANTS.get(suite, {"default": []}).values()]
+            suite: [profile_collector(suite, [*extra, *args.overrides])
+                    for name, extra in VARIANTS.get(suite, {"default": []}).items()
+                    if env_paths is None or suite not in VARIANTS or name in env_paths]
             for suite in args.suites.split(",") if suite}
     print(json.dumps(report, indent=2))
 

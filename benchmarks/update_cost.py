@@ -21,6 +21,7 @@ update with TorchRL's optimizer. ``optim.compile=true`` (the whole step) is meas
     python benchmarks/update_cost.py replay_buffer.batch_size=32 mist.latent=stock
     python benchmarks/update_cost.py optim.foreach=false   # mist_s: TorchRL's optimizer too
     python benchmarks/update_cost.py optim.compile=networks   # mist_s, baseline_s: compiled networks
+    python benchmarks/update_cost.py --no-baseline optim.compile=losses   # mist_s against torchrl_s only
 """
 
 import argparse
@@ -61,6 +62,9 @@ def make(cfg, env, batch, optimizer_class=None, step_times=None, compiled=True):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--no-baseline", action="store_true",
+                        help="skip the plain DreamerV3 update (baseline_s and ratio are null): with optim.compile, "
+                             "one learner less to compile")
     parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. networks.hidden_dim=128")
     args = parser.parse_args()
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
@@ -73,8 +77,9 @@ def main() -> None:
     env = build_env(base, num_envs=B, seed=0)
     batch = env.rollout(T)
     optimizer_times = {"mist": [], "torchrl": []}
-    steppers = {"baseline": make(base, env, batch), "mist": make(mist, env, batch, None, optimizer_times["mist"]),
-                "torchrl": make(mist, env, batch, DreamerV3Optimizer, optimizer_times["torchrl"], compiled=False)}
+    steppers = {} if args.no_baseline else {"baseline": make(base, env, batch)}
+    steppers.update(mist=make(mist, env, batch, None, optimizer_times["mist"]),
+                    torchrl=make(mist, env, batch, DreamerV3Optimizer, optimizer_times["torchrl"], compiled=False))
     for name in ("mist", "torchrl"):
         steppers[name][0].loss_module.structure_loss.set_progress(0.5)  # every term active
     times = {name: [] for name in steppers}
@@ -84,7 +89,8 @@ def main() -> None:
             stepper.step(None, sample.clone())
             if i >= 3:  # warm-up
                 times[name].append(time.perf_counter() - start)
-    mist_s, baseline_s, torchrl_s = (statistics.median(times[k]) for k in ("mist", "baseline", "torchrl"))
+    mist_s, torchrl_s = (statistics.median(times[k]) for k in ("mist", "torchrl"))
+    baseline_s = None if args.no_baseline else statistics.median(times["baseline"])
     optimizer_ms = {k: round(statistics.median(v[3:]) * 1e3, 2) for k, v in optimizer_times.items()}
     n = mist.networks
     sizes = {"batch": B, "seq_len": T, "imagination_horizon": mist.loss.imagination_horizon,
@@ -92,10 +98,12 @@ def main() -> None:
              "state_dim": n.num_categoricals * n.num_classes, "num_blocks": n.num_blocks,
              "mist_latent": mist.mist.latent, "mist_gate": mist.mist.gate,
              "params_mist": sum(p.numel() for p in steppers["mist"][0].loss_module.parameters()),
-             "params_baseline": sum(p.numel() for p in steppers["baseline"][0].loss_module.parameters())}
+             "params_baseline": None if args.no_baseline else
+             sum(p.numel() for p in steppers["baseline"][0].loss_module.parameters())}
     print(json.dumps({"benchmark": "update_cost", **sizes, "repeats": args.repeats,
-                      "mist_s": round(mist_s, 4), "baseline_s": round(baseline_s, 4),
-                      "ratio": round(mist_s / baseline_s, 3), "torchrl_s": round(torchrl_s, 4),
+                      "mist_s": round(mist_s, 4), "baseline_s": None if baseline_s is None else round(baseline_s, 4),
+                      "ratio": None if baseline_s is None else round(mist_s / baseline_s, 3),
+                      "torchrl_s": round(torchrl_s, 4),
                       "ratio_vs_torchrl": round(mist_s / torchrl_s, 3), "optim_foreach": mist.optim.foreach,
                       "optim_compile": mist.optim.compile,
                       "mist_optimizer_ms": optimizer_ms["mist"], "torchrl_optimizer_ms": optimizer_ms["torchrl"],

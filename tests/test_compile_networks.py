@@ -102,3 +102,36 @@ def test_an_update_through_the_compiled_networks_is_the_eager_update(setup, mode
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 5
     assert not torch._dynamo.utils.counters["graph_break"], dict(torch._dynamo.utils.counters["graph_break"])
     torch._dynamo.reset()
+
+
+def test_the_world_model_graph_under_inductor_gives_the_eager_rollout(setup):
+    """The world model's slice as one inductor graph (``world_model=True``), with gradients on: the same beliefs,
+    states and reconstructions as eager from the same random numbers. Before ``force_pointwise_cat`` in
+    ``compile_workarounds``, the beliefs were off by up to 0.14 from the second step on (inductor's CPU ``cat``
+    lowering); about 30 s of compilation."""
+    import torch._dynamo
+    import torch._inductor.config as inductor_config
+    from mist_dreamer_utils import build_agent
+
+    from mist_torchrl.training import compile_workarounds
+
+    cfg, env, batches = setup
+    compile_workarounds()
+    torch._dynamo.reset()
+    outs = []
+    with inductor_config.patch(fallback_random=True):  # inductor draws eager's random numbers
+        for compiled in (False, True):
+            torch.manual_seed(0)
+            parts = build_agent(cfg, env, torch.device("cpu"))
+            world_model = parts.loss.model_loss.world_model
+            if compiled:
+                world_model.compile(dynamic=False)
+            sample = batches[0].clone()
+            sample.update(parts.sample_template(*sample.shape))
+            torch.manual_seed(5)
+            outs.append(world_model(sample))
+    eager, compiled = outs
+    for key in ("belief", "state", "reco_observation"):
+        torch.testing.assert_close(compiled["next", key], eager["next", key], rtol=1e-4, atol=1e-5, msg=key)
+    assert compiled["next", "belief"].requires_grad
+    torch._dynamo.reset()

@@ -312,18 +312,18 @@ def test_pixels_debug_smoke(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["true", "networks"])
+@pytest.mark.parametrize("mode", ["true", "networks", "losses"])
 def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches(mode):
     """The recipe's learner step with optim.compile=true (CheckedOptimizationStepper(compile_train_step=True) after
-    compile_workarounds, about 3 minutes of compilation on CPU) or optim.compile=networks (compile_networks, the step
-    eager, about 1 minute) takes the eager step's losses, gradients and weights on the same batches, every parameter
+    compile_workarounds, about 3 minutes of compilation on CPU), optim.compile=networks (compile_networks, the step
+    eager, about 1 minute) or optim.compile=losses (the world model, imagination and value losses as graphs) takes the eager step's losses, gradients and weights on the same batches, every parameter
     with a gradient of its own (before inplace_buffers=False, the encoder's and the posterior's MLP biases shared one
     gradient buffer and the posterior's gradients were off by 100-250%)."""
     import torch._inductor.config as inductor_config
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer
+    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer, compile_regions
 
-    from mist_torchrl.training import CheckedOptimizationStepper, compile_networks, compile_workarounds
+    from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=["preset=debug", "device=cpu"])
@@ -337,8 +337,8 @@ def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches(mode):
         parts = build_agent(cfg, env, cpu)
         stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
                                              compile_train_step=compiled and mode == "true", cudagraph=False)
-        if compiled and mode == "networks":
-            assert compile_networks(parts.loss)
+        if compiled:
+            assert compile_regions(mode, parts.loss) or mode == "true"
         return parts, stepper
 
     def sample(parts, batch):
@@ -386,9 +386,9 @@ def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches(mode):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", ["true", "networks"])
+@pytest.mark.parametrize("mode", ["true", "networks", "losses"])
 def test_compiled_learner_step_trains_like_the_eager_one(tmp_path, mode):
-    """optim.compile=true (about 11 minutes on 2 CPU cores, most of it compiling) or networks (about 2 minutes): the
+    """optim.compile=true (about 11 minutes on 2 CPU cores, most of it compiling), networks or losses: the
     same number of updates as the eager run, finite losses, and a world model that learned as much: the mean
     reconstruction loss of the last three collector batches within 25% of the eager run's, and below 0.3x its own
     first batch's.

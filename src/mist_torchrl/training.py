@@ -52,11 +52,18 @@ def compile_workarounds() -> None:
       gradients are wrong too (relative error 1-2.5 against eager). The forward losses are right. Eager,
       ``aot_eager`` and ``aot_eager_decomp_partition`` give the eager gradients, and so does inductor with
       ``inplace_buffers = False``, so it is turned off (tests/test_recipe.py checks the compiled step
-      against the eager one on the same batches)."""
+      against the eager one on the same batches).
+    - inductor's CPU lowering of ``cat`` (``ConcatKernel``, each input computed straight into its slice of the
+      output) computes a wrong RSSM rollout when the world model's slice is one graph with gradients on
+      (``compile_networks(world_model=True)``): from the second step on the beliefs are off by about 0.1, with
+      equal inputs, while ``aot_eager`` and inductor without gradients match eager. Inductor's compiler bisector
+      points at one ``cat`` lowering; ``force_pointwise_cat = True`` (the lowering inductor uses off CPU) gives
+      eager's values, so it is turned on."""
     import torch._inductor.config as inductor_config
 
     inductor_config.pattern_matcher = False
     inductor_config.inplace_buffers = False
+    inductor_config.force_pointwise_cat = True
 
 
 def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, losses: bool = False,
