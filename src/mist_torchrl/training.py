@@ -71,8 +71,8 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, losses
     """Regional compilation of a DreamerV3 learner: each network of ``loss``, with the tensordict keys it reads
     and writes, through ``torch.compile`` in place (``nn.Module.compile``); the losses' own code and TorchRL's
     imagination rollout (unless ``losses=True``), the top-level loss and the optimizer stay eager, so the stepper's
-    non-finite-loss check still runs. Returns
-    the modules compiled, as attribute paths from ``loss``. Calls :func:`compile_workarounds` first.
+    non-finite-loss check still runs. Returns the modules compiled, as attribute paths from ``loss``. Calls
+    :func:`compile_workarounds` first.
 
     Compiled, each as its own graph: every ``TensorDictModule`` and
     :class:`~mist_torchrl.world_model.dreamer.KeyedModule` (one network and its keys; also in the networks

@@ -68,8 +68,8 @@ from mist_torchrl.world_model.blocks import (
     split_dependencies,
 )
 
-__all__ = ["DreamerActorNet", "DreamerCollectionPolicy", "DreamerV3Parts", "FirstObservationPosterior", "KeyedModule",
-           "LatentPart", "SplitModelLoss", "VectorEncoder", "make_dreamer_v3", "policy_sequence"]
+__all__ = ["DreamerActorNet", "DreamerCollectionPolicy", "DreamerV3Parts", "FirstObservationPosterior", "ImaginationEnv",
+           "KeyedModule", "LatentPart", "SplitModelLoss", "VectorEncoder", "make_dreamer_v3", "policy_sequence"]
 
 
 class LatentPart(nn.Module):
