@@ -40,7 +40,6 @@ from mist_dreamer_utils import CONFIG_DIR, REGIONAL_COMPILE, build_agent, build_
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
 
-
 def make(cfg, env, batch, optimizer_class=None, step_times=None, compiled=True):
     """The recipe's stepper for ``cfg`` and a sample; ``compiled=False`` ignores ``optim.compile``."""
     torch.manual_seed(0)
