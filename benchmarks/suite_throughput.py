@@ -259,8 +259,7 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
     fpb, repeat = first.collector.frames_per_batch, first.env.action_repeat
     policies["random_policy"] = (parts.policy, fpb * (batches + 1), False)  # init_random_frames: random actions
     result = {"overrides": list(overrides), "num_envs": first.collector.num_envs, "frames_per_batch": fpb,
-              "action_repeat": repeat,
-              "repeats": repeats, "raw_states_runs": []}
+              "action_repeat": repeat, "repeats": repeats, "raw_states_runs": []}
     runs: dict = {}
     warmups: dict = {}
     raw_step = RAW[suite](False)

@@ -316,9 +316,10 @@ def test_pixels_debug_smoke(tmp_path):
 def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches(mode):
     """The recipe's learner step with optim.compile=true (CheckedOptimizationStepper(compile_train_step=True) after
     compile_workarounds, about 3 minutes of compilation on CPU), optim.compile=networks (compile_networks, the step
-    eager, about 1 minute) or optim.compile=losses (the world model, imagination and value losses as graphs) takes the eager step's losses, gradients and weights on the same batches, every parameter
-    with a gradient of its own (before inplace_buffers=False, the encoder's and the posterior's MLP biases shared one
-    gradient buffer and the posterior's gradients were off by 100-250%)."""
+    eager, about 1 minute) or optim.compile=losses (the world model, imagination and value losses as graphs) takes
+    the eager step's losses, gradients and weights on the same batches, every parameter with a gradient of its own
+    (before inplace_buffers=False, the encoder's and the posterior's MLP biases shared one gradient buffer and the
+    posterior's gradients were off by 100-250%)."""
     import torch._inductor.config as inductor_config
     from hydra import compose, initialize_config_dir
     from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer, compile_regions
