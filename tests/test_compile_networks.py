@@ -104,6 +104,30 @@ def test_an_update_through_the_compiled_networks_is_the_eager_update(setup, mode
     torch._dynamo.reset()
 
 
+def test_the_compiled_losses_are_not_compiled_again_after_their_first_update(setup):
+    """``losses=True``: after the first update, later ones run the graphs already built, also after the process
+    first checks a new type with tensordict's ``is_tensorclass`` (its memo dict was guarded on: both losses compiled
+    again) and although the first traced rollout filled the imagination env's spec cache (guarded on being empty:
+    the imagination loss compiled again at the second update). Dynamo with its ``eager`` backend: no kernels."""
+    import torch._dynamo
+    from tensordict import is_tensorclass
+
+    cfg, env, batches = setup
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    parts, stepper = _agent(cfg, env)
+    compile_networks(parts.loss, losses=True, backend="eager")
+    graphs = []
+    for i in range(3):
+        sample = batches[i % 2].clone()
+        sample.update(parts.sample_template(*sample.shape))
+        stepper.step(None, sample)
+        graphs.append(torch._dynamo.utils.counters["stats"]["unique_graphs"])
+        is_tensorclass(type(f"NewType{i}", (), {}))  # a type tensordict has not seen
+    assert graphs[0] >= 3 and graphs[1:] == [graphs[0]] * 2, graphs
+    torch._dynamo.reset()
+
+
 def test_the_world_model_graph_under_inductor_gives_the_eager_rollout(setup):
     """The world model's slice as one inductor graph (``world_model=True``), with gradients on: the same beliefs,
     states and reconstructions as eager from the same random numbers. Before ``force_pointwise_cat`` in

@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper
 
 __all__ = ["CheckedOptimizationStepper", "NonFiniteLossError", "check_finite", "closing_env", "compile_networks",
-           "compile_workarounds", "seed_everything", "write_json"]
+           "compile_workarounds", "fill_spec_cache", "seed_everything", "write_json"]
 
 
 def seed_everything(seed: int) -> None:
@@ -58,12 +58,34 @@ def compile_workarounds() -> None:
       (``compile_networks(world_model=True)``): from the second step on the beliefs are off by about 0.1, with
       equal inputs, while ``aot_eager`` and inductor without gradients match eager. Inductor's compiler bisector
       points at one ``cat`` lowering; ``force_pointwise_cat = True`` (the lowering inductor uses off CPU) gives
-      eager's values, so it is turned on."""
+      eager's values, so it is turned on.
+    - tensordict's ``_is_tensorclass`` reads a module-level memo dict, so every graph that checks a type guards
+      on the memo's length, and the first eager check of any new type later in the process throws those graphs
+      away: the compiled actor and value losses were compiled twice each in a default run (a cold compile each
+      time). Inside a graph the check reads the class attribute instead (``substitute_in_graph``; same answer,
+      no memo), registered once per process."""
     import torch._inductor.config as inductor_config
 
     inductor_config.pattern_matcher = False
     inductor_config.inplace_buffers = False
     inductor_config.force_pointwise_cat = True
+    _trace_tensorclass_check_without_memo()
+
+
+_TENSORCLASS_POLYFILL: list = []  # the registered polyfill, once per process
+
+
+def _trace_tensorclass_check_without_memo() -> None:
+    """What ``compile_workarounds`` registers for tensordict's ``_is_tensorclass`` (see there)."""
+    if _TENSORCLASS_POLYFILL:
+        return
+    from tensordict import utils as td_utils
+
+    @torch.compiler.substitute_in_graph(td_utils._is_tensorclass)
+    def _is_tensorclass(cls: type) -> bool:
+        return getattr(cls, "_is_tensorclass", False)
+
+    _TENSORCLASS_POLYFILL.append(_is_tensorclass)
 
 
 def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, losses: bool = False,
@@ -141,11 +163,36 @@ def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, losses
                 compiled.append(name)
                 covered |= {id(m) for m in module.modules()}
     if losses:
+        for module in loss.modules():
+            if isinstance(module, ModelBasedEnvBase):
+                fill_spec_cache(module)
         for name, module in loss.named_modules():
             if isinstance(module, (DreamerV3ActorLoss, DreamerV3ValueLoss)):
                 module.compile(**compile_kwargs)
                 compiled.append(name)
     return compiled
+
+
+def fill_spec_cache(env) -> list[str]:
+    """Compute every spec-derived value a TorchRL env caches (``done_keys``, ``reward_keys``, ``_step_mdp``, ...:
+    the attributes TorchRL decorates with its ``_cache_value``) now, eagerly, and return their names.
+
+    A graph that traces through an env whose cache is still empty guards on the cache being empty and fills it as a
+    side effect, so its second call fails that guard and compiles the graph again: ``compile_networks(losses=True)``
+    would compile the imagination loss twice. With the cache full before the first trace, the guard holds."""
+    from torchrl.envs.common import _cache_value
+
+    if not env.is_spec_locked:
+        return []  # TorchRL caches only with locked specs
+    cached = _cache_value(lambda self: None).__code__  # the wrapper's code object, shared by every cached attribute
+    names = []
+    for klass in type(env).__mro__:
+        for name, attr in vars(klass).items():
+            fn = attr.fget if isinstance(attr, property) else attr
+            if getattr(fn, "__code__", None) is cached and name not in names:
+                getattr(env, name) if isinstance(attr, property) else fn(env)
+                names.append(name)
+    return names
 
 
 class NonFiniteLossError(RuntimeError):
