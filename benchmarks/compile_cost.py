@@ -5,9 +5,10 @@ unless overridden): once eager, once compiled as ``mist_dreamer.py`` compiles it
 (``--mode``): ``true``, the whole step (``CheckedOptimizationStepper(compile_train_step=True)`` after
 ``compile_workarounds``); ``networks`` / ``world_model`` / ``losses``, parts of the learner on their own and the
 step eager (``compile_networks``). ``compile_s`` is the wall time of the compiled stepper's ``warmup`` (``true`` only:
-where torch.compile traces and builds its kernels) plus its first update (where the networks compile);
+where torch.compile traces and builds its kernels) plus its first update (where the networks compile),
+plus what its 3 warm-up updates take over the compiled median (a graph compiled again there);
 the two steppers are then stepped interleaved on the same sample, ``--repeats``
-each after 3 warm-up updates. Prints one JSON line with the medians ``eager_s`` and ``compiled_s``, their
+each after those 3 warm-up updates. Prints one JSON line with the medians ``eager_s`` and ``compiled_s``, their
 ratio, ``break_even_updates = (compile_s - compiled_s) / (eager_s - compiled_s)`` (the first update's own cost
 left out of the compile time; null when compiling does not make an update faster), the update count of a run of the preset's length (``run_updates``, as the recipe's
 schedule gives it) and ``net_s``, what compiling saves on such a run (negative: it costs), with the sizes.
@@ -84,13 +85,18 @@ def main() -> None:
     compiled[0].step(None, compiled[1].clone())
     compile_s = time.perf_counter() - start
     times = {"eager": [], "compiled": []}
+    warm_up = []  # the compiled stepper's 3 warm-up updates: a graph compiled again there is compile time too
     for i in range(args.repeats + 3):
         for name, (stepper, sample) in (("eager", eager), ("compiled", compiled)):
             start = time.perf_counter()
             stepper.step(None, sample.clone())
+            elapsed = time.perf_counter() - start
             if i >= 3:
-                times[name].append(time.perf_counter() - start)
+                times[name].append(elapsed)
+            elif name == "compiled":
+                warm_up.append(elapsed)
     eager_s, compiled_s = (statistics.median(times[k]) for k in ("eager", "compiled"))
+    compile_s += sum(max(t - compiled_s, 0.0) for t in warm_up)
     compile_overhead = compile_s - compiled_s  # the first update would have cost compiled_s anyway
     saving = eager_s - compiled_s
     updates = run_updates(cfg)
