@@ -189,9 +189,13 @@ def fill_spec_cache(env) -> list[str]:
     for klass in type(env).__mro__:
         for name, attr in vars(klass).items():
             fn = attr.fget if isinstance(attr, property) else attr
-            if getattr(fn, "__code__", None) is cached and name not in names:
-                getattr(env, name) if isinstance(attr, property) else fn(env)
-                names.append(name)
+            if getattr(fn, "__code__", None) is not cached or name in names:
+                continue
+            if isinstance(attr, property):
+                getattr(env, name)
+            else:
+                fn(env)
+            names.append(name)
     return names
 
 
