@@ -4,6 +4,7 @@ env closing, result files."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import random
 from pathlib import Path
@@ -72,20 +73,14 @@ def compile_workarounds() -> None:
     _trace_tensorclass_check_without_memo()
 
 
-_TENSORCLASS_POLYFILL: list = []  # the registered polyfill, once per process
-
-
+@functools.cache  # once per process: dynamo refuses a second polyfill for one function
 def _trace_tensorclass_check_without_memo() -> None:
     """What ``compile_workarounds`` registers for tensordict's ``_is_tensorclass`` (see there)."""
-    if _TENSORCLASS_POLYFILL:
-        return
     from tensordict import utils as td_utils
 
     @torch.compiler.substitute_in_graph(td_utils._is_tensorclass)
     def _is_tensorclass(cls: type) -> bool:
         return getattr(cls, "_is_tensorclass", False)
-
-    _TENSORCLASS_POLYFILL.append(_is_tensorclass)
 
 
 def compile_networks(loss: torch.nn.Module, *, world_model: bool = False, losses: bool = False,
