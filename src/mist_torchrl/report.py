@@ -115,16 +115,24 @@ def plot_curve(path: Path, history: dict, references: dict, *, label: str = "Dre
 
 
 def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims) -> str:
-    """``mist`` is the true MIST set, or ``None`` where it is unknown (simulator suites)."""
+    """``mist`` is the true MIST set, or ``None`` where it is unknown (simulator suites). A ``nan`` R^2 (the probe's
+    answer for a factor constant on the held-out steps, such as a Meta-World object that never moved) prints as
+    ``const``, explained under the table."""
     if not full:
         return ""
     width = max(12, *(len(n) for n in full))
     lines = ["  probe R^2 by factor (held-out 60%):", f"    {'factor':<{width}} {'full':>7} {'masked':>7}  in MIST  kept"]
+
+    def cell(r2: float) -> str:
+        return f"{'const':>7}" if math.isnan(r2) else f"{r2:7.3f}"
+
     for name, r2 in full.items():
-        m = f"{masked[name]:7.3f}" if masked else "      -"
+        m = cell(masked[name]) if masked else "      -"
         k = ("yes" if name in kept else "no") if kept is not None else "-"
         in_mist = "-" if mist is None else ("yes" if name in mist else "no")
-        lines.append(f"    {name:<{width}} {r2:7.3f} {m}  {in_mist:<7}  {k}")
+        lines.append(f"    {name:<{width}} {cell(r2)} {m}  {in_mist:<7}  {k}")
+    if any(math.isnan(r2) for r2 in [*full.values(), *(masked or {}).values()]):
+        lines.append("  const: the factor did not change on the held-out steps, so there is nothing to predict")
     if f1 is not None:
         lines.append(f"  mask F1 {f1:.2f}, open gates {active_dims}/{latent_dims}")
     elif active_dims is not None:

@@ -1,0 +1,24 @@
+"""The end-of-run structure table (``mist_torchrl.report.r2_table``)."""
+
+import math
+
+from mist_torchrl.report import r2_table
+
+
+def test_a_factor_constant_on_the_held_out_steps_prints_as_const_and_is_explained():
+    full = {"hand_x": 0.997, "obj0_z": math.nan}
+    masked = {"hand_x": 0.990, "obj0_z": math.nan}
+    table = r2_table(full, masked, None, {"hand_x"}, None, 5, 32)
+    rows = {line.split()[0]: line.split()[1:] for line in table.splitlines()[2:]}
+    assert rows["hand_x"] == ["0.997", "0.990", "-", "yes"]
+    assert rows["obj0_z"] == ["const", "const", "-", "no"]
+    assert "nan" not in table
+    assert "const: the factor did not change on the held-out steps" in table
+    assert "open gates 5/32" in table
+
+
+def test_a_table_without_constant_factors_has_no_const_line():
+    table = r2_table({"lamp": 0.9, "noise": -0.02}, None, {"lamp"}, None, 0.8, 4, 32)
+    assert "const" not in table
+    assert "   -0.020       -  no       -" in table
+    assert "mask F1 0.80, open gates 4/32" in table
