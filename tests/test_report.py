@@ -22,3 +22,19 @@ def test_a_table_without_constant_factors_has_no_const_line():
     assert "const" not in table
     assert "   -0.020       -  no       -" in table
     assert "mask F1 0.80, open gates 4/32" in table
+
+
+def test_the_r2_matrix_marks_a_constant_factor_const_instead_of_nan(tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mist_torchrl.report import plot_r2_matrix
+
+    figures = []
+    monkeypatch.setattr(plt.Figure, "savefig", lambda self, *a, **k: figures.append(self))
+    rows = {"full latent": {"lamp": 0.95, "goal_y": math.nan}, "closed coordinates": {"lamp": -0.3, "goal_y": 0.0}}
+    plot_r2_matrix(tmp_path / "r2.png", rows, ("lamp",))
+    (ax,) = [a for a in figures[0].axes if a.get_title()]
+    assert sorted(t.get_text() for t in ax.texts) == ["0.00", "0.00", "0.95", "const"]

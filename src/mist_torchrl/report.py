@@ -141,21 +141,24 @@ def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims) -> str:
 
 
 def plot_r2_matrix(path: Path, rows: dict, mist_factors) -> None:
-    """Heat map of ``rows`` (latent group -> factor -> R^2); MIST factors starred."""
+    """Heat map of ``rows`` (latent group -> factor -> R^2); MIST factors starred. A ``nan`` R^2 (a factor constant
+    on the held-out steps) is a grey cell marked ``const``, as in :func:`r2_table`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     names = list(next(iter(rows.values())))
-    values = [[max(rows[r][n], 0.0) for n in names] for r in rows]
+    values = [[max(rows[r][n], 0.0) if not math.isnan(rows[r][n]) else math.nan for n in names] for r in rows]
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
     fig, ax = plt.subplots(figsize=(1.1 * len(names) + 2.5, 0.6 * len(rows) + 1.5))
-    image = ax.imshow(values, vmin=0, vmax=1, cmap="viridis")
+    image = ax.imshow(values, vmin=0, vmax=1, cmap=cmap, aspect="auto")
     ax.set_xticks(range(len(names)), [n + ("*" if n in mist_factors else "") for n in names], rotation=30)
     ax.set_yticks(range(len(rows)), list(rows))
     for i, row in enumerate(values):
         for j, v in enumerate(row):
-            ax.text(j, i, f"{v:.2f}", ha="center", va="center", color="white" if v < 0.6 else "black", fontsize=8)
+            text, color = ("const", "black") if math.isnan(v) else (f"{v:.2f}", "white" if v < 0.6 else "black")
+            ax.text(j, i, text, ha="center", va="center", color=color, fontsize=8)
     ax.set_title("probe R^2: latent group -> true factor (* = MIST)")
     fig.colorbar(image, ax=ax, fraction=0.03)
     fig.tight_layout()
