@@ -190,6 +190,9 @@ def test_probe_r2_of_a_constant_factor_is_undefined_not_a_huge_negative():
     latent = torch.cat([torch.tanh(factors[:, :1]), torch.randn(2000, 2)], -1)
     r2 = probe_r2(latent, factors, names=["a", "b", "size"], steps=400, groups=torch.arange(2000) // 50)
     assert math.isnan(r2["size"]) and r2["a"] > 0.9 and r2["b"] < 0.1, r2
+    # no coordinates to fit (closed gates): the varying factors score 0, the constant one stays undefined
+    empty = probe_r2(latent[:, :0], factors, names=["a", "b", "size"], groups=torch.arange(2000) // 50)
+    assert empty["a"] == 0.0 and empty["b"] == 0.0 and math.isnan(empty["size"]), empty
 
 
 @pytest.mark.slow

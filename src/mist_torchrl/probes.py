@@ -36,7 +36,7 @@ def probe_r2(
 
     Args:
         latent: ``[N, D]`` features (a group of latent coordinates; ``D`` may be 0,
-            which scores every factor at R^2 = 0). Coordinates constant on the fitting split
+            which scores every varying factor at R^2 = 0). Coordinates constant on the fitting split
             are dropped; standardised inputs are clipped to ``[-10, 10]``.
         factors: ``[N, F]`` ground truth.
         names: factor names (default ``"0"``, ``"1"``, ...).
@@ -84,8 +84,13 @@ def probe_r2(
         train, test = fit.nonzero().squeeze(-1), (~fit).nonzero().squeeze(-1)
         cut = train.numel()
     latent, factors = latent.detach().float().cpu(), factors.detach().float().cpu()
+    # A factor that does not vary on the held-out split (a size no episode changes) has no variance to
+    # explain: its R^2 is undefined (NaN), where 1 - residual / ~0 would print as a huge negative number.
+    held = factors[test]
+    flat = (held.std(0) <= 1e-6 * (1.0 + held.abs().mean(0))).tolist()
+    nothing_to_fit = {name: float("nan") if c else 0.0 for name, c in zip(names, flat)}
     if latent.shape[1] == 0 or cut < 2:
-        return {name: 0.0 for name in names}
+        return nothing_to_fit
     # A quarter of the fitting split (whole episodes when grouped) is kept aside to stop the fit at its
     # best validation loss: coordinates that carry only noise (one-hot samples, closed gates) then cost
     # the probe nothing, where a fixed number of steps lets it overfit them.
@@ -106,7 +111,7 @@ def probe_r2(
     x_std = latent[fit_idx].std(0)
     varying = x_std > 1e-4
     if not bool(varying.any()):
-        return {name: 0.0 for name in names}
+        return nothing_to_fit
     latent, x_std = latent[:, varying], x_std[varying]
     x_mean = latent[fit_idx].mean(0)
     y_mean, y_std = factors[fit_idx].mean(0), factors[fit_idx].std(0).clamp_min(1e-6)
@@ -147,10 +152,6 @@ def probe_r2(
             pred = torch.stack(columns, -1)
     residual = (pred - y[test]).square().sum(0)
     total = (y[test] - y[test].mean(0)).square().sum(0).clamp_min(1e-12)
-    # A factor that does not vary on the held-out split (a size no episode changes) has no variance to
-    # explain: its R^2 is undefined (NaN), where 1 - residual / ~0 would print as a huge negative number.
-    held = factors[test]
-    flat = held.std(0) <= 1e-6 * (1.0 + held.abs().mean(0))
     return {name: float("nan") if c else float(1.0 - r / t) for name, r, t, c in zip(names, residual, total, flat)}
 
 
