@@ -429,7 +429,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
            if result["sim_errors"] else "")
         + f"  true MIST set  {', '.join(info.mist_factors) if info.mist_factors is not None else 'unknown'}\n"
         + r2_table(factor_r2_full, factor_r2_masked, info.mist_factors, kept, mask_f1, active_dims,
-                   parts.state_dim + parts.belief_dim)
+                   parts.state_dim + parts.belief_dim, episodes=cfg.eval.probe_episodes)
         + f"  run folder     {run_dir}  (eval_return.png{', ' + str(Path(cfg.eval.out)) if cfg.eval.out else ''})"
     )
     if logger is not None and hasattr(logger, "experiment") and cfg.logger.backend == "wandb":

@@ -38,3 +38,12 @@ def test_the_r2_matrix_marks_a_constant_factor_const_instead_of_nan(tmp_path, mo
     plot_r2_matrix(tmp_path / "r2.png", rows, ("lamp",))
     (ax,) = [a for a in figures[0].axes if a.get_title()]
     assert sorted(t.get_text() for t in ax.texts) == ["0.00", "0.00", "0.95", "const"]
+
+
+def test_a_table_from_few_probe_episodes_says_so_and_one_from_enough_does_not():
+    full = {"goal_x": -10.07, "lamp": 0.39}
+    few = r2_table(full, None, None, None, None, None, None, episodes=8)  # the debug preset's probe episodes
+    assert "held out: 60% of 8 episodes" in few
+    assert "the probe fitted on 3 episodes: R^2 far below 0 means it could not fit" in few
+    enough = r2_table(full, None, None, None, None, None, None, episodes=64)  # the default
+    assert "held out: 60% of 64 episodes" in enough and "could not fit" not in enough

@@ -114,14 +114,22 @@ def plot_curve(path: Path, history: dict, references: dict, *, label: str = "Dre
     plt.close(fig)
 
 
-def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims) -> str:
+#: Fewer probe episodes than this on the fitting side of the split, and the table says its R^2 cannot be trusted.
+FEW_FIT_EPISODES = 10
+
+
+def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims, *, episodes: int | None = None) -> str:
     """``mist`` is the true MIST set, or ``None`` where it is unknown (simulator suites). A ``nan`` R^2 (the probe's
     answer for a factor constant on the held-out steps, such as a Meta-World object that never moved) prints as
-    ``const``, explained under the table."""
+    ``const``, explained under the table. ``episodes``: how many probe episodes the R^2 came from (the probe fits
+    on 40 % of them, :func:`~mist_torchrl.probes.probe_r2`); with fewer than :data:`FEW_FIT_EPISODES` to fit on,
+    a line under the table says that R^2 far below 0 is the probe failing to fit, not the latent missing a
+    factor."""
     if not full:
         return ""
     width = max(12, *(len(n) for n in full))
-    lines = ["  probe R^2 by factor (held-out 60%):", f"    {'factor':<{width}} {'full':>7} {'masked':>7}  in MIST  kept"]
+    split = "held-out 60%" if episodes is None else f"held out: 60% of {episodes} episodes"
+    lines = [f"  probe R^2 by factor ({split}):", f"    {'factor':<{width}} {'full':>7} {'masked':>7}  in MIST  kept"]
 
     def cell(r2: float) -> str:
         return f"{'const':>7}" if math.isnan(r2) else f"{r2:7.3f}"
@@ -133,6 +141,9 @@ def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims) -> str:
         lines.append(f"    {name:<{width}} {cell(r2)} {m}  {in_mist:<7}  {k}")
     if any(math.isnan(r2) for r2 in [*full.values(), *(masked or {}).values()]):
         lines.append("  const: the factor did not change on the held-out steps, so there is nothing to predict")
+    if episodes is not None and round(0.4 * episodes) < FEW_FIT_EPISODES:
+        lines.append(f"  the probe fitted on {round(0.4 * episodes)} episodes: R^2 far below 0 means it could not "
+                     f"fit, not that the latent lacks the factor (more: eval.probe_episodes)")
     if f1 is not None:
         lines.append(f"  mask F1 {f1:.2f}, open gates {active_dims}/{latent_dims}")
     elif active_dims is not None:
