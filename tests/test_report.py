@@ -1,4 +1,4 @@
-"""The end-of-run structure table (``mist_torchrl.report.r2_table``)."""
+"""The end-of-run structure report: its R^2 table (``mist_torchrl.report.r2_table``) and matrix plot."""
 
 import math
 
@@ -44,6 +44,6 @@ def test_a_table_from_few_probe_episodes_says_so_and_one_from_enough_does_not():
     full = {"goal_x": -10.07, "lamp": 0.39}
     few = r2_table(full, None, None, None, None, None, None, episodes=8)  # the debug preset's probe episodes
     assert "held out: 60% of 8 episodes" in few
-    assert "the probe fitted on 3 episodes: R^2 far below 0 means it could not fit" in few
+    assert "the probe had 3 episodes to fit on: R^2 far below 0 means it could not fit" in few
     enough = r2_table(full, None, None, None, None, None, None, episodes=64)  # the default
     assert "held out: 60% of 64 episodes" in enough and "could not fit" not in enough

@@ -142,7 +142,7 @@ def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims, *, episodes
     if any(math.isnan(r2) for r2 in [*full.values(), *(masked or {}).values()]):
         lines.append("  const: the factor did not change on the held-out steps, so there is nothing to predict")
     if episodes is not None and round(0.4 * episodes) < FEW_FIT_EPISODES:
-        lines.append(f"  the probe fitted on {round(0.4 * episodes)} episodes: R^2 far below 0 means it could not "
+        lines.append(f"  the probe had {round(0.4 * episodes)} episodes to fit on: R^2 far below 0 means it could not "
                      f"fit, not that the latent lacks the factor (more: eval.probe_episodes)")
     if f1 is not None:
         lines.append(f"  mask F1 {f1:.2f}, open gates {active_dims}/{latent_dims}")
