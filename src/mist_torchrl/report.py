@@ -141,8 +141,9 @@ def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims, *, episodes
         lines.append(f"    {name:<{width}} {cell(r2)} {m}  {in_mist:<7}  {k}")
     if any(math.isnan(r2) for r2 in [*full.values(), *(masked or {}).values()]):
         lines.append("  const: the factor did not change on the held-out steps, so there is nothing to predict")
-    if episodes is not None and round(0.4 * episodes) < FEW_FIT_EPISODES:
-        lines.append(f"  the probe had {round(0.4 * episodes)} episodes to fit on: R^2 far below 0 means it could not "
+    fit_episodes = None if episodes is None else round(0.4 * episodes)  # probe_r2's train_fraction
+    if fit_episodes is not None and fit_episodes < FEW_FIT_EPISODES:
+        lines.append(f"  the probe had {fit_episodes} episodes to fit on: R^2 far below 0 means it could not "
                      f"fit, not that the latent lacks the factor (more: eval.probe_episodes)")
     if f1 is not None:
         lines.append(f"  mask F1 {f1:.2f}, open gates {active_dims}/{latent_dims}")
