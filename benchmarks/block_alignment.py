@@ -20,7 +20,7 @@ from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3Optimizer
 
 from mist_torchrl import keys
 from mist_torchrl.envs import load_spec, make_env
-from mist_torchrl.probes import probe_r2
+from mist_torchrl.evaluation.probes import probe_r2
 from mist_torchrl.world_model import latent_blocks, make_dreamer_v3
 
 

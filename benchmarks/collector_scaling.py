@@ -34,8 +34,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
+from config_checks import CONFIG_DIR
+from dreamer_builders import build_agent, build_collector, build_env
+from dreamer_config import validate_config
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_collector, build_env, validate_config
 
 # Each suite at its env group's default task (recipes/config/env/*.yaml), states.
 ENVS = {"factored": ["env=factored"], "dmc": ["env=dmc", "env.task=cheetah-run"], "metaworld": ["env=metaworld"],

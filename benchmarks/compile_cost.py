@@ -29,12 +29,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
+from config_checks import CONFIG_DIR
+from dreamer_builders import build_agent, build_env, build_optimizer
+from dreamer_config import warmup_frames
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import (CONFIG_DIR, REGIONAL_COMPILE, build_agent, build_env, build_optimizer,
-                                compile_regions, warmup_frames)
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3UpdateRatio
 
-from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
+from mist_torchrl.training import REGIONAL_COMPILE, CheckedOptimizationStepper, compile_regions, compile_workarounds
 
 MODES = ("true", *REGIONAL_COMPILE)
 

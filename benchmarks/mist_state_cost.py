@@ -20,11 +20,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
+from config_checks import CONFIG_DIR
+from dreamer_builders import build_agent, build_env
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env
 from torchrl.collectors import Collector
 
-from mist_torchrl.mist_state import MistStateTransform
+from mist_torchrl.policies.mist_state import MistStateTransform
 
 
 def rate(env, frames: int, per_batch: int) -> float:

@@ -29,7 +29,7 @@ import torch
 
 from mist_torchrl.envs import FactoredPOMDPEnv
 from mist_torchrl.evaluation import OraclePolicy
-from mist_torchrl.probes import probe_r2
+from mist_torchrl.evaluation.probes import probe_r2
 
 
 def main() -> None:

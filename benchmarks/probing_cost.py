@@ -4,18 +4,18 @@ collection, the time of one skill / SAC update and of one plain DreamerV3 world-
 One process, the probing table's default sizes (``recipes/config/probing``, factored ``probe_mass`` unless
 overridden), every part through the code the probing table runs:
 
-- ``random``: uniform random actions through :func:`mist_torchrl.exploration.probing.collect` (the same
+- ``random``: uniform random actions through :func:`mist_torchrl.exploration.collect` (the same
   TorchRL ``Collector`` path every method uses; also Curious Replay's collection);
 - ``diayn``, ``metra``, ``plan2explore``: the method's policy through the same path, with its per-batch skill
   updates (``SkillLibrary.train_on``: SAC + skill loss, ``skills.utd_ratio`` updates per env step);
 - ``metra_latent``: ``metra`` reading the latent of a world model of its own, trained in ``train_on`` at
   ``skills.latent_updates_per_frame`` (the probing table's ``skills.input=latent``); its ``update_ms`` includes
   those world-model updates, counted in ``latent_updates_per_batch``;
-- ``mist_probing``: mist's probing phase on the METRA library (:func:`~mist_torchrl.exploration.probing.
+- ``mist_probing``: mist's probing phase on the METRA library (:func:`~mist_torchrl.exploration.scoring.
   mist_probing`: the joint scoring rollouts, the segment encoder's training, then the kept skill's steps), at
   its size in a ``budget.frames`` run (``mist.rollout_length`` / ``segment_window`` resolved as the recipes do);
   mist's library phase is the ``metra`` row;
-- ``world_model``: one update of the DreamerV3 world model that ``probing.train_world_model`` trains (model loss
+- ``world_model``: one update of the DreamerV3 world model that ``exploration.train_world_model`` trains (model loss
   only, ``world_model.batch_size`` x ``world_model.seq_len``), on the random rows.
 
 Each repeat runs every method once in turn (interleaved, after one untimed warm-up batch each; the libraries keep
@@ -41,14 +41,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
+from config_checks import CONFIG_DIR
+from dreamer_builders import build_agent, build_env, explorer_latent
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, explorer_latent
 from probing_table import world_model_config
 
-from mist_torchrl import keys
-from mist_torchrl.adaptation import WorldModelAdapter
-from mist_torchrl.exploration import probing
-from mist_torchrl.replay import replay_keys
+from mist_torchrl import exploration, keys
+from mist_torchrl.policies.adaptation import WorldModelAdapter
+from mist_torchrl.training.replay import replay_keys
 
 QUICK = ["budget.num_envs=4", "budget.frames_per_batch=80", "budget.frames=4000", "mist.candidates=2",
          "mist.rollout_length=24", "skills.num_cells=32",
@@ -59,8 +59,8 @@ QUICK = ["budget.num_envs=4", "budget.frames_per_batch=80", "budget.frames=4000"
 
 
 class TimedCall:
-    """A function with the wall time spent in it (here ``probing.score_skills``: the segment encoder's training
-    inside ``mist_probing``, which the module looks up at call time)."""
+    """A function with the wall time spent in it (here ``exploration.scoring.score_skills``: the segment encoder's
+    training inside ``mist_probing``, which its module looks up at call time)."""
 
     def __init__(self, fn):
         self.fn, self.seconds = fn, 0.0
@@ -74,7 +74,7 @@ class TimedCall:
 
 
 class TimedUpdates:
-    """``on_batch`` for :func:`probing.collect`: the library's ``train_on``, with its wall time and update count."""
+    """``on_batch`` for :func:`exploration.collect`: the library's ``train_on``, with its wall time and update count."""
 
     def __init__(self, library):
         self.library, self.seconds, self.updates, self.latent_updates = library, 0.0, 0, 0
@@ -107,55 +107,56 @@ def main() -> None:
     obs_dim = int(env.observation_spec[keys.OBSERVATION].shape[-1])
     wm_cfg = world_model_config(cfg)
     keep = replay_keys(build_agent(wm_cfg, env, "cpu").loss)
-    factors = probing.choose_factors(m.factors, spec)
-    lengths = probing.resolve_mist_lengths(env, factors=factors, segment_length=m.segment_length,
-                                           rollout_length=m.rollout_length, segment_window=m.segment_window)
-    encoder = probing.resolve_scoring_encoder(m.scoring_encoder, scoring=m.scoring, separability_weight=0.0)
-    scoring = probing.scoring_frames(m.scoring, candidates=m.candidates, factors=len(factors), num_envs=b.num_envs,
-                                     rollout_length=lengths["rollout_length"])
-    split = probing.mist_phase_frames(b.frames, frames_per_batch=b.frames_per_batch,
-                                      probing_fraction=m.probing_fraction, scoring=scoring)
+    factors = exploration.choose_factors(m.factors, spec)
+    lengths = exploration.resolve_mist_lengths(env, factors=factors, segment_length=m.segment_length,
+                                               rollout_length=m.rollout_length, segment_window=m.segment_window)
+    encoder = exploration.resolve_scoring_encoder(m.scoring_encoder, scoring=m.scoring, separability_weight=0.0)
+    scoring = exploration.scoring_frames(m.scoring, candidates=m.candidates, factors=len(factors), num_envs=b.num_envs,
+                                         rollout_length=lengths["rollout_length"])
+    split = exploration.mist_phase_frames(b.frames, frames_per_batch=b.frames_per_batch,
+                                          probing_fraction=m.probing_fraction, scoring=scoring)
     if split["probing"] < 0:
         raise SystemExit(f"the scoring rollouts do not fit mist's share of budget.frames: {split}")
     sac = {"num_cells": s.num_cells, "depth": s.depth, "lr": s.lr, "gamma": s.gamma, "tau": s.tau,
            "alpha_init": s.alpha_init, "batch_size": s.batch_size, "buffer_size": s.buffer_size,
            "utd_ratio": s.utd_ratio, "device": "cpu"}
     p = cfg.plan2explore
-    libraries = {name: probing.SkillLibrary(name, obs_dim, env.action_spec, skill_dim=s.dim, every=s.every, **sac)
-                 for name in probing.SKILL_LIBRARIES}
+    libraries = {name: exploration.SkillLibrary(name, obs_dim, env.action_spec, skill_dim=s.dim, every=s.every, **sac)
+                 for name in exploration.SKILL_LIBRARIES}
     latent = explorer_latent(cfg, env, torch.device("cpu"), updates_per_frame=s.latent_updates_per_frame,
                              batch_size=w.batch_size, seq_len=w.seq_len, model_lr=w.model_lr, size=b.frames + 1)
-    libraries["metra_latent"] = probing.SkillLibrary("metra", obs_dim, env.action_spec, skill_dim=s.dim, every=s.every,
-                                                     latent=latent, **sac)
-    libraries["plan2explore"] = probing.DisagreementExplorer(obs_dim, env.action_spec, members=p.members,
-                                                             ensemble_hidden=p.hidden, ensemble_depth=p.depth, **sac)
+    libraries["metra_latent"] = exploration.SkillLibrary("metra", obs_dim, env.action_spec, skill_dim=s.dim,
+                                                         every=s.every, latent=latent, **sac)
+    libraries["plan2explore"] = exploration.DisagreementExplorer(obs_dim, env.action_spec, members=p.members,
+                                                                 ensemble_hidden=p.hidden, ensemble_depth=p.depth,
+                                                                 **sac)
     frames = args.batches * b.frames_per_batch
-    score_time = TimedCall(probing.score_skills)
-    probing.score_skills = score_time  # times the encoder part of mist's phase; the same function runs
-    random_data = probing.ExplorationData()
+    score_time = TimedCall(exploration.score_skills)
+    exploration.scoring.score_skills = score_time  # times the encoder part of mist_probing; the same function runs
+    random_data = exploration.ExplorationData()
 
     def collect(name: str, frames: int) -> dict:
         """One timed collection of ``frames`` env steps by ``name``."""
         if name == "random":
             start = time.perf_counter()
-            probing.collect(env, None, frames, frames_per_batch=b.frames_per_batch, data=random_data, keep=keep)
+            exploration.collect(env, None, frames, frames_per_batch=b.frames_per_batch, data=random_data, keep=keep)
             return {"seconds": time.perf_counter() - start, "frames": frames, "update_s": 0.0, "updates": 0}
         if name == "mist_probing":
-            data, start, encoder_before = probing.ExplorationData(), time.perf_counter(), score_time.seconds
-            probing.mist_probing(
+            data, start, encoder_before = exploration.ExplorationData(), time.perf_counter(), score_time.seconds
+            exploration.mist_probing(
                 libraries[m.library], env, split["probing"], data=data, candidates=m.candidates, factors=factors,
                 rollout_length=lengths["rollout_length"], segment_length=m.segment_length, segment_at=m.segment_at,
                 keep_skills=m.keep, encoder_dim=m.encoder_dim, encoder_hidden=m.encoder_hidden,
                 encoder_updates=m.encoder_updates, encoder_lr=m.encoder_lr, frames_per_batch=b.frames_per_batch,
                 keep=keep, scoring=m.scoring, scoring_encoder=encoder, segment_window=lengths["segment_window"],
-                scoring_split=probing.resolve_scoring_split(m.scoring_split, scoring=m.scoring,
-                                                            num_envs=env.batch_size[0]))
+                scoring_split=exploration.resolve_scoring_split(m.scoring_split, scoring=m.scoring,
+                                                                num_envs=env.batch_size[0]))
             return {"seconds": time.perf_counter() - start, "frames": data.frames,
                     "update_s": score_time.seconds - encoder_before, "updates": 0}
         library, timed = libraries[name], TimedUpdates(libraries[name])
         start = time.perf_counter()
-        probing.collect(library.make_env(env), library.actor, frames, frames_per_batch=b.frames_per_batch,
-                        data=probing.ExplorationData(), on_batch=timed, keep=keep)
+        exploration.collect(library.make_env(env), library.actor, frames, frames_per_batch=b.frames_per_batch,
+                            data=exploration.ExplorationData(), on_batch=timed, keep=keep)
         return {"seconds": time.perf_counter() - start, "frames": frames, "update_s": timed.seconds,
                 "updates": timed.updates, "latent_updates": timed.latent_updates}
 

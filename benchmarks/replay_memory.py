@@ -36,12 +36,13 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=6_000, help="env steps stored")
     args = parser.parse_args()
     sys.path.insert(0, str(ROOT / "recipes"))
+    from config_checks import CONFIG_DIR
+    from dreamer_builders import build_agent, build_env, build_replay_buffer
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_replay_buffer
     from torchrl.collectors import Collector
 
     from mist_torchrl import keys
-    from mist_torchrl.replay import replay_keys
+    from mist_torchrl.training.replay import replay_keys
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=[f"env.task={args.task}", "device=cpu", f"replay_buffer.size={args.size}",

@@ -227,9 +227,9 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
     so a shared machine's load, which moves within a round, touches both alike.
     """
     sys.path.insert(0, str(ROOT / "recipes"))
+    from dreamer_builders import build_agent, build_env
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from mist_dreamer_utils import build_agent, build_env
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
 
@@ -376,9 +376,9 @@ def profile_collector(suite: str, overrides: list[str], batches: int = 4) -> dic
     import inspect
 
     sys.path.insert(0, str(ROOT / "recipes"))
+    from dreamer_builders import build_agent, build_env
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from mist_dreamer_utils import build_agent, build_env
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
 
@@ -455,7 +455,7 @@ def main() -> None:
             parser.error(f"--env-paths {args.env_paths!r}: valid names are serial, batched")
     if args.overrides:  # before any measurement: a bad key or value fails here, in one line
         sys.path.insert(0, str(ROOT / "recipes"))
-        from mist_dreamer_utils import ConfigError, check_overrides
+        from config_checks import ConfigError, check_overrides
 
         try:
             check_overrides(args.overrides)

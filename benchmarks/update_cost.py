@@ -18,7 +18,7 @@ update with TorchRL's optimizer. ``optim.compile=true`` (the whole step) is meas
 ``benchmarks/compile_cost.py``.
 
     python benchmarks/update_cost.py [--repeats 30] [overrides ...]
-    python benchmarks/update_cost.py replay_buffer.batch_size=32 mist.latent=stock
+    python benchmarks/update_cost.py replay_buffer.batch_size=32 mist.gate=coordinate
     python benchmarks/update_cost.py optim.foreach=false   # mist_s: TorchRL's optimizer too
     python benchmarks/update_cost.py optim.compile=networks   # mist_s, baseline_s: compiled networks
     python benchmarks/update_cost.py --no-baseline optim.compile=losses   # mist_s against torchrl_s only
@@ -35,9 +35,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
+from config_checks import CONFIG_DIR
+from dreamer_builders import build_agent, build_env, build_optimizer
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, REGIONAL_COMPILE, build_agent, build_env, build_optimizer, compile_regions
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper, DreamerV3Optimizer
+
+from mist_torchrl.training import REGIONAL_COMPILE, compile_regions
 
 
 def make(cfg, env, batch, optimizer_class=None, step_times=None, compiled=True):
@@ -95,7 +98,7 @@ def main() -> None:
     sizes = {"batch": B, "seq_len": T, "imagination_horizon": mist.loss.imagination_horizon,
              "hidden_dim": n.hidden_dim, "rnn_hidden_dim": n.rnn_hidden_dim,
              "state_dim": n.num_categoricals * n.num_classes, "num_blocks": n.num_blocks,
-             "mist_latent": mist.mist.latent, "mist_gate": mist.mist.gate,
+             "mist_gate": mist.mist.gate,
              "params_mist": sum(p.numel() for p in steppers["mist"][0].loss_module.parameters()),
              "params_baseline": None if args.no_baseline else
              sum(p.numel() for p in steppers["baseline"][0].loss_module.parameters())}

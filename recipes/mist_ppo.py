@@ -8,7 +8,7 @@
 
 The paper trains its reported DMC and Kitchen policies this way ("all methods use PPO"), with
 the hyperparameters of its PPO table as this recipe's defaults. The loop: a TorchRL
-``Collector`` runs the actor in the batched env, where :class:`~mist_torchrl.mist_state.MistStateTransform`
+``Collector`` runs the actor in the batched env, where :class:`~mist_torchrl.policies.mist_state.MistStateTransform`
 filters the frozen world model online and writes the MIST states; ``VecNorm`` normalises the
 policy input and the reward; each batch gets GAE advantages and ``ppo.epochs`` passes of
 ``ClipPPOLoss`` in minibatches. Evaluation runs the deterministic actor on fixed episodes next to
@@ -30,17 +30,9 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mist_dreamer_utils import (
-    CONFIG_DIR,
-    build_logger,
-    in_run_folder,
-    need,
-    number,
-    resolve_device,
-    run_cli,
-    run_job,
-)
-from policy_utils import POLICY_OBS, PolicyRun, load_world_model, validate_policy_config
+from config_checks import CONFIG_DIR, in_run_folder, need, number, resolve_device, run_cli, run_job
+from dreamer_builders import build_logger
+from policy_utils import POLICY_OBS, finish, load_world_model, policy_run, validate_policy_config
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
@@ -90,7 +82,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     device = resolve_device(cfg)
     seed_everything(cfg.seed)
     c, p, o = cfg.collector, cfg.policy, cfg.ppo
-    run = PolicyRun(cfg, envs, load_world_model(cfg, device))
+    run = policy_run(cfg, envs, load_world_model(cfg, device))
     train_env = run.train_env
     if p.normalize_reward:
         train_env.append_transform(VecNorm(in_keys=[keys.REWARD], out_keys=["reward_norm"], new_api=True,
@@ -138,7 +130,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         collector.shutdown()
         pbar.close()
     run.final_eval(actor, frames, logger)
-    return run.finish(recipe="mist_ppo", run_dir=run_dir, frames=frames, updates=updates,
+    return finish(cfg, run, recipe="mist_ppo", run_dir=run_dir, frames=frames, updates=updates,
                       wall=time.perf_counter() - start, metrics=metrics)
 
 

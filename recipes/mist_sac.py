@@ -9,7 +9,7 @@
 The paper trains its reported Meta-World and RoboSuite policies this way ("for Meta-World and
 RoboSuite, they use SAC"), with its SAC table as this recipe's defaults. The loop: a TorchRL
 ``Collector`` (uniform random actions for ``collector.init_random_frames``) runs the actor in the
-batched env, where :class:`~mist_torchrl.mist_state.MistStateTransform` filters the frozen world
+batched env, where :class:`~mist_torchrl.policies.mist_state.MistStateTransform` filters the frozen world
 model online; transitions go to a ``ReplayBuffer``; after each batch, ``sac.utd_ratio`` updates
 per env step of ``SACLoss`` (twin Q, learned temperature) with a ``SoftUpdate`` of the target
 Q-networks. Evaluation and the result JSON are those of ``mist_ppo.py``.
@@ -29,18 +29,9 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mist_dreamer_utils import (
-    CONFIG_DIR,
-    build_logger,
-    in_run_folder,
-    need,
-    number,
-    positive_int,
-    resolve_device,
-    run_cli,
-    run_job,
-)
-from policy_utils import POLICY_OBS, PolicyRun, load_world_model, validate_policy_config
+from config_checks import CONFIG_DIR, in_run_folder, need, number, positive_int, resolve_device, run_cli, run_job
+from dreamer_builders import build_logger
+from policy_utils import POLICY_OBS, finish, load_world_model, policy_run, validate_policy_config
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.objectives import SACLoss, SoftUpdate
@@ -81,7 +72,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     device = resolve_device(cfg)
     seed_everything(cfg.seed)
     c, p, s = cfg.collector, cfg.policy, cfg.sac
-    run = PolicyRun(cfg, envs, load_world_model(cfg, device))
+    run = policy_run(cfg, envs, load_world_model(cfg, device))
     train_env = run.train_env
     net = {"in_key": POLICY_OBS, "in_dim": run.in_dim, "num_cells": p.num_cells, "depth": p.depth, "device": device}
     actor = mlp_actor(action_spec=train_env.action_spec, **net)
@@ -124,7 +115,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
         collector.shutdown()
         pbar.close()
     run.final_eval(actor, frames, logger)
-    return run.finish(recipe="mist_sac", run_dir=run_dir, frames=frames, updates=updates,
+    return finish(cfg, run, recipe="mist_sac", run_dir=run_dir, frames=frames, updates=updates,
                       wall=time.perf_counter() - start, metrics=metrics)
 
 

@@ -24,30 +24,30 @@ reported policies) on the MIST states of ``mist_wm``'s world model, on its whole
 observations; ``policy_mist_adapted`` keeps training the world model on the policy's data
 (``adapt.enabled=true``, the paper's "Adaptation" rows); ``wo_mask`` / ``wo_mi`` / ``wo_sufficiency``
 are the world-model ablations.
+
+This file holds the grid's configuration (its checks, the methods' overrides, one :class:`GridRun` per run); running
+the runs and writing the tables is :mod:`mist_torchrl.evaluation.grid`.
 """
 
 from __future__ import annotations
 
 import functools
-import json
 import math
-import subprocess
 import sys
-import time
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from mist_dreamer_utils import CONFIG_DIR, ConfigError, check_overrides, need, positive_int, validate_config
+from config_checks import CONFIG_DIR, ConfigError, check_overrides, need, positive_int
+from dreamer_config import validate_config
 from mist_ppo import PPO_CONFIG_DIR, validate_ppo_config
 from mist_sac import SAC_CONFIG_DIR, validate_sac_config
 
 from mist_torchrl.envs import SUITES, SpecError
-from mist_torchrl.tables import markdown_table, mean_se, plot_learning_curves, write_csv
+from mist_torchrl.evaluation.grid import GridRun, git_commit, grid_summary, mark_existing, run_grid, write_grid_outputs
 
 RECIPES = Path(__file__).resolve().parent
 TABLES_CONFIG_DIR = CONFIG_DIR / "paper_tables"
@@ -79,35 +79,6 @@ METHODS = {
 }
 MAIN_COLUMNS = ("policy_mist", "policy_mist_adapted", "mist_wm", "dreamer_v3", "policy_latent", "policy_observation")
 ABLATION_COLUMNS = ("mist_wm", "wo_mask", "wo_mi", "wo_sufficiency")
-CSV_FIELDS = ("suite", "task", "method", "seed", "status", "recipe", "frames", "eval_return", "normalized_return",
-              "success_rate", "random_return", "oracle_return", "mask_f1", "wall_time_s", "run_dir", "command")
-
-
-@dataclass
-class Run:
-    suite: str
-    task: str
-    method: str
-    seed: int
-    recipe: str
-    argv: list[str]            # the recipe's overrides (without resume=)
-    folder: Path
-    frames: int = 0
-    reads: Run | None = None
-    status: str = "pending"    # pending | resume | done (reused) | ran | failed | skipped
-    error: str | None = None
-    extra: list[str] = field(default_factory=list)  # added at launch (resume=...)
-
-    @property
-    def name(self) -> str:
-        return f"{self.suite}/{self.task}/{self.method}/seed{self.seed}"
-
-    @property
-    def result_path(self) -> Path:
-        return self.folder / "result.json"
-
-    def command(self) -> list[str]:
-        return [sys.executable, str(RECIPES / f"{self.recipe}.py"), *self.argv, *self.extra]
 
 
 # --------------------------------------------------------------------------- the grid
@@ -162,17 +133,17 @@ def _int_list(value, key: str) -> None:
          and len(set(value)) == len(value), key, value, "a non-empty list of distinct ints >= 0")
 
 
-def build_grid(cfg: DictConfig) -> list[Run]:
+def build_grid(cfg: DictConfig) -> list[GridRun]:
     """Every run of the budget, world models first; each run's overrides checked by its recipe before any
     compute (:class:`ConfigError` names the run). Runs already in ``cfg.out`` are marked done / resume."""
     b, out = cfg.budget, Path(cfg.out)
-    runs: list[Run] = []
+    runs: list[GridRun] = []
     suites = [s for s in b.suites if cfg.suites is None or s in cfg.suites]
     for suite in suites:
         s = b.suites[suite]
         seeds = list(s.seeds if s.get("seeds") is not None else b.seeds)
         for task in s.tasks:
-            world_models: dict[tuple[str, int], Run] = {}
+            world_models: dict[tuple[str, int], GridRun] = {}
             ordered = sorted(b.methods, key=lambda m: METHODS[m].kind != "world_model")
             for method in ordered:
                 m = METHODS[method]
@@ -195,10 +166,14 @@ def build_grid(cfg: DictConfig) -> list[Run]:
                     elif m.reads is not None:
                         reads = world_models[(m.reads, seed)]
                         argv.append(f"policy.world_model={reads.folder / 'checkpoints'}")
-                    run = Run(suite, str(task), method, seed, recipe, argv, folder, frames, reads)
+                    run = GridRun(suite, str(task), method, seed, recipe, RECIPES / f"{recipe}.py", m.kind, argv,
+                                  folder, frames, reads)
                     if m.kind == "world_model":
                         world_models[(method, seed)] = run
-                    _mark_existing(run)
+                    try:
+                        mark_existing(run)
+                    except ValueError as err:
+                        raise ConfigError(str(err)) from None
                     runs.append(run)
     return runs
 
@@ -211,188 +186,16 @@ def _check_run(name: str, overrides: list[str], config_dir: Path, validate) -> D
     return checked
 
 
-def _mark_existing(run: Run) -> None:
-    saved = run.folder / "command.json"
-    if saved.is_file():
-        before = json.loads(saved.read_text())["argv"]
-        if before != run.argv:
-            changed = sorted(set(before) ^ set(run.argv))
-            raise ConfigError(f"run {run.name} in {run.folder} was made with other overrides (differing: "
-                              f"{', '.join(changed)}); use another out= or delete that folder")
-    if run.result_path.is_file():
-        run.status = "done"
-    elif (run.folder / "checkpoints" / "latest").is_file():
-        run.status = "resume"
-
-
-# --------------------------------------------------------------------------- running it
-def launch(run: Run) -> Run:
-    """Run one recipe process; ``run.status`` becomes ran or failed."""
-    run.folder.mkdir(parents=True, exist_ok=True)
-    (run.folder / "command.json").write_text(json.dumps({"recipe": run.recipe, "argv": run.argv}, indent=1))
-    run.extra = [f"resume={run.folder / 'checkpoints'}"] if run.status == "resume" else []
-    with open(run.folder / "log.txt", "a") as log:
-        log.write(f"$ {' '.join(run.command())}\n")
-        log.flush()
-        code = subprocess.run(run.command(), stdout=log, stderr=subprocess.STDOUT, check=False).returncode
-    if code == 0 and run.result_path.is_file():
-        run.status = "ran"
-    else:
-        run.status = "failed"
-        tail = (run.folder / "log.txt").read_text().strip().splitlines()[-1:] or [""]
-        run.error = f"exit status {code}: {tail[0][:300]}"
-    return run
-
-
-def run_grid(cfg: DictConfig, runs: list[Run]) -> list[Run]:
-    """Run every run not done yet, ``cfg.jobs`` at a time, each after the world model it reads."""
-    from tqdm import tqdm
-
-    todo = [r for r in runs if r.status in ("pending", "resume")]
-    bar = tqdm(total=len(todo), desc="paper_tables", unit="run", disable=not cfg.progress)
-    running: dict = {}
-    with ThreadPoolExecutor(max_workers=cfg.jobs) as pool:
-        while todo or running:
-            for run in list(todo):
-                if len(running) >= cfg.jobs:
-                    break
-                if run.reads is not None and run.reads.status in ("failed", "skipped"):
-                    run.status, run.error = "skipped", f"its world model {run.reads.name} failed"
-                    todo.remove(run)
-                    bar.update(1)
-                elif run.reads is None or run.reads.status in ("done", "ran"):
-                    todo.remove(run)
-                    running[pool.submit(launch, run)] = (run, time.perf_counter())
-            if not running:  # nothing could start: only runs whose world model never finished are left
-                for run in todo:
-                    run.status, run.error = "skipped", "its world model did not finish"
-                bar.update(len(todo))
-                todo.clear()
-                continue
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
-            for future in finished:
-                run, start = running.pop(future)
-                future.result()
-                bar.update(1)
-                tqdm.write(f"{run.name}: {run.status} in {time.perf_counter() - start:.0f} s" +
-                           (f" ({run.error})" if run.error else f", eval return {_result(run)['eval_return']:.1f}"))
-                if run.status == "failed" and cfg.stop_on_error:
-                    for other in todo:
-                        other.status, other.error = "skipped", "stop_on_error after a failed run"
-                    todo.clear()
-    bar.close()
-    return runs
-
-
-def print_grid(cfg: DictConfig, runs: list[Run]) -> None:
-    """One line per suite / task / method (its seeds, env steps each, how many are done), then the totals."""
-    groups: dict = {}
-    for r in runs:
-        groups.setdefault((r.suite, r.task, r.method), []).append(r)
-    print(f"paper_tables budget={cfg.budget.name}: {len(runs)} runs in {cfg.out}")
-    print(f"{'suite':<10} {'task':<16} {'method':<20} {'recipe':<13} {'seeds':<12} {'env steps':>12}  done")
-    for (suite, task, method), rs in groups.items():
-        seeds = ",".join(str(r.seed) for r in rs)
-        done = sum(r.status == "done" for r in rs)
-        print(f"{suite:<10} {task:<16} {method:<20} {rs[0].recipe:<13} {seeds:<12} {rs[0].frames:>12,}  {done}/{len(rs)}")
-    world = sum(r.frames for r in runs if METHODS[r.method].kind == "world_model")
-    policy = sum(r.frames for r in runs if METHODS[r.method].kind == "policy")
-    left = sum(r.frames for r in runs if r.status != "done")
-    print(f"total env steps: {world + policy:,} (world models {world:,}, policies {policy:,}); "
-          f"{left:,} left to run")
-
-
-# --------------------------------------------------------------------------- tables, CSV, curves
-def _result(run: Run) -> dict:
-    return json.loads(run.result_path.read_text())
-
-
-def _label(method: str, algo: str) -> str:
-    return METHODS[method].label.format(algo=algo.upper())
-
-
-def write_outputs(cfg: DictConfig, runs: list[Run]) -> dict:
-    """``tables.md``, ``runs.csv`` and ``curves/*.png`` from every finished run; returns their paths."""
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    results = {r.name: _result(r) for r in runs if r.status in ("done", "ran")}
-    records = []
-    for r in runs:
-        res = results.get(r.name, {})
-        records.append({"suite": r.suite, "task": r.task, "method": r.method, "seed": r.seed, "status": r.status,
-                        "recipe": r.recipe, "run_dir": str(r.folder), "command": " ".join(r.command()[1:]),
-                        **{k: res.get(k) for k in CSV_FIELDS if k in res}})
-    write_csv(out / "runs.csv", records, CSV_FIELDS)
-
-    methods = list(cfg.budget.methods)
-    main = [m for m in MAIN_COLUMNS if m in methods]
-    ablations = [m for m in ABLATION_COLUMNS if m in methods]
-    intro = (f"Written by `python recipes/paper_tables.py budget={cfg.budget.name}` at commit {_commit()}. Cells: "
+def write_outputs(cfg: DictConfig, runs: list[GridRun]) -> dict:
+    """``tables.md``, ``runs.csv`` and ``curves/*.png`` in ``cfg.out`` from every finished run; returns their paths."""
+    b = cfg.budget
+    intro = (f"Written by `python recipes/paper_tables.py budget={b.name}` at commit {git_commit(RECIPES)}. Cells: "
              "mean ± standard error over seeds (a single seed: its value). Policy runs count their own env "
              "steps; the world model they read trained for its own. Every run: `runs.csv`.")
-    lines = [f"# Paper tables (budget={cfg.budget.name})", "", intro, ""]
-    curves_dir = out / "curves"
-    curves_dir.mkdir(exist_ok=True)
-    plots = []
-    suites = dict.fromkeys(r.suite for r in runs)
-    for suite in suites:
-        algo = cfg.budget.suites[suite].algo
-        srun = [r for r in runs if r.suite == suite]
-        tasks = list(dict.fromkeys(r.task for r in srun))
-        steps = ", ".join(sorted({f"{_label(r.method, algo)}: {r.frames:,}" for r in srun if r.method in main}))
-        n_seeds = len({r.seed for r in srun})
-        lines += [f"## {suite} (policies: {algo.upper()}; {n_seeds} seed{'s' * (n_seeds > 1)})", "",
-                  f"Env steps per run: {steps}.", ""]
-        measures = (("eval_return", "Eval return", 1),
-                    ("normalized_return", "Normalized return ((return - random) / (oracle - random))", 2),
-                    ("success_rate", "Success rate", 2))
-        for key, title, digits in measures:
-            for columns, heading in ((main, title), (ablations, f"Ablations (Dreamer actor): {title.lower()}")):
-                cells = _cells(srun, results, columns, key)
-                if columns and any(v is not None for vs in cells.values() for v in vs):
-                    lines += [f"### {heading}", "", markdown_table(cells, rows=tasks, columns=columns, corner="Task",
-                              column_labels={m: _label(m, algo) for m in columns}, digits=digits), ""]
-        if ablations:
-            cells = _cells(srun, results, ablations, "mask_f1")
-            if any(v is not None for vs in cells.values() for v in vs):
-                lines += ["### Ablations: mask F1 (kept factors against the spec's MIST factors)", "",
-                          markdown_table(cells, rows=tasks, columns=ablations, corner="Task",
-                                         column_labels={m: _label(m, algo) for m in ablations}, digits=2), ""]
-        for task in tasks:
-            for columns, tag in ((main, "main"), (ablations, "ablations")):
-                curves = {_label(m, algo): [results[r.name]["eval_curve"] for r in srun
-                                            if r.task == task and r.method == m and r.name in results]
-                          for m in columns}
-                curves = {k: v for k, v in curves.items() if v}
-                if not curves:
-                    continue
-                refs = [results[r.name] for r in srun if r.task == task and r.name in results]
-                references = {name: mean_se(x.get(f"{name}_return") for x in refs)[0] for name in ("random", "oracle")}
-                path = curves_dir / f"{suite}_{task}_{tag}.png"
-                plot_learning_curves(path, curves, title=f"{suite} {task} ({tag})", references=references)
-                plots.append(path)
-                lines += [f"![{suite} {task} {tag}](curves/{path.name})", ""]
-    failed = [r for r in runs if r.status in ("failed", "skipped")]
-    if failed:
-        lines += ["## Runs that did not finish", ""] + [f"- {r.name}: {r.status} ({r.error})" for r in failed] + [""]
-    (out / "tables.md").write_text("\n".join(lines))
-    return {"tables": out / "tables.md", "csv": out / "runs.csv", "plots": plots}
-
-
-def _cells(runs: list[Run], results: dict, columns, key: str) -> dict:
-    cells: dict = {}
-    for r in runs:
-        if r.method in columns and r.name in results:
-            cells.setdefault((r.task, r.method), []).append(results[r.name].get(key))
-    return cells
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "-C", str(RECIPES), "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "(unknown)"
+    return write_grid_outputs(cfg.out, runs, algos={suite: s.algo for suite, s in b.suites.items()},
+                              labels={m: METHODS[m].label for m in b.methods}, main_columns=MAIN_COLUMNS,
+                              ablation_columns=ABLATION_COLUMNS, title=f"# Paper tables (budget={b.name})",
+                              intro=intro)
 
 
 def main(argv: list[str]) -> int:
@@ -402,10 +205,10 @@ def main(argv: list[str]) -> int:
     except (ConfigError, SpecError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print_grid(cfg, runs)
+    print("\n".join(grid_summary(runs, title=f"paper_tables budget={cfg.budget.name}: {len(runs)} runs in {cfg.out}")))
     if cfg.dry_run:
         return 0
-    run_grid(cfg, runs)
+    run_grid(runs, jobs=cfg.jobs, stop_on_error=cfg.stop_on_error, progress=cfg.progress)
     paths = write_outputs(cfg, runs)
     failed = [r for r in runs if r.status in ("failed", "skipped")]
     print(f"wrote {paths['tables']}, {paths['csv']} and {len(paths['plots'])} plots in {paths['tables'].parent}")

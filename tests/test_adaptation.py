@@ -5,8 +5,8 @@ import torch
 from test_mist_state import _agent, _short_env
 from torchrl.collectors import Collector
 
-from mist_torchrl.adaptation import WorldModelAdapter
-from mist_torchrl.mist_state import MIST_OBS, MistStateTransform
+from mist_torchrl.policies.adaptation import WorldModelAdapter
+from mist_torchrl.policies.mist_state import MIST_OBS, MistStateTransform
 
 
 def _collect(parts, frames=160, num_envs=4):

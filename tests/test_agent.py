@@ -1,11 +1,11 @@
-"""Agents rebuilt from their spec and from checkpoints (``mist_torchrl.agent``, ``mist_torchrl.checkpoint``)."""
+"""Agents rebuilt from their spec and from checkpoints (``mist_torchrl.agent``, ``mist_torchrl.training.checkpoint``)."""
 
 import pytest
 import torch
 
 from mist_torchrl.agent import load_agent, make_agent
-from mist_torchrl.checkpoint import save_checkpoint
 from mist_torchrl.envs import add_recurrent_primer, make_env
+from mist_torchrl.training.checkpoint import save_checkpoint
 
 
 def _spec(structure: bool) -> dict:
@@ -49,3 +49,27 @@ def test_checkpoint_without_an_agent_spec_is_refused_by_name(tmp_path):
         load_agent(tmp_path)
     with pytest.raises(FileNotFoundError, match="neither a checkpoint"):
         load_agent(tmp_path / "nothing")
+
+
+def test_a_checkpoint_from_before_the_research_switches_went_loads_on_the_paper_path(tmp_path):
+    """A spec written at 8ceaf9d holds the removed switches' arguments (and its mask an all-open ``closed``
+    buffer); on the paper's path it loads with its weights, and a run that used a removed switch is refused by name."""
+    torch.manual_seed(0)
+    parts = make_agent(_spec(True))
+    old = _spec(True)
+    old["dreamer"].update(imagination_reward="world_model", task_blocks=0, decoder_task_grad=True, task_kl_weight=0.5,
+                          world_model_heads="task")
+    old["structure"].update(projected=False, projection_init="identity", units=False, units_horizon=8, closed=None)
+    old["structure_loss"].update(projection_decay=0.0, rate_weight=0.0, units_weight=1.0)
+    loss_state = dict(parts.loss.state_dict())
+    loss_state["structure_loss.structure.mask.closed"] = torch.zeros(32, dtype=torch.bool)
+    save_checkpoint(tmp_path / "old", state={"agent": old, "loss": loss_state, "counters": {"frames": 3}})
+    again, _ = load_agent(tmp_path / "old")
+    assert all(torch.equal(a, b) or (a.isnan().all() and b.isnan().all())
+               for a, b in zip(parts.loss.state_dict().values(), again.loss.state_dict().values()))
+    for part, name, value in (("structure", "projected", True), ("structure_loss", "rate_weight", 0.1),
+                              ("dreamer", "imagination_reward", "masked"), ("dreamer", "task_blocks", 2)):
+        bad = {k: (dict(v) if isinstance(v, dict) else v) for k, v in old.items()}
+        bad[part][name] = value
+        with pytest.raises(ValueError, match=f"research switch {name}={value!r}, removed after commit 8ceaf9d"):
+            make_agent(bad)

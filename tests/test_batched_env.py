@@ -103,8 +103,9 @@ def test_physics_error_ends_only_that_episode(monkeypatch):
 @pytest.mark.parametrize("suite", ["dmc", pytest.param("metaworld", marks=pytest.mark.metaworld)])
 def test_recipe_collector_with_its_policy_matches(suite):
     """The recipe's env (primer included) and DreamerV3 policy through TorchRL's Collector."""
+    from config_checks import CONFIG_DIR
+    from dreamer_builders import build_agent, build_collector, build_env
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_collector, build_env
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         base = [f"env={suite}", "device=cpu", "collector.num_envs=2", "collector.frames_per_batch=40",
@@ -136,8 +137,9 @@ def test_refusals():
     ],
 )
 def test_bad_switch_named_before_compute(override, expected):
+    from config_checks import CONFIG_DIR, ConfigError
+    from dreamer_config import validate_config
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, ConfigError, validate_config
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=["env=dmc", *override.split()])
@@ -151,8 +153,9 @@ def test_bad_switch_named_before_compute(override, expected):
                                                                                   "factored", "factored-pixels"])
 def test_collection_policy_equals_the_module_sequence(overrides):
     """DreamerCollectionPolicy (one module) against TorchRL's TensorDictSequential of the same networks."""
+    from config_checks import CONFIG_DIR
+    from dreamer_builders import build_agent, build_env
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from mist_torchrl.world_model.dreamer import policy_sequence

@@ -4,6 +4,7 @@ from torchrl.modules import RSSMPosteriorV3, RSSMPriorV3
 
 from mist_torchrl.envs import make_env
 from mist_torchrl.world_model import latent_blocks, make_dreamer_v3, make_independent_blocks
+from mist_torchrl.world_model.blocks import make_block_dependencies
 
 K, C, NC, H, E = 4, 4, 3, 8, 5
 
@@ -36,6 +37,24 @@ def test_blocks_evolve_independently():
     # every block still reads the whole observation embedding and the action
     d_post_de = torch.autograd.functional.jacobian(lambda e: posterior._logits(h[None], e[None]).flatten(), e)
     assert (d_post_de.abs().sum(1) > 0).all()
+
+
+def test_block_dependencies_follow_the_reads_matrix():
+    """Blocks 0-1 read only themselves; blocks 2-3 read every block: nothing of 2-3 reaches 0-1."""
+    torch.manual_seed(0)
+    prior, posterior = _pair()
+    reads = torch.ones(K, K, dtype=torch.bool)
+    reads[:2, 2:] = False
+    make_block_dependencies(prior, posterior, reads=reads)
+    zb, hb = latent_blocks(state_dim=C * NC, belief_dim=H, num_blocks=K).split([C * NC, H])
+    z, h, a, e = torch.randn(C * NC), torch.randn(H), torch.randn(2), torch.randn(E)
+    dh_dz, dh_dh = torch.autograd.functional.jacobian(lambda z, h: prior(z[None], h[None], a[None])[2][0], (z, h))
+    d_post = torch.autograd.functional.jacobian(lambda h: posterior._logits(h[None], e[None]).flatten(), h)
+    for jac, out_b, in_b in ((dh_dz, hb, zb), (dh_dh, hb, hb), (d_post, zb, hb)):
+        assert (jac[(out_b[:, None] < 2) & (in_b[None, :] >= 2)] == 0).all()  # 2-3 never reach 0-1
+        assert jac[(out_b[:, None] >= 2) & (in_b[None, :] < 2)].abs().sum() > 0  # 2-3 do read 0-1
+    with pytest.raises(ValueError, match="true diagonal"):
+        make_block_dependencies(*_pair(), reads=~torch.eye(K, dtype=torch.bool))
 
 
 def test_bad_sizes_name_the_field():

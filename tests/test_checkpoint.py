@@ -1,11 +1,11 @@
-"""Checkpointing the collector's episodes in flight (``mist_torchrl.checkpoint.collector_state``)."""
+"""Checkpointing the collector's episodes in flight (``mist_torchrl.training.checkpoint.collector_state``)."""
 
 import torch
 from torchrl.collectors import Collector
 from torchrl.envs import StepCounter, TransformedEnv
 
-from mist_torchrl.checkpoint import collector_state, load_collector_state, rng_state, set_rng_state
 from mist_torchrl.envs import DistractorTransform, FactoredPOMDPEnv
+from mist_torchrl.training.checkpoint import collector_state, load_collector_state, rng_state, set_rng_state
 
 
 def _collector(seed):

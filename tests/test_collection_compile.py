@@ -12,7 +12,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 
 def _policy_and_input(*overrides):
-    from mist_dreamer_utils import build_agent, build_env
+    from dreamer_builders import build_agent, build_env
 
     cfg = _cfg(*overrides)
     probe = build_env(cfg, num_envs=1, seed=0)

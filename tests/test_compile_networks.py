@@ -14,8 +14,9 @@ from mist_torchrl.training import CheckedOptimizationStepper, compile_networks
 
 @pytest.fixture(scope="module")
 def setup():
+    from config_checks import CONFIG_DIR
+    from dreamer_builders import build_env
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, build_env
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=["preset=debug", "device=cpu"])
@@ -28,7 +29,7 @@ def setup():
 
 
 def _agent(cfg, env):
-    from mist_dreamer_utils import build_agent, build_optimizer
+    from dreamer_builders import build_agent, build_optimizer
 
     torch.manual_seed(0)
     parts = build_agent(cfg, env, torch.device("cpu"))
@@ -135,7 +136,7 @@ def test_the_world_model_graph_under_inductor_gives_the_eager_rollout(setup):
     lowering); about 30 s of compilation."""
     import torch._dynamo
     import torch._inductor.config as inductor_config
-    from mist_dreamer_utils import build_agent
+    from dreamer_builders import build_agent
 
     from mist_torchrl.training import compile_workarounds
 

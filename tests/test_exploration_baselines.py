@@ -1,6 +1,7 @@
 """The probing table's generic-exploration baselines: Plan2Explore's ensemble disagreement and Curious Replay's
 loss-prioritised sequence replay (mist_torchrl.exploration.ensemble / .curious_replay)."""
 
+import sys
 from importlib import resources
 
 import pytest
@@ -18,7 +19,7 @@ from mist_torchrl.exploration import (
     disagreement,
     prioritized_sequence_replay_buffer,
 )
-from mist_torchrl.replay import TRAJ_KEY
+from mist_torchrl.training.replay import TRAJ_KEY
 
 
 def _factored_env(num_envs=2):
@@ -148,3 +149,30 @@ def test_curious_replay_weights_count_visits_and_loss():
     assert [float(tree[i]) for i in flat] == pytest.approx(expected, rel=1e-4)
     untouched = [i for i in range(80) if i not in flat and float(tree[i]) > 0]
     assert untouched and all(float(tree[i]) == pytest.approx(c, rel=1e-5) for i in untouched)
+
+
+def test_prioritised_buffer_uses_torchrls_compiled_segment_trees():
+    """The project's torch pin loads TorchRL's extension: the sampler's trees are TorchRL's C++ trees."""
+    import torchrl._torchrl as ext
+
+    rb = prioritized_sequence_replay_buffer(size=40, batch_size=2, seq_len=4)
+    assert type(rb.sampler._sum_tree) is ext.SumSegmentTreeFp32
+    assert type(rb.sampler._min_tree) is ext.MinSegmentTreeFp32
+
+
+def test_missing_torchrl_extension_fails_loudly_naming_the_torch_pin(monkeypatch):
+    """Where torchrl._torchrl does not load, building the buffer (or the adapter, before it builds anything)
+    raises an error naming the fix, instead of TorchRL's bare "SumSegmentTreeFp32 is not available"."""
+    from torchrl.data.replay_buffers.samplers import prioritized
+
+    from mist_torchrl.exploration import CuriousReplayAdapter
+    from mist_torchrl.exploration.curious_replay import SegmentTreesUnavailableError
+
+    monkeypatch.setattr(prioritized, "SumSegmentTreeFp32", None)
+    with pytest.raises(SegmentTreesUnavailableError, match=r"torchrl\._torchrl.*pip install torch==2\.14\.1"):
+        prioritized_sequence_replay_buffer(size=40, batch_size=2, seq_len=4)
+    monkeypatch.setitem(sys.modules, "torchrl._torchrl", None)  # as where the .so fails on undefined symbols
+    with pytest.raises(SegmentTreesUnavailableError, match=r"import torchrl\._torchrl failed.*torch==2\.14\.1"):
+        prioritized_sequence_replay_buffer(size=40, batch_size=2, seq_len=4)
+    with pytest.raises(SegmentTreesUnavailableError, match=r"pip install torch==2\.14\.1"):
+        CuriousReplayAdapter(None)  # the check comes first: no world model is needed to reach it

@@ -6,16 +6,17 @@ import copy
 
 import pytest
 import torch
+from config_checks import CONFIG_DIR
+from dreamer_builders import build_env, explorer_latent
 from hydra import compose, initialize_config_dir
-from mist_dreamer_utils import CONFIG_DIR, build_env, explorer_latent
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from mist_torchrl.exploration import probing
+from mist_torchrl import exploration
 from mist_torchrl.exploration.latent import LATENT, LATENT_STATE, LatentWorldModel
-from mist_torchrl.replay import replay_keys
+from mist_torchrl.training.replay import replay_keys
 
 
 def _setup(num_envs=4, updates_per_frame=0.05):
@@ -42,7 +43,7 @@ def test_the_latent_read_while_stepping_is_the_world_models_posterior():
     torch.manual_seed(5)
     roll = stepped.rollout(12, _constant_policy(env), break_when_any_done=False)
     torch.manual_seed(5)
-    expected = probing.posterior_features(latent.parts, roll)
+    expected = exploration.posterior_features(latent.parts, roll)
     got = roll.get(("next", LATENT)).reshape(expected.shape)
     assert got.shape[-1] == latent.dim == latent.parts.state_dim + latent.parts.belief_dim
     torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
@@ -78,17 +79,17 @@ def test_skill_losses_never_reach_the_world_model_it_trains_on_its_own(method):
 
     def explorer(latent):
         if method == "plan2explore":
-            return probing.DisagreementExplorer(obs_dim, env.action_spec, members=2, ensemble_hidden=16, num_cells=16,
-                                                batch_size=32, latent=latent)
-        return probing.SkillLibrary(method, obs_dim, env.action_spec, skill_dim=2, num_cells=16, batch_size=32,
-                                    latent=latent)
+            return exploration.DisagreementExplorer(obs_dim, env.action_spec, members=2, ensemble_hidden=16,
+                                                    num_cells=16, batch_size=32, latent=latent)
+        return exploration.SkillLibrary(method, obs_dim, env.action_spec, skill_dim=2, num_cells=16, batch_size=32,
+                                        latent=latent)
 
     library = explorer(frozen)
     assert library.obs_key == LATENT
     before = copy.deepcopy(frozen.parts.loss.model_loss.state_dict())
     keep = replay_keys(frozen.parts.loss)
-    probing.collect(library.make_env(env), library.actor, 400, frames_per_batch=200, data=probing.ExplorationData(),
-                    on_batch=library.train_on, keep=keep)
+    exploration.collect(library.make_env(env), library.actor, 400, frames_per_batch=200,
+                        data=exploration.ExplorationData(), on_batch=library.train_on, keep=keep)
     assert library.updates > 0 and frozen.updates == 0
     sample = library.buffer.sample()
     assert sample.get(LATENT).shape[-1] == frozen.dim
@@ -97,8 +98,8 @@ def test_skill_losses_never_reach_the_world_model_it_trains_on_its_own(method):
 
     env, trained = _setup(updates_per_frame=0.05)
     library = explorer(trained)
-    probing.collect(library.make_env(env), library.actor, 2000, frames_per_batch=200, data=probing.ExplorationData(),
-                    on_batch=library.train_on, keep=keep)
+    exploration.collect(library.make_env(env), library.actor, 2000, frames_per_batch=200,
+                        data=exploration.ExplorationData(), on_batch=library.train_on, keep=keep)
     assert trained.updates == 100
     first, last = trained.losses[0]["loss_model_reco"], trained.losses[-1]["loss_model_reco"]
     assert last < 0.7 * first, (first, last)
@@ -108,7 +109,7 @@ def test_bad_latent_is_refused_before_any_compute():
     env, latent = _setup()
     obs_dim = int(env.observation_spec["observation"].shape[-1])
     with pytest.raises(TypeError, match="latent must be a LatentWorldModel or None, got DreamerV3Parts"):
-        probing.SkillLibrary("metra", obs_dim, env.action_spec, latent=latent.parts)
+        exploration.SkillLibrary("metra", obs_dim, env.action_spec, latent=latent.parts)
     with pytest.raises(ValueError, match="updates_per_frame must be a number > 0, got 0"):
         LatentWorldModel(latent.parts, updates_per_frame=0)
     with pytest.raises(RuntimeError, match="append it to an env"):

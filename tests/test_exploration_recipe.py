@@ -6,16 +6,16 @@ import pytest
 import torch
 from test_recipe import run_recipe
 
-from mist_torchrl.checkpoint import load_checkpoint
-from mist_torchrl.replay import TRAJ_KEY, sequence_replay_buffer
+from mist_torchrl.training.checkpoint import load_checkpoint
+from mist_torchrl.training.replay import TRAJ_KEY, sequence_replay_buffer
 
 NUM_ENVS, TOTAL, PROBING = 4, 1200, 600  # preset=debug; exploration.fraction=0.5
 
 
 def run_json(tmp_path, *overrides):
-    out = tmp_path / "result.json"
+    out = tmp_path / "result.json"  # no end-of-run R^2 probes: no test here reads them
     proc = run_recipe(tmp_path, "preset=debug", f"eval.out={out}", "logger.backend=none", "logger.progress=false",
-                      *overrides)
+                      "eval.probe_episodes=0", *overrides)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(out.read_text())
 
@@ -118,7 +118,7 @@ def test_none_leaves_the_run_unchanged(tmp_path, plain):
     ],
 )
 def test_bad_exploration_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, "preset=debug", *override.split(), timeout=60)
+    proc = run_recipe(tmp_path, "preset=debug", *override.split(), timeout=60, forked=True)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -127,8 +127,8 @@ def test_bad_exploration_input_one_line_before_compute(tmp_path, override, expec
 
 
 def _compose(*overrides):
+    from config_checks import CONFIG_DIR
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         return compose("config", overrides=["device=cpu", *overrides])  # the default sizes (debug fixes the lengths)
@@ -138,12 +138,13 @@ def _compose(*overrides):
                                                                   (1.0, "library", "in_sample", "in_sample")])
 def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weight, encoder, given, split):
     """exploration.method=mist with the default keys (rollout_length / segment_window auto, scoring joint,
-    scoring_encoder auto) on probe_mass: explore_phase hands probing.explore the lengths derived from the reveal
+    scoring_encoder auto) on probe_mass: explore_phase hands exploration.explore the lengths derived from the reveal
     horizon (h = 42, k = 8: rollout 2h + k = 92, window the segments after h = 48), as the probing table does."""
-    import mist_dreamer
-    from mist_dreamer_utils import build_env, validate_config
+    from dreamer_builders import build_env
+    from dreamer_config import validate_config
+    from exploration_config import explore_phase
 
-    from mist_torchrl.exploration import probing
+    from mist_torchrl import exploration
 
     cfg = _compose("env.task=probe_mass", "exploration.method=mist", "exploration.fraction=0.3",
                    f"exploration.mist.separability_weight={weight}", f"exploration.mist.scoring_split={given}")
@@ -152,12 +153,12 @@ def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weig
 
     def explore(method, env, frames, **kwargs):
         seen.update(kwargs, method=method, frames=frames)
-        return probing.ExplorationData(), {}
+        return exploration.ExplorationData(), {}
 
-    monkeypatch.setattr(probing, "explore", explore)
+    monkeypatch.setattr(exploration, "explore", explore)
     env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=0)
     try:
-        _, stats = mist_dreamer.explore_phase(cfg, env, 12000, keep=None, device="cpu")
+        _, stats = explore_phase(cfg, env, 12000, keep=None, device="cpu")
     finally:
         env.close()
     mist = seen["mist"]
@@ -175,7 +176,7 @@ def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weig
 def test_mist_lengths_explicit_values_and_other_methods_off_factored():
     """An explicit exploration.mist.rollout_length keeps segment_window=auto at the segments after h; null is the
     whole rollout; a non-mist method on a non-factored env never resolves the mist keys (validation passes)."""
-    from mist_dreamer_utils import mist_lengths, validate_exploration
+    from exploration_config import mist_lengths, validate_exploration
 
     from mist_torchrl.envs import FactoredPOMDPEnv, load_spec
 

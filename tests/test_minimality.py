@@ -1,4 +1,4 @@
-"""Minimality: the split latent, the registered mask, the MI term and the probes (issue: minimal in fact)."""
+"""Minimality: the registered mask, the MI term and the probes (issue: minimal in fact)."""
 
 import copy
 
@@ -6,13 +6,11 @@ import pytest
 import torch
 from tensordict import TensorDict
 from test_structure_loss import _train
-from torchrl.modules import RSSMPosteriorV3, RSSMPriorV3
 
 from mist_torchrl.envs import make_env
-from mist_torchrl.probes import probe_r2
+from mist_torchrl.evaluation.probes import probe_r2
 from mist_torchrl.structure import MistStructure, MistStructureLoss
 from mist_torchrl.world_model import make_dreamer_v3
-from mist_torchrl.world_model.blocks import latent_blocks, make_block_dependencies, split_dependencies
 
 SIZES = {"hidden_dim": 16, "rnn_hidden_dim": 16, "num_categoricals": 4, "num_classes": 4, "obs_embed_dim": 16,
          "num_blocks": 4, "imagination_horizon": 2}
@@ -22,54 +20,6 @@ def _parts(env, **kwargs):
     structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16)
     return make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec,
                            structure_loss=MistStructureLoss(structure), **SIZES, **kwargs), structure
-
-
-def test_task_part_never_reads_the_rest():
-    torch.manual_seed(0)
-    prior = RSSMPriorV3(action_shape=(2,), action_dim=2, hidden_dim=8, rnn_hidden_dim=8, num_categoricals=4,
-                        num_classes=3, recurrent_model="block_gru", num_blocks=4)
-    posterior = RSSMPosteriorV3(hidden_dim=8, num_categoricals=4, num_classes=3, rnn_hidden_dim=8, obs_embed_dim=5,
-                                use_rms_norm=True)
-    make_block_dependencies(prior, posterior, reads=split_dependencies(4, 2))
-    zb, hb = latent_blocks(state_dim=12, belief_dim=8, num_blocks=4).split([12, 8])
-    z, h, a, e = torch.randn(12), torch.randn(8), torch.randn(2), torch.randn(5)
-    dh_dz, dh_dh = torch.autograd.functional.jacobian(lambda z, h: prior(z[None], h[None], a[None])[2][0], (z, h))
-    d_post = torch.autograd.functional.jacobian(lambda h: posterior._logits(h[None], e[None]).flatten(), h)
-    for jac, out_b, in_b in ((dh_dz, hb, zb), (dh_dh, hb, hb), (d_post, zb, hb)):
-        task_from_rest = (out_b[:, None] < 2) & (in_b[None, :] >= 2)
-        rest_from_task = (out_b[:, None] >= 2) & (in_b[None, :] < 2)
-        assert (jac[task_from_rest] == 0).all()  # nothing of the rest reaches the task part
-        assert jac[rest_from_task].abs().sum() > 0  # the rest does read the task part
-    with pytest.raises(ValueError, match="task_blocks"):
-        split_dependencies(4, 4)
-
-
-def test_split_heads_read_the_task_part_and_the_decoder_cannot_train_it():
-    torch.manual_seed(0)
-    env = make_env("factored", task="default", num_envs=2)
-    parts, _ = _parts(env, task_blocks=2)
-    assert parts.task_dims == (8, 8) and int(parts.task_coordinates().sum()) == 16
-    sample = env.rollout(6)
-    sample.update(parts.sample_template(2, 6))
-    _, out = parts.loss.model_loss(sample.clone())
-    state, belief = out["next", "state"], out["next", "belief"]
-    continuation_net = parts.world_model[6].module  # the reward head reads the same part (zero-init output)
-    assert parts.world_model[4].module.mode == "task" and parts.world_model[4].module.state_dim == 8
-    x_state = state.detach().clone().requires_grad_(True)
-    x_belief = belief.detach().clone().requires_grad_(True)
-    continuation_net(x_state, x_belief).sum().backward()
-    assert x_state.grad[..., 8:].abs().sum() == 0 and x_belief.grad[..., 8:].abs().sum() == 0
-    assert x_state.grad[..., :8].abs().sum() > 0
-    decoder = parts.world_model[3].module
-    x_state = state.detach().clone().requires_grad_(True)
-    x_belief = belief.detach().clone().requires_grad_(True)
-    decoder(x_state, x_belief).sum().backward()
-    assert x_state.grad[..., :8].abs().sum() == 0 and x_belief.grad[..., :8].abs().sum() == 0
-    assert x_belief.grad[..., 8:].abs().sum() > 0
-    with pytest.raises(ValueError, match="task_blocks"):
-        _parts(env, task_blocks=4)
-    with pytest.raises(ValueError, match="choose one"):
-        _parts(env, task_blocks=2, independent_blocks=True)
 
 
 def test_paper_path_structure_terms_never_reach_encoder_or_rssm():
@@ -171,11 +121,11 @@ def test_default_mask_settings_close_a_known_distractor():
     The default paper gate, ``1(|s| + b > 0)``, fails this: it ends with every distractor coordinate
     open on about half the samples (0.39-0.52 here), whenever ``|s|`` is large, because the
     straight-through sparsity gradient vanishes on saturated samples (see RESULTS.md)."""
+    from conftest import ROOT
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR
     GATE = "coordinate"
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         cfg = compose("config")
     m = cfg.mist
     assert m.enabled

@@ -11,9 +11,9 @@ from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
 from mist_torchrl.agent import load_agent, make_agent
-from mist_torchrl.checkpoint import save_checkpoint
 from mist_torchrl.envs import make_env
-from mist_torchrl.mist_state import MIST_OBS, MistStateTransform
+from mist_torchrl.policies.mist_state import MIST_OBS, MistStateTransform
+from mist_torchrl.training.checkpoint import save_checkpoint
 
 
 def _agent(structure=True):

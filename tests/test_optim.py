@@ -7,7 +7,7 @@ import pytest
 import torch
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3Optimizer
 
-from mist_torchrl.optim import ForeachDreamerV3Optimizer
+from mist_torchrl.training.optim import ForeachDreamerV3Optimizer
 
 STEPS = 20
 TOL = {"rtol": 1e-5, "atol": 1e-6}

@@ -1,5 +1,5 @@
 """recipes/paper_tables.py: the grid runs its recipes, writes tables / CSV / curves, reuses finished runs, refuses
-bad input before compute, and the paper budget's grid is the paper's (dry run); mist_torchrl.tables' statistics."""
+bad input before compute, and the paper budget's grid is the paper's (dry run); mist_torchrl.evaluation.tables' statistics."""
 
 import csv
 import json
@@ -7,10 +7,10 @@ import math
 import statistics
 
 import pytest
-from mist_dreamer_utils import ConfigError
+from config_checks import ConfigError
 from paper_tables import build_grid, load_config, main
 
-from mist_torchrl.tables import markdown_table, mean_curve, mean_se
+from mist_torchrl.evaluation.tables import markdown_table, mean_curve, mean_se
 
 SMALL = ["budget.seeds=[0]", "budget.methods=[mist_wm,policy_mist,policy_observation]", "progress=false"]
 

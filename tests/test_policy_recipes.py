@@ -8,25 +8,25 @@ import sys
 import pytest
 import torch
 from conftest import ROOT
+from recipe_runner import run_forked
 
 RECIPES = ROOT / "recipes"
 
 
-def run(recipe, tmp_path, *overrides, timeout=300):
+def run(recipe, tmp_path, *overrides, timeout=300, forked=False):
     tmp_path.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
-    return subprocess.run([sys.executable, str(RECIPES / recipe), f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+    args = [f"hydra.run.dir={tmp_path / 'run'}", *overrides]
+    if forked:  # stops before compute: forked from a process that imported the recipe (tests/recipe_runner.py)
+        return run_forked(RECIPES / recipe, *args, cwd=tmp_path, env=env, timeout=timeout)
+    return subprocess.run([sys.executable, str(RECIPES / recipe), *args],
                           capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env)
 
 
 @pytest.fixture(scope="module")
-def world_model(tmp_path_factory):
-    """A debug-size MIST-WM checkpoint from mist_dreamer.py."""
-    tmp = tmp_path_factory.mktemp("wm")
-    proc = run("mist_dreamer.py", tmp, "preset=debug", "checkpoint.every=1200", f"checkpoint.dir={tmp / 'ckpt'}",
-               "logger.backend=none", "eval.probe_episodes=0")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return tmp / "ckpt"
+def world_model(debug_run):
+    """A debug-size MIST-WM checkpoint from mist_dreamer.py (the session's shared debug run, conftest.py)."""
+    return debug_run[0] / "ckpt"
 
 
 @pytest.mark.parametrize("recipe", ["mist_ppo.py", "mist_sac.py"])
@@ -62,7 +62,7 @@ def test_policy_recipe_debug_on_every_input(tmp_path, world_model, recipe):
     ("policy.input=observation adapt.model_lr=0", "adapt.model_lr=0 is out of range"),
 ])
 def test_policy_recipe_bad_input_one_line_before_compute(tmp_path, recipe, override, expected):
-    proc = run(recipe, tmp_path, *override.split(), timeout=120)
+    proc = run(recipe, tmp_path, *override.split(), timeout=120, forked=True)
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], proc.stderr

@@ -7,9 +7,8 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from mist_torchrl import keys
+from mist_torchrl import exploration, keys
 from mist_torchrl.envs import make_env
-from mist_torchrl.exploration import probing
 
 pytestmark = pytest.mark.robosuite
 
@@ -48,13 +47,13 @@ def test_interventions_set_the_variant_and_pairs_share_it():
     assert variant_indices(hidden) == [i for i, (k, _) in enumerate(PROBE_VARIANTS) if k in ("mass", "friction")]
     generator = torch.Generator().manual_seed(0)
     for _ in range(3):
-        reset = probing.paired_reset(env, hidden, generator)
+        reset = exploration.paired_reset(env, hidden, generator)
         variant = reset[keys.INTERVENTION, "probe_variant"]
         kept = reset[keys.INTERVENTION, "kept_cube"]
         assert torch.equal(variant[:2], variant[2:]) and torch.equal(kept[:2], kept[2:])
         assert variant[0] != variant[1]  # distinct values across pairs
         assert all(PROBE_VARIANTS[int(v)][0] in ("mass", "friction") for v in variant)
-        start = probing.rollout_policy(env, None, 3, reset)
+        start = exploration.rollout_policy(env, None, 3, reset)
         f = start[keys.STATE_FACTORS][:, 0]  # the reset's factors
         base_mass = _cube(f, names, int(kept[0]), "mass")[0]
         base_friction = _cube(f, names, int(kept[0]), "friction")[0]
@@ -68,7 +67,7 @@ def test_interventions_set_the_variant_and_pairs_share_it():
                 else:
                     assert math.isclose(friction, base_friction * scale, rel_tol=1e-4)
     # Rows outside the mask draw as usual; the next reset without an intervention draws again too.
-    masked = probing.paired_reset(env, hidden, generator)
+    masked = exploration.paired_reset(env, hidden, generator)
     masked[keys.INTERVENTION, "mask"] = torch.tensor([True, False, True, False])
     env.reset(intervention=masked[keys.INTERVENTION])
     sims = [a.env.env for a in env.base_env._adapters]

@@ -10,7 +10,7 @@ from torchrl.envs.utils import check_env_specs
 
 from mist_torchrl import keys
 from mist_torchrl.envs import FactoredPOMDPEnv, SpecError, load_spec
-from mist_torchrl.probes import probe_r2
+from mist_torchrl.evaluation.probes import probe_r2
 
 HIDDEN_SPEC = {
     "action_dim": 2,

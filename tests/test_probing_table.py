@@ -1,4 +1,4 @@
-"""The probing table (recipes/probing_table.py, mist_torchrl.exploration.probing) as a user runs it: debug preset."""
+"""The probing table (recipes/probing_table.py, mist_torchrl.exploration) as a user runs it: debug preset."""
 
 import json
 import math
@@ -9,20 +9,24 @@ import sys
 import pytest
 import torch
 from conftest import ROOT
+from recipe_runner import run_forked
 from torchrl.envs import TransformedEnv
 
 from mist_torchrl.envs import FactoredPOMDPEnv, load_spec
 from mist_torchrl.exploration import ExplorationData, SkillSetTransform, controllable_factors
-from mist_torchrl.replay import TRAJ_KEY
+from mist_torchrl.training.replay import TRAJ_KEY
 
 RECIPE = ROOT / "recipes" / "probing_table.py"
 METHODS = ["random", "diayn", "metra", "mist"]
 
 
-def run(tmp_path, *overrides, timeout=300):
+def run(tmp_path, *overrides, timeout=300, forked=False):
     tmp_path.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, str(RECIPE), f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+    args = [f"hydra.run.dir={tmp_path / 'run'}", *overrides]
+    if forked:  # stops before compute: forked from a process that imported the recipe (tests/recipe_runner.py)
+        return run_forked(RECIPE, *args, cwd=tmp_path, env=env, timeout=timeout)
+    return subprocess.run([sys.executable, str(RECIPE), *args],
                           capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env)
 
 
@@ -96,7 +100,7 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
     ("skills.latent_updates_per_frame=0", "skills.latent_updates_per_frame=0 is out of range"),
 ])
 def test_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
-    proc = run(tmp_path, "preset=debug", *override.split())
+    proc = run(tmp_path, "preset=debug", *override.split(), forked=True)
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], proc.stderr
@@ -152,7 +156,7 @@ def test_debug_table_writes_the_generic_exploration_baselines(tmp_path):
 def test_segments_cut_at_the_rollouts_end_and_probe_starts_uniform():
     """``segment_at="end"`` takes the last k + 1 observations of each intervention rollout; ``init="uniform"``
     probe resets set every factor on [-1, 1] (lift too, which the scaffold's own reset keeps below -0.8)."""
-    from mist_torchrl.exploration import probing
+    from mist_torchrl import exploration
 
     env = FactoredPOMDPEnv("probe_mass", num_envs=4, seed=0)
     names = env.factor_names
@@ -163,9 +167,9 @@ def test_segments_cut_at_the_rollouts_end_and_probe_starts_uniform():
     reseed()
     kwargs = {"factor_names": names, "ranges": {"lift": (-1.0, 1.0)}, "length": 6, "segment_length": 2}
     skills = torch.eye(2)[:1]
-    starts = probing.intervention_segments(env, None, lambda z: env, skills, ["lift"], **kwargs)
+    starts = exploration.intervention_segments(env, None, lambda z: env, skills, ["lift"], **kwargs)
     reseed()
-    ends = probing.intervention_segments(env, None, lambda z: env, skills, ["lift"], segment_at="end", **kwargs)
+    ends = exploration.intervention_segments(env, None, lambda z: env, skills, ["lift"], segment_at="end", **kwargs)
     reseed()
     values = torch.tensor([-0.5, 0.5, -0.5, 0.5])
     reset = env.reset_with({"lift": values})
@@ -174,9 +178,9 @@ def test_segments_cut_at_the_rollouts_end_and_probe_starts_uniform():
     assert torch.allclose(starts["segments", "anchor"][0, 0], obs[:, :3])
     assert torch.allclose(ends["segments", "anchor"][0, 0], obs[:, -3:])
     with pytest.raises(ValueError, match="segment_at"):
-        probing.intervention_segments(env, None, lambda z: env, skills, ["lift"], segment_at="middle", **kwargs)
+        exploration.intervention_segments(env, None, lambda z: env, skills, ["lift"], segment_at="middle", **kwargs)
     many = FactoredPOMDPEnv("probe_mass", num_envs=256, seed=0)
-    td = many.reset(probing.uniform_factor_reset(256, many.spec_.num_factors))
+    td = many.reset(exploration.uniform_factor_reset(256, many.spec_.num_factors))
     lift = td["state_factors"][:, names.index("lift")]
     assert lift.min() < -0.8 and lift.max() > 0.8 and (many.reset()["state_factors"][:, 1] <= -0.8).all()
 
@@ -187,19 +191,19 @@ def test_interventions_reach_the_env_under_transforms():
     intervention inside the reset tensordict; ``rollout_policy`` passes it as the reset keyword)."""
     from torchrl.envs import InitTracker
 
-    from mist_torchrl.exploration import probing
+    from mist_torchrl import exploration
 
     env = TransformedEnv(FactoredPOMDPEnv("probe_mass", num_envs=8, seed=0), InitTracker())
     names = list(env.base_env.factor_names)
     torch.manual_seed(0)
-    reset = probing.uniform_factor_reset(8, len(names))
-    roll = probing.rollout_policy(env, None, 3, reset)
+    reset = exploration.uniform_factor_reset(8, len(names))
+    roll = exploration.rollout_policy(env, None, 3, reset)
     assert torch.allclose(roll["state_factors"][:, 0], reset["intervention", "values"])
-    library = probing.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1)
+    library = exploration.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1)
     data = ExplorationData()
-    probing.intervention_segments(env, library.actor, lambda z: library.make_env(env, z), probing.prior_skills(1, 4, 0),
-                                  ["mass_a"], factor_names=names, ranges={"mass_a": (-1.0, 1.0)}, length=4,
-                                  segment_length=2, data=data)
+    exploration.intervention_segments(env, library.actor, lambda z: library.make_env(env, z),
+                                      exploration.prior_skills(1, 4, 0), ["mass_a"], factor_names=names,
+                                      ranges={"mass_a": (-1.0, 1.0)}, length=4, segment_length=2, data=data)
     mass = data.batches[0]["state_factors"][:, 0, names.index("mass_a")]
     assert torch.allclose(mass, torch.tensor([-0.75, -0.25, 0.25, 0.75]).repeat(2))
 
@@ -271,7 +275,7 @@ def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
     ("probe.envs=3", "probe.envs=3 is out of range: must divide probe.episodes=8"),
 ])
 def test_robosuite_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
-    proc = run(tmp_path, *ROBOSUITE_TINY, *override.split())
+    proc = run(tmp_path, *ROBOSUITE_TINY, *override.split(), forked=True)
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], proc.stderr
@@ -281,10 +285,11 @@ def test_robosuite_bad_override_fails_in_one_line_before_compute(tmp_path, overr
 def test_reseeded_probe_sees_the_same_episodes_whatever_ran_before():
     """The table probes every method on the same episodes: ``probe_world_model(env_seed=...)`` re-seeds the probe
     env, so the same world model scores the same R^2 after the env's stream has moved on (without it, not)."""
+    from config_checks import CONFIG_DIR
+    from dreamer_builders import build_agent, build_env
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env
 
-    from mist_torchrl.exploration import probing
+    from mist_torchrl import exploration
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=["preset=debug", "device=cpu", "env.task=probe_mass"])
@@ -292,11 +297,11 @@ def test_reseeded_probe_sees_the_same_episodes_whatever_ran_before():
     torch.manual_seed(0)
     parts = build_agent(cfg, env, torch.device("cpu"))
     kwargs = {"steps": 20, "seed": 0, "probe_steps": 20, "init": "uniform"}
-    first = probing.probe_world_model(parts, env, env_seed=11, **kwargs)
-    probing.rollout_policy(env, None, 7)  # another method's use of the env in between
-    assert probing.probe_world_model(parts, env, env_seed=11, **kwargs) == first
-    probing.rollout_policy(env, None, 7)
-    assert probing.probe_world_model(parts, env, **kwargs) != first
+    first = exploration.probe_world_model(parts, env, env_seed=11, **kwargs)
+    exploration.rollout_policy(env, None, 7)  # another method's use of the env in between
+    assert exploration.probe_world_model(parts, env, env_seed=11, **kwargs) == first
+    exploration.rollout_policy(env, None, 7)
+    assert exploration.probe_world_model(parts, env, **kwargs) != first
 
 
 def test_a_methods_row_does_not_depend_on_the_methods_before_it(debug_table, tmp_path):

@@ -9,29 +9,37 @@ import sys
 import pytest
 import torch
 from conftest import ROOT
+from recipe_runner import run_forked
 
 RECIPE = ROOT / "recipes" / "mist_dreamer.py"
 MIST_KEYS = ("kept_factors", "mask_f1", "factor_r2_masked", "mask_active_dims")
 
 
-def run_recipe(tmp_path, *overrides, timeout=300):
+def run_recipe(tmp_path, *overrides, timeout=300, forked=False):
+    """``python recipes/mist_dreamer.py`` with ``overrides`` in ``tmp_path``; ``forked=True`` (for a run that
+    stops before compute) forks it from a process that imported the recipe already (tests/recipe_runner.py)."""
     env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
     flags = [o for o in overrides if o.startswith("-") and not o.startswith("++")]  # hydra's argparse: flags first
     overrides = [o for o in overrides if o not in flags]
-    return subprocess.run(
-        [sys.executable, str(RECIPE), *flags, f"hydra.run.dir={tmp_path / 'run'}", *overrides],
-        capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env,
-    )
+    args = [*flags, f"hydra.run.dir={tmp_path / 'run'}", *overrides]
+    if forked:
+        return run_forked(RECIPE, *args, cwd=tmp_path, env=env, timeout=timeout)
+    return subprocess.run([sys.executable, str(RECIPE), *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=tmp_path, env=env)
 
 
-@pytest.mark.parametrize("backend", ["csv", "tensorboard", "wandb", "none"])
-def test_debug_smoke_writes_result(tmp_path, backend):
-    out = tmp_path / "result.json"
+@pytest.mark.parametrize("backend", ["csv", "none"])
+def test_debug_smoke_writes_result(tmp_path, backend, debug_run):
+    """The result JSON and plots of a debug run: MIST-WM with the csv logger (the shared ``debug_run``) and plain
+    DreamerV3 without a logger (its own run). The other logger backends: the next test."""
     plain = backend == "none"  # MIST-WM is the default; plain DreamerV3 is one switch away
-    proc = run_recipe(tmp_path, "preset=debug", f"eval.out={out}", f"logger.backend={backend}",
-                      *(["mist.enabled=false"] if plain else []))
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(out.read_text())
+    if plain:
+        out = tmp_path / "result.json"
+        proc = run_recipe(tmp_path, "preset=debug", f"eval.out={out}", "logger.backend=none", "mist.enabled=false")
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        result = json.loads(out.read_text())
+    else:
+        tmp_path, result, _ = debug_run
     for key in ("env", "seed", "frames", "eval_return", "random_return", "oracle_return", "wall_time_s",
                 "mist_factors", "latent_dims", *MIST_KEYS):
         assert key in result, key
@@ -39,7 +47,6 @@ def test_debug_smoke_writes_result(tmp_path, backend):
     assert result["mist_factors"] == ["agent_x", "agent_y", "goal_x", "goal_y"]
     assert all((result[k] is None) == plain for k in MIST_KEYS)
     assert (result["mist"] is None) == plain
-    assert result["task_dims"] is None  # the default latent is TorchRL's RSSM as is (mist.latent=stock)
     r2 = result["factor_r2_full"]
     assert set(r2) == {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
     assert r2 == result["r2_rows"]["full latent"] and len({round(v, 6) for v in r2.values()}) == len(r2)  # one fit each
@@ -47,6 +54,18 @@ def test_debug_smoke_writes_result(tmp_path, backend):
     assert (tmp_path / "run" / "eval_return.png").stat().st_size > 0
     if backend == "csv":
         assert list((tmp_path / "run" / "logs").rglob("loss_model_reco.csv"))
+
+
+@pytest.mark.parametrize("backend", ["tensorboard", "wandb"])
+def test_logger_backend_writes_its_logs(tmp_path, backend):
+    """The other logger backends on a shorter run (one collector batch of updates, no probes): the run finishes,
+    writes its result, and the backend's own files are there."""
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", "collector.total_frames=600", "eval.probe_episodes=0",
+                      f"eval.out={out}", f"logger.backend={backend}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["frames"] == 600 and result["updates"] > 0
     if backend == "tensorboard":
         assert list((tmp_path / "run" / "logs").rglob("events.out.tfevents*"))
     if backend == "wandb":
@@ -61,7 +80,8 @@ def test_debug_smoke_custom_spec_file(tmp_path):
         "reward_parents: [b]\nreward: {kind: target}\n"
     )
     out = tmp_path / "result.json"
-    proc = run_recipe(tmp_path, "preset=debug", f"env.spec={spec}", f"eval.out={out}", "logger.backend=none")
+    proc = run_recipe(tmp_path, "preset=debug", f"env.spec={spec}", f"eval.out={out}", "logger.backend=none",
+                      "collector.total_frames=600", "eval.probe_episodes=0")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads(out.read_text())["mist_factors"] == ["a", "b"]
 
@@ -70,22 +90,21 @@ def _state(path):
     return torch.load(path / "state.pt", weights_only=True)
 
 
-def test_resume_round_trip(tmp_path):
-    ckpts = tmp_path / "ckpt"
-    proc = run_recipe(tmp_path, "preset=debug", "checkpoint.every=600", f"checkpoint.dir={ckpts}")
-    assert proc.returncode == 0, proc.stderr[-3000:]
+def test_resume_round_trip(tmp_path, debug_run):
+    ckpts = debug_run[0] / "ckpt"  # the shared debug run: checkpoints every 400 frames
     assert (ckpts / "latest").read_text().strip() == "frames_000001200"
-    half = ckpts / "frames_000000600"
+    half = ckpts / "frames_000000800"
     saved = _state(half)
-    assert saved["counters"]["frames"] == 600 and saved["counters"]["updates"] > 0
+    assert saved["counters"]["frames"] == 800 and saved["counters"]["updates"] > 0
 
     results = []
     for i in range(2):
         out_dir = tmp_path / f"resumed{i}"
-        proc = run_recipe(tmp_path, "preset=debug", f"resume={half}", "checkpoint.every=600",
-                          f"checkpoint.dir={out_dir}", f"eval.out={out_dir}/r.json")
+        proc = run_recipe(tmp_path, "preset=debug", f"resume={half}", "checkpoint.every=400",
+                          f"checkpoint.dir={out_dir}", f"eval.out={out_dir}/r.json", "eval.probe_episodes=0",
+                          "logger.backend=none")
         assert proc.returncode == 0, proc.stderr[-3000:]
-        assert "resumed from" in proc.stdout and "at 600 frames" in proc.stdout
+        assert "resumed from" in proc.stdout and "at 800 frames" in proc.stdout
         result = json.loads((out_dir / "r.json").read_text())
         assert result["frames"] == 1200
         final = _state(out_dir / "frames_000001200")
@@ -101,7 +120,7 @@ def test_resume_round_trip(tmp_path):
         assert torch.equal(value, results[1]["loss"][key]), key
 
 
-def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
+def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path, debug_run):
     """SIGKILL at a random moment after the first checkpoint, then resume: ``latest`` names a complete
     checkpoint, the run finishes, only the ``checkpoint.keep`` newest checkpoints are left, and the resumed
     run repeats the unbroken run exactly (tolerance: none, on CPU): the same loss after every collector batch,
@@ -111,11 +130,11 @@ def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
     import signal
     import time
 
-    common = ("preset=debug", "collector.total_frames=1600", "checkpoint.every=400", "checkpoint.keep=2",
+    # The unbroken run is the shared debug run: the same training settings (conftest.DEBUG_RUN); its logger,
+    # its end-of-run probes and keeping every checkpoint do not change what it trains.
+    common = ("preset=debug", "checkpoint.every=400", "checkpoint.keep=2",
               "eval.probe_episodes=0", "eval.every=400", "logger.backend=none", "logger.progress=false")
-    unbroken = tmp_path / "unbroken"
-    proc = run_recipe(tmp_path, *common, f"checkpoint.dir={unbroken}", f"eval.out={unbroken}.json", timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    unbroken = debug_run[0] / "ckpt"
 
     killed = tmp_path / "killed"
     env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
@@ -134,28 +153,28 @@ def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
     resumed = run_recipe(tmp_path, *common, f"checkpoint.dir={killed}", f"resume={killed}",
                          f"eval.out={killed}.json", timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    final = _state(killed / "frames_000001600")
-    assert final["counters"]["frames"] == 1600
-    assert sorted(p.name for p in killed.iterdir() if p.name.startswith("frames_")) == ["frames_000001200",
-                                                                                        "frames_000001600"]
-    want, got = (json.loads(p.read_text()) for p in (unbroken.with_suffix(".json"), killed.with_suffix(".json")))
-    assert got["loss_curve"]["frames"] == list(range(400, 1601, 200))  # every batch from the first update on
+    final = _state(killed / "frames_000001200")
+    assert final["counters"]["frames"] == 1200
+    assert sorted(p.name for p in killed.iterdir() if p.name.startswith("frames_")) == ["frames_000000800",
+                                                                                        "frames_000001200"]
+    want, got = debug_run[1], json.loads(killed.with_suffix(".json").read_text())
+    assert got["loss_curve"]["frames"] == list(range(400, 1201, 200))  # every batch from the first update on
     assert got["loss_curve"] == want["loss_curve"]
     assert got["eval_curve"] == want["eval_curve"]
-    expected = _state(unbroken / "frames_000001600")
+    expected = _state(unbroken / "frames_000001200")
     assert final["counters"]["updates"] == expected["counters"]["updates"]
     for key, value in expected["loss"].items():
         assert torch.equal(value, final["loss"][key]), key
 
+    from dreamer_builders import build_replay_buffer
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from mist_dreamer_utils import build_replay_buffer
 
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         rb = build_replay_buffer(compose("config", overrides=["preset=debug"]))
     GlobalHydra.instance().clear()
-    rb.loads(killed / "frames_000001600" / "replay")
+    rb.loads(killed / "frames_000001200" / "replay")
     rows = rb.storage.get(slice(None))  # [time, env]
     ids, init = rows["collector", "traj_ids"], rows["is_init"].squeeze(-1)
     # Every episode start (is_init) opens a new trajectory id in its env row, and only there, across the resume.
@@ -163,14 +182,12 @@ def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path):
     assert torch.equal(changed, init), (changed != init).nonzero()[:5]
 
 
-def test_resume_loads_exact_weights(tmp_path):
+def test_resume_loads_exact_weights(tmp_path, debug_run):
     """Resuming with no frames left loads and re-saves the checkpoint unchanged."""
-    ckpts = tmp_path / "ckpt"
-    assert run_recipe(tmp_path, "preset=debug", "checkpoint.every=1200", f"checkpoint.dir={ckpts}",
-                      "logger.backend=none").returncode == 0
+    ckpts = debug_run[0] / "ckpt"  # the shared debug run, finished at 1200 frames
     again = tmp_path / "again"
     proc = run_recipe(tmp_path, "preset=debug", f"resume={ckpts}", "checkpoint.every=1200",
-                      f"checkpoint.dir={again}", "logger.backend=none")
+                      f"checkpoint.dir={again}", "logger.backend=none", "eval.probe_episodes=0")
     assert proc.returncode == 0, proc.stderr[-3000:]
     a, b = _state(ckpts / "frames_000001200"), _state(again / "frames_000001200")
     assert all(torch.equal(a["loss"][k], b["loss"][k]) for k in a["loss"])
@@ -186,10 +203,6 @@ def test_resume_loads_exact_weights(tmp_path):
         ("mist.sufficiency_horizon=0", "mist.sufficiency_horizon=0"),
         ("mist.schedule_end=0.05", "mist.schedule_end=0.05 is out of range: it must be above mist.schedule_start=0.1"),
         ("mist.gate=block", "needs networks.independent_blocks=true"),
-        ("mist.latent=dense", "mist.latent='dense' is out of range: valid choices: split, stock"),
-        ("mist.latent=split mist.task_fraction=1.0", "mist.task_fraction=1.0"),
-        ("mist.latent=split networks.independent_blocks=true", "set mist.latent=stock to use independent blocks"),
-        ("mist.reads=task", "mist.reads=task needs a task part"),
         ("mist.descriptor=task", "mist.descriptor=task needs an encoded instruction"),
         ("optim.lrr=0.1", "unknown config key 'optim.lrr'; valid keys at 'optim': agc, compile, foreach, lr"),
         ("colector.total_frames=10", "unknown config key 'colector.total_frames'"),
@@ -216,14 +229,10 @@ def test_resume_loads_exact_weights(tmp_path):
         ("-m seed=0,x", "seed='x' is out of range"),
         ("-m mist.gate=paper,nope", "mist.gate='nope' is out of range"),
         ("-m env=factored,atari", "valid choices for env"),
-        ("mist.projected=true mist.cover=state", "mist.projected=true mixes every latent coordinate"),
-        ("mist.units=true mist.projected=true", "two different maps under the mask: choose one"),
-        ("mist.units=true mist.cover=belief", "mist.units=true maps every latent coordinate to the units"),
-        ("mist.units_horizon=0", "mist.units_horizon=0 is out of range: must be an integer >= 1"),
     ],
 )
 def test_bad_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, *override.split(), timeout=60)
+    proc = run_recipe(tmp_path, *override.split(), timeout=60, forked=True)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -234,7 +243,7 @@ def test_bad_input_one_line_before_compute(tmp_path, override, expected):
 def test_multirun_sweep_gives_one_folder_per_run(tmp_path):
     """``-m seed=0,1`` (hydra's multirun) runs both seeds, each in its own folder, with its own result."""
     sweep = tmp_path / "sweep"
-    proc = run_recipe(tmp_path, "-m", "seed=0,1", "preset=debug", "collector.total_frames=800",
+    proc = run_recipe(tmp_path, "-m", "seed=0,1", "preset=debug", "collector.total_frames=600",
                       "eval.probe_episodes=0", "logger.backend=none", f"hydra.sweep.dir={sweep}", timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     folders = sorted(p.name for p in sweep.iterdir() if p.is_dir() and (p / "eval_return.png").exists())
@@ -246,15 +255,15 @@ def test_sequences_longer_than_a_collector_batch(tmp_path):
     """DreamerV3's usual seq_len=64 with 50 steps per env per collector batch: sequences span batches."""
     out = tmp_path / "result.json"
     proc = run_recipe(tmp_path, "preset=debug", "replay_buffer.seq_len=64", "replay_buffer.batch_size=2",
-                      "eval.probe_episodes=0", "logger.backend=none", f"eval.out={out}")
+                      "collector.total_frames=600", "eval.probe_episodes=0", "logger.backend=none", f"eval.out={out}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads(out.read_text())["updates"] > 0
 
 
 def test_replay_rows_are_env_trajectories_across_batches():
+    from dreamer_builders import build_replay_buffer
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from mist_dreamer_utils import build_replay_buffer
     from tensordict import TensorDict
 
     GlobalHydra.instance().clear()
@@ -321,10 +330,11 @@ def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches(mode):
     (before inplace_buffers=False, the encoder's and the posterior's MLP biases shared one gradient buffer and the
     posterior's gradients were off by 100-250%)."""
     import torch._inductor.config as inductor_config
+    from config_checks import CONFIG_DIR
+    from dreamer_builders import build_agent, build_env, build_optimizer
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, build_agent, build_env, build_optimizer, compile_regions
 
-    from mist_torchrl.training import CheckedOptimizationStepper, compile_workarounds
+    from mist_torchrl.training import CheckedOptimizationStepper, compile_regions, compile_workarounds
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=["preset=debug", "device=cpu"])
@@ -426,11 +436,8 @@ def test_default_run_beats_random(tmp_path):
     assert result["normalized_return"] > 0.5, result
 
 
-def test_mist_debug_fills_structure_keys_and_plots(tmp_path):
-    out = tmp_path / "result.json"
-    proc = run_recipe(tmp_path, "preset=debug", "mist.enabled=true", f"eval.out={out}", "logger.backend=none")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(out.read_text())
+def test_mist_debug_fills_structure_keys_and_plots(debug_run):
+    tmp_path, result, stdout = debug_run  # mist.enabled=true: the default
     names = {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
     assert set(result["factor_r2_masked"]) == names and set(result["factor_r2_full"]) == names
     # The report agrees with itself: kept = masked R^2 >= 0.5, F1 of kept against the true set, and with
@@ -446,28 +453,19 @@ def test_mist_debug_fills_structure_keys_and_plots(tmp_path):
     else:
         assert masked != full
     assert result["mist"]["enabled"] is True
-    assert "mask F1" in proc.stdout
+    assert "mask F1" in stdout
     for plot in ("r2_matrix.png", "active_gates.png", "eval_return.png"):
         assert (tmp_path / "run" / plot).stat().st_size > 0
 
 
 def test_independent_blocks_with_block_gate_and_multi_step_sufficiency(tmp_path):
     out = tmp_path / "result.json"
-    proc = run_recipe(tmp_path, "preset=debug", "mist.latent=stock", "networks.independent_blocks=true",
-                      "mist.gate=block", "mist.sufficiency_horizon=3", f"eval.out={out}", "logger.backend=none")
+    proc = run_recipe(tmp_path, "preset=debug", "networks.independent_blocks=true",
+                      "mist.gate=block", "mist.sufficiency_horizon=3", f"eval.out={out}", "logger.backend=none",
+                      "collector.total_frames=600")
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out.read_text())
     assert result["independent_blocks"] is True and result["mist"]["gate"] == "block"
     assert {f"block {b}" for b in range(4)} <= set(result["r2_rows"])  # debug preset: 4 blocks
     assert result["mask_active_dims"] % (result["latent_dims"] // 4) == 0  # whole blocks open or closed
 
-
-def test_split_latent_debug_run_reports_the_parts(tmp_path):
-    out = tmp_path / "result.json"
-    proc = run_recipe(tmp_path, "preset=debug", "mist.latent=split", "mist.reads=task", f"eval.out={out}",
-                      "logger.backend=none")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads(out.read_text())
-    assert result["task_dims"] == [8, 8]  # debug preset: 4 blocks, half of them the task part
-    assert {"task part", "rest part"} <= set(result["r2_rows"])
-    assert result["mask_active_dims"] <= 16  # reads=task: the rest part is closed

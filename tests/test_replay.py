@@ -13,7 +13,7 @@ from torchrl.envs import StepCounter
 
 from mist_torchrl import keys
 from mist_torchrl.envs import make_env
-from mist_torchrl.replay import SharedFrames, sequence_replay_buffer
+from mist_torchrl.training.replay import SharedFrames, sequence_replay_buffer
 
 STORED = [keys.PIXELS, ("next", keys.PIXELS), keys.ACTION, keys.IS_INIT, ("next", keys.REWARD), ("next", "done"),
           ("next", "terminated"), ("next", keys.STATE_FACTORS), ("collector", "traj_ids")]
@@ -137,8 +137,9 @@ def test_recipe_pixel_run_is_unchanged_and_writes_memmap_files_in_its_folder(tmp
 
 @pytest.mark.parametrize("key", ["replay_buffer.memmap", "replay_buffer.pixels_once"])
 def test_bad_switch_named_before_compute(key):
+    from config_checks import CONFIG_DIR, ConfigError
+    from dreamer_config import validate_config
     from hydra import compose, initialize_config_dir
-    from mist_dreamer_utils import CONFIG_DIR, ConfigError, validate_config
 
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose("config", overrides=[f"{key}=maybe"])

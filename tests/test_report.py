@@ -1,8 +1,8 @@
-"""The end-of-run structure report: its R^2 table (``mist_torchrl.report.r2_table``) and matrix plot."""
+"""The end-of-run structure report: its R^2 table (``mist_torchrl.evaluation.report.r2_table``) and matrix plot."""
 
 import math
 
-from mist_torchrl.report import r2_table
+from mist_torchrl.evaluation.report import r2_table
 
 
 def test_a_factor_constant_on_the_held_out_steps_prints_as_const_and_is_explained():
@@ -30,7 +30,7 @@ def test_the_r2_matrix_marks_a_constant_factor_const_instead_of_nan(tmp_path, mo
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from mist_torchrl.report import plot_r2_matrix
+    from mist_torchrl.evaluation.report import plot_r2_matrix
 
     figures = []
     monkeypatch.setattr(plt.Figure, "savefig", lambda self, *a, **k: figures.append(self))

@@ -35,7 +35,8 @@ def _mask_reaches_workers(*overrides):
     """Collect with the learner's mask open, close every gate on the learner only, and collect again: the
     workers' policies (or the one collector's, with workers=1) must write an all-zero masked latent from the next
     batch on."""
-    from mist_dreamer_utils import build_agent, build_collector, build_env, distributed_collection, validate_config
+    from dreamer_builders import build_agent, build_collector, build_env, distributed_collection
+    from dreamer_config import validate_config
 
     cfg = _cfg("collector.init_random_frames=0", *overrides)
     validate_config(cfg)
@@ -94,7 +95,7 @@ def test_debug_run_with_two_workers_trains_and_writes_its_result(tmp_path):
     ],
 )
 def test_bad_collector_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, "preset=debug", *override.split(), timeout=60)
+    proc = run_recipe(tmp_path, "preset=debug", *override.split(), timeout=60, forked=True)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -117,7 +118,7 @@ def test_ray_missing_is_one_line_naming_the_extra(tmp_path, monkeypatch):
 
 
 def test_ray_batches_are_env_rows_with_unique_trajectories():
-    from mist_dreamer_utils import merge_worker_rows
+    from mist_torchrl.training import merge_worker_rows
 
     traj = torch.tensor([[[0, 0, 1], [1, 1, 1]], [[0, 0, 0], [1, 2, 2]]])  # [workers, envs, time], ids per worker
     data = TensorDict({("collector", "traj_ids"): traj, "t": torch.arange(3).expand(2, 2, 3)}, [2, 2, 3])
@@ -160,9 +161,9 @@ def test_submitit_slurm_launcher_dry_run():
     """``hydra/launcher=slurm`` (recipes/config/hydra/launcher/slurm.yaml) composes to hydra's submitit SLURM
     launcher with the recipe's sizes; nothing is submitted. The recipe's override check lets it through."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason=SCALE)
+    from config_checks import check_overrides
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from mist_dreamer_utils import check_overrides
 
     argv = ["hydra/launcher=slurm", "hydra.launcher.partition=gpu", "hydra.launcher.timeout_min=600", "seed=3"]
     (checked,) = check_overrides(argv)

@@ -1,5 +1,5 @@
 """Segment separability as the exploration policy's reward: SeparabilityRewardTransform, the skill library's
-separability rounds (mist_torchrl.exploration.probing.separability_library_phase)."""
+separability rounds (mist_torchrl.exploration.phase.separability_library_phase)."""
 
 import math
 
@@ -8,13 +8,13 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import InitTracker, TransformedEnv
 
+from mist_torchrl import exploration
 from mist_torchrl.envs import FactoredPOMDPEnv
 from mist_torchrl.exploration import (
     SEPARABILITY_REWARD,
     SegmentEncoder,
     SegmentSeparabilityLoss,
     SeparabilityRewardTransform,
-    probing,
 )
 
 
@@ -78,8 +78,8 @@ def test_a_policy_that_reveals_the_factor_earns_more_than_one_that_does_not():
     SETS = 12
 
     def rollouts(lift):
-        reset = probing.paired_intervention_reset(8, names, ["mass_a", "mass_b"], ranges, generator)
-        return probing.rollout_policy(env, _lift_policy(lift), 96, reset)  # lifted from about step 45
+        reset = exploration.paired_intervention_reset(8, names, ["mass_a", "mass_b"], ranges, generator)
+        return exploration.rollout_policy(env, _lift_policy(lift), 96, reset)  # lifted from about step 45
 
     encoder = SegmentEncoder(32, k + 1, 32, hidden=64)
     transform, loss = SeparabilityRewardTransform(encoder, k), SegmentSeparabilityLoss(encoder)
@@ -100,14 +100,14 @@ def test_a_policy_that_reveals_the_factor_earns_more_than_one_that_does_not():
 
 def test_paired_reset_and_library_relabel():
     names = ["a", "b", "c"]
-    reset = probing.paired_intervention_reset(6, names, ["b"], {"b": (-0.5, 0.5)}, torch.Generator().manual_seed(1))
+    reset = exploration.paired_intervention_reset(6, names, ["b"], {"b": (-0.5, 0.5)}, torch.Generator().manual_seed(1))
     values, mask = reset["intervention", "values"], reset["intervention", "mask"]
     assert torch.equal(values[:3, 1], values[3:, 1]) and values[:3, 1].unique().numel() == 3
     assert (values[:, 1].abs() <= 0.5).all() and mask[:, 1].all() and not mask[:, [0, 2]].any()
     env = FactoredPOMDPEnv("probe_mass", num_envs=4)
-    library = probing.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1,
-                                   separability_weight=2.5)
-    off = probing.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1)
+    library = exploration.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1,
+                                       separability_weight=2.5)
+    off = exploration.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1)
     off.network.load_state_dict(library.network.state_dict())
     batch = TensorDict({"observation": torch.randn(5, 32), ("next", "observation"): torch.randn(5, 32),
                         "skill": torch.nn.functional.normalize(torch.randn(5, 4), dim=-1),
@@ -116,7 +116,7 @@ def test_paired_reset_and_library_relabel():
     plain = off.relabel(batch.clone())["next", "intrinsic_reward"]
     assert torch.allclose(with_sep, plain + 2.5 * batch["next", SEPARABILITY_REWARD])
     with pytest.raises(ValueError, match="separability_weight"):
-        probing.SkillLibrary("metra", 32, env.action_spec, separability_weight=-1.0)
+        exploration.SkillLibrary("metra", 32, env.action_spec, separability_weight=-1.0)
     with pytest.raises(RuntimeError, match="separability_weight > 0"):
         off.train_separability(batch)
 
@@ -145,18 +145,18 @@ def test_the_derived_window_shows_probe_masses_to_a_lifting_skill():
     steps only; the 48-step rollouts the rounds used before never reveal a mass."""
     base = FactoredPOMDPEnv("probe_mass", num_envs=8, seed=0)
     env = TransformedEnv(base, InitTracker())
-    h = probing.reveal_horizon(base, ["mass_a", "mass_b"])
-    assert probing.reveal_horizon(base, ["agent_x", "lift"]) == 0  # observed factors show from the start
-    lengths = probing.separability_lengths(h, episode_length=200, segment_length=8)
+    h = exploration.reveal_horizon(base, ["mass_a", "mass_b"])
+    assert exploration.reveal_horizon(base, ["agent_x", "lift"]) == 0  # observed factors show from the start
+    lengths = exploration.separability_lengths(h, episode_length=200, segment_length=8)
     assert lengths["rollout_length"] == min(200, 2 * h + 8) and lengths["segment_window"] % 8 == 0
     assert lengths["rollout_length"] - lengths["segment_window"] >= h
     names = list(base.factor_names)
-    reset = probing.paired_intervention_reset(8, names, ["mass_a", "mass_b", "agent_x"],
-                                              {"mass_a": (-1, 1), "mass_b": (-1, 1), "agent_x": (0.0, 0.0)},
-                                              torch.Generator().manual_seed(0))
+    reset = exploration.paired_intervention_reset(8, names, ["mass_a", "mass_b", "agent_x"],
+                                                  {"mass_a": (-1, 1), "mass_b": (-1, 1), "agent_x": (0.0, 0.0)},
+                                                  torch.Generator().manual_seed(0))
     reset["intervention", "values"][:, names.index("lift")] = -0.95  # the middle of lift's init range
     reset["intervention", "mask"][:, names.index("lift")] = True
-    roll = probing.rollout_policy(env, _lift_policy(True), lengths["rollout_length"], reset)
+    roll = exploration.rollout_policy(env, _lift_policy(True), lengths["rollout_length"], reset)
     shown = base.revealed(roll["next", "state_factors"], roll["action"])[..., names.index("mass_a")]  # [8, T]
     first = shown.float().argmax(1) + 1  # the step after which each row first shows mass_a (dynamics noise: spread)
     assert shown.any(1).all() and (first >= 0.7 * h).all() and (first <= 1.2 * h).all(), (first, h)
@@ -169,30 +169,31 @@ def test_paired_segments_and_scoring_with_the_librarys_encoder():
     scoring with the library's encoder fine-tunes that very encoder; without separability it is refused."""
     torch.manual_seed(0)
     env = TransformedEnv(FactoredPOMDPEnv("probe_mass", num_envs=4, seed=0), InitTracker())
-    library = probing.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1,
-                                   separability_weight=1.0, segment_length=3, segment_window=6, encoder_dim=8,
-                                   encoder_hidden=16)
+    library = exploration.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1,
+                                       separability_weight=1.0, segment_length=3, segment_window=6, encoder_dim=8,
+                                       encoder_hidden=16)
     names = list(env.base_env.factor_names)
-    data = probing.ExplorationData()
-    skills = probing.prior_skills(2, 4, 0)
-    seg = probing.paired_segments(env, library.actor, lambda z: library.make_env(env, z), skills, ["mass_a", "mass_b"],
-                                  factor_names=names, ranges={"mass_a": (-1, 1), "mass_b": (-1, 1)}, length=10,
-                                  transform=library.separability_reward, generator=torch.Generator().manual_seed(0),
-                                  data=data)
+    data = exploration.ExplorationData()
+    skills = exploration.prior_skills(2, 4, 0)
+    seg = exploration.paired_segments(env, library.actor, lambda z: library.make_env(env, z), skills,
+                                      ["mass_a", "mass_b"], factor_names=names,
+                                      ranges={"mass_a": (-1, 1), "mass_b": (-1, 1)}, length=10,
+                                      transform=library.separability_reward, generator=torch.Generator().manual_seed(0),
+                                      data=data)
     assert seg.batch_size == (2, 2, 4) and seg["segments", "anchor"].shape[-2:] == (4, 32)
     assert data.frames == 2 * 4 * 10 and len(data.batches) == 2
     first = data.batches[0]["next", "state_factors"][:, 0]
     assert torch.equal(first[:2, 2:4], first[2:, 2:4]) and not torch.equal(first[0, 2:4], first[1, 2:4])
     before = [p.detach().clone() for p in library.encoder.parameters()]
-    scores, _ = probing.score_skills(seg, updates=3, encoder=library.encoder, optimizer=library.encoder_optimizer)
+    scores, _ = exploration.score_skills(seg, updates=3, encoder=library.encoder, optimizer=library.encoder_optimizer)
     assert scores.shape == (2,) and torch.isfinite(scores).all()
     assert any(not torch.equal(a, b) for a, b in zip(before, library.encoder.parameters()))
-    off = probing.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1)
+    off = exploration.SkillLibrary("metra", 32, env.action_spec, skill_dim=4, num_cells=16, depth=1)
     with pytest.raises(ValueError, match="scoring_encoder='library' needs"):
-        probing.mist_probing(off, env, 0, data=data, candidates=2, factors=["mass_a"], rollout_length=10,
-                             segment_length=3, frames_per_batch=40, scoring="joint", scoring_encoder="library")
-    assert probing.scoring_frames("joint", candidates=3, factors=2, num_envs=8, rollout_length=92) == 3 * 8 * 92
-    assert probing.scoring_frames("per_factor", candidates=3, factors=2, num_envs=8, rollout_length=48) == 2304
+        exploration.mist_probing(off, env, 0, data=data, candidates=2, factors=["mass_a"], rollout_length=10,
+                                 segment_length=3, frames_per_batch=40, scoring="joint", scoring_encoder="library")
+    assert exploration.scoring_frames("joint", candidates=3, factors=2, num_envs=8, rollout_length=92) == 3 * 8 * 92
+    assert exploration.scoring_frames("per_factor", candidates=3, factors=2, num_envs=8, rollout_length=48) == 2304
 
 
 
@@ -219,8 +220,8 @@ def test_heldout_scoring_sees_through_memorised_segments():
     g = torch.Generator().manual_seed(0)
     segments = torch.stack([_pair_sets(True, generator=g), _pair_sets(False, generator=g)])  # [C=2, 2, W, 2V]
     floor = math.log(4)
-    in_sample, stats_in = probing.score_skills(segments[:, 0], updates=300, hidden=64, split="in_sample")
-    heldout, stats_out = probing.score_skills(segments, updates=300, hidden=64, split="heldout")
+    in_sample, stats_in = exploration.score_skills(segments[:, 0], updates=300, hidden=64, split="in_sample")
+    heldout, stats_out = exploration.score_skills(segments, updates=300, hidden=64, split="heldout")
     assert stats_in["infonce_identical"] == stats_out["infonce_identical"] == pytest.approx(floor)
     assert in_sample[1] < in_sample[0] + 0.05 < 0.5 * floor  # memorised: no worse in-sample
     assert heldout[0] < 0.5 * floor and heldout[1] > 0.9 * floor  # held out: the code is no better than chance
@@ -230,17 +231,17 @@ def test_heldout_scoring_checks_its_input_and_leaves_the_given_encoder_alone():
     g = torch.Generator().manual_seed(1)
     segments = torch.stack([_pair_sets(True, generator=g)])
     with pytest.raises(ValueError, match=r"split='heldout' takes segments \[C, 2"):
-        probing.score_skills(segments[:, 0], updates=1, split="heldout")
+        exploration.score_skills(segments[:, 0], updates=1, split="heldout")
     with pytest.raises(ValueError, match="split"):
-        probing.score_skills(segments, updates=1, split="crossfit")
+        exploration.score_skills(segments, updates=1, split="crossfit")
     encoder = SegmentEncoder(6, 5, 32, hidden=64)
     before = [p.detach().clone() for p in encoder.parameters()]
-    scores, _ = probing.score_skills(segments, updates=3, encoder=encoder, split="heldout")
+    scores, _ = exploration.score_skills(segments, updates=3, encoder=encoder, split="heldout")
     assert scores.shape == (1,) and all(torch.equal(a, b) for a, b in zip(before, encoder.parameters()))
 
 
 def test_scoring_split_auto_is_heldout_where_it_can_run():
-    resolve = probing.resolve_scoring_split
+    resolve = exploration.resolve_scoring_split
     assert resolve("auto", scoring="joint", num_envs=8) == "heldout"
     assert resolve("auto", scoring="joint", num_envs=16) == "heldout"
     for scoring, n in (("joint", 4), ("joint", 6), ("joint", 10), ("per_factor", 8)):

@@ -6,9 +6,9 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.modules import DreamerV3MLP, RSSMPosteriorV3, RSSMPriorV3, RSSMRolloutV3, SymExpTwoHot
 from torchrl.objectives import DreamerV3ModelLoss
 
-from mist_torchrl.replay import replay_keys
 from mist_torchrl.envs import make_env
 from mist_torchrl.structure import MaskedFeatures, MistStructure, MistStructureLoss, cosine_schedule
+from mist_torchrl.training.replay import replay_keys
 from mist_torchrl.world_model import make_dreamer_v3
 
 
@@ -188,7 +188,7 @@ def test_ablation_switches():
         MistStructureLoss(structure, lambda_sufficiency=-1.0)
     with pytest.raises(ValueError, match="schedule_end must be in"):
         MistStructureLoss(structure, schedule_start=0.5, schedule_end=0.5)
-    with pytest.raises(ValueError, match="cover must be one of"):
+    with pytest.raises(ValueError, match=r"cover='z' is out of range: valid choices: both, belief, state"):
         MistStructure(state_dim=3, belief_dim=3, action_dim=1, cover="z")
 
 
@@ -214,7 +214,7 @@ def test_policy_and_value_read_only_masked_latent_and_never_train_the_mask():
     assert structure.mask.b_gate.grad is None
 
 
-def test_imagination_reward_is_read_only_for_the_actor():
+def test_imagined_rewards_come_from_the_world_model_head_and_never_train_the_structure():
     env = make_env("factored", task="default", num_envs=1)
     structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16)
     with torch.no_grad():
@@ -222,11 +222,14 @@ def test_imagination_reward_is_read_only_for_the_actor():
             p.normal_(0, 0.1)
     parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, hidden_dim=16,
                             rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
-                            imagination_horizon=3, structure_loss=MistStructureLoss(structure),
-                            imagination_reward="masked")
+                            imagination_horizon=3, structure_loss=MistStructureLoss(structure))
+    reward_net = parts.world_model[4].module  # the world model's own reward head
+    imagined = list(parts.imagination_env.modules())
+    assert any(m is reward_net for m in imagined)
+    assert not any(m is structure.reward_head for m in imagined)
     actor_terms, _ = parts.loss.actor_loss(TensorDict({"state": torch.randn(4, 16), "belief": torch.randn(4, 16)}, [4]))
     actor_terms["loss_actor"].backward()
-    assert all(p.grad is None for p in structure.reward_head.parameters())
+    assert all(p.grad is None for p in structure.parameters())  # neither the masked reward head nor the mask
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in parts.actor.parameters())
 
 
@@ -238,7 +241,7 @@ def test_frozen_mask_is_reused_only_for_the_same_unchanged_latent():
     z, h = torch.randn(4, 3, requires_grad=True), torch.randn(4, 3)
     first, _ = structure.masked(z, h, frozen=True)
     again, _ = structure.masked(z, h, frozen=True)
-    assert again is first  # imagination: the reward at t and the actor at t + 1 share one mask pass
+    assert again is first  # two frozen readers of one latent share one mask pass
     (first.sum() + 2 * again.sum()).backward()
     masked, gate = structure.mask(torch.cat([z, h], -1))
     assert torch.equal(first, masked)  # frozen calls give the trained mask's values
@@ -250,21 +253,6 @@ def test_frozen_mask_is_reused_only_for_the_same_unchanged_latent():
     assert not torch.equal(structure.masked(z, h, frozen=True)[0], first)
     assert structure.masked(z.detach().clone(), h, frozen=True)[0] is not first  # another tensor
     copy.deepcopy(structure)  # the cached graph is never copied
-
-
-@pytest.mark.parametrize("source", ["masked", "world_model"])
-def test_imagination_reward_source(source):
-    from mist_torchrl.structure.networks import MaskedReward
-
-    env = make_env("factored", task="default", num_envs=1)
-    structure = MistStructure(state_dim=16, belief_dim=16, action_dim=2, hidden_dim=16)
-    parts = make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, hidden_dim=16,
-                            rnn_hidden_dim=16, num_categoricals=4, num_classes=4, obs_embed_dim=16, num_blocks=4,
-                            structure_loss=MistStructureLoss(structure), imagination_reward=source)
-    uses_masked = any(isinstance(m, MaskedReward) for m in parts.imagination_env.modules())
-    assert uses_masked == (source == "masked")
-    with pytest.raises(ValueError, match="imagination_reward"):
-        make_dreamer_v3(obs_key="observation", obs_shape=(32,), action_spec=env.action_spec, imagination_reward="x")
 
 
 def test_task_descriptor_reaches_mine_and_the_replay_keys():

@@ -4,8 +4,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from mist_torchrl.probes import probe_r2
-from mist_torchrl.structure.mask import MASK_GATE, GatedMask, cover_mask
+from mist_torchrl.evaluation.probes import probe_r2
+from mist_torchrl.structure.mask import MASK_GATE, GatedMask
 from mist_torchrl.structure.mine import MINE, gaussian_mi
 from mist_torchrl.structure.networks import MaskedFeaturesModule, MistStructure
 
@@ -216,5 +216,5 @@ def test_coordinate_gate_ignores_the_input():
         mask.b_gate.copy_(torch.tensor([0.5, -0.5, 0.5]))
     _, gate = mask(torch.tensor([[0.0, 5.0, -3.0], [9.0, 0.1, 0.0]]))
     assert gate.tolist() == [[1.0, 0.0, 1.0], [1.0, 0.0, 1.0]]
-    with pytest.raises(ValueError, match="gate must be"):
+    with pytest.raises(ValueError, match=r"gate='soft' is out of range: valid choices: paper, coordinate, block"):
         GatedMask(3, gate="soft")

@@ -83,7 +83,7 @@ def test_parallel_env_workers_do_not_outlive_a_run(tmp_path, monkeypatch):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from mist_torchrl.training import NonFiniteLossError
+    from mist_torchrl.training import CheckedOptimizationStepper, NonFiniteLossError
 
     overrides = ["env=dmc", "env.task=cartpole-swingup", "env.parallel=true", *SHORT, "collector.total_frames=600",
                  "eval.probe_episodes=2", "eval.every=0", "collector.init_random_frames=200"]
@@ -98,7 +98,7 @@ def test_parallel_env_workers_do_not_outlive_a_run(tmp_path, monkeypatch):
     def fail(self, trainer, batch):
         raise NonFiniteLossError("injected")
 
-    monkeypatch.setattr(mist_dreamer.CheckedOptimizationStepper, "step", fail)
+    monkeypatch.setattr(CheckedOptimizationStepper, "step", fail)  # the learner's step (training/learner.py)
     with pytest.raises(NonFiniteLossError) as failed:
         mist_dreamer.train(cfg, run_dir=tmp_path / "failed")
     assert failed.traceback  # the frames are still referenced here
@@ -146,7 +146,7 @@ def test_debug_run_per_suite_pixels(tmp_path, suite, task):
     pytest.param(("env.distractors.mode=blend",), "valid choices: append, mix"),
 ])
 def test_suite_bad_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, *override, timeout=120)
+    proc = run_recipe(tmp_path, *override, timeout=120, forked=True)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr

@@ -256,7 +256,8 @@ def test_parallel_workers_same_layout():
 @pytest.mark.robosuite
 def test_robosuite_accepts_its_own_task_names():
     """``env.task=PickPlaceCan`` (robosuite's name) builds the same task as ``pickplace``, in any case."""
-    from mist_dreamer_utils import ConfigError, validate_config
+    from config_checks import ConfigError
+    from dreamer_config import validate_config
 
     from mist_torchrl.envs import canonical_task
 
@@ -284,7 +285,7 @@ def test_robosuite_accepts_its_own_task_names():
 
 @pytest.mark.dmc
 def test_rng_state_of_a_simulator_env_reseeds_instead_of_reading_a_generator():
-    from mist_torchrl.checkpoint import rng_state, set_rng_state
+    from mist_torchrl.training.checkpoint import rng_state, set_rng_state
 
     env = make_env("dmc", task="cartpole-swingup", num_envs=2, seed=0)
     env.rollout(3)

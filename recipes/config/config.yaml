@@ -13,34 +13,11 @@ resume: null            # path of a checkpoint (or of a checkpoint folder: its l
 mist:
   enabled: true         # MIST-WM: the structured world model (mask, sufficiency, minimality); false = plain DreamerV3
   mask: true            # false: "w/o mask" ablation (gate fixed open, policy sees the full latent)
-  latent: stock         # split: a task part (first task_fraction of the blocks: its dynamics read only itself and
-                        # the action; the world model's reward and continuation heads read only it) and a rest
-                        # that reads everything; stock: TorchRL's RSSM as is (the paper's path)
-  task_fraction: 0.5    # share of networks.num_blocks in the task part (mist.latent=split)
-  decoder_task_grad: true   # split: true = reconstruction trains the task part too; false = the decoder reads it
-                        # detached (only reward, continuation and its own dynamics shape it)
-  reads: latent         # what the MIST states (actor, value, masked reward) may read: latent (the mask over the whole
-                        # latent) | task (the mask over the task part of a split latent; the rest is closed)
-  world_model_heads: task  # split: the world model's reward / continuation heads read the task part (task) or the
-                        # whole latent (latent; an auxiliary reward head on the task part then trains it)
-  task_kl: 0.5          # split: weight of the task part's information bottleneck (extra KL, no free nats, first
-                        # step included), so a bit costs more there than in the rest; 0: none
   cover: both           # latent part the mask covers: both | belief | state
   gate: paper           # paper: 1(|s| + b_gate > 0) (Appendix D.1); coordinate: 1(b_gate > 0), input-independent;
                         # block: one input-independent gate per latent block (needs networks.independent_blocks)
-  projected: false      # true: gate a learned linear map W s of the latent (W from the identity, trained by the
-                        # structure losses, decayed by projection_decay) instead of its coordinates (departs from the paper)
-  projection_init: identity  # W at the start: identity (the coordinate mask) | small (near-empty rows)
-  projection_decay: 0.1 # weight of the mean squared entry of W (x dim; the identity scores 1), mist.projected only
-  units: false          # true: gate learned scalar units E(s) of the latent, each with its own dynamics u' = u + f(u, a),
-                        # trained only by their own loss (completeness + independent mechanisms); departs from the paper
-  units_horizon: 8      # mist.units: open-loop steps the units' mechanisms term scores
-  units_weight: 1.0     # mist.units: weight of the units' own loss terms
-  rate: 0.0             # > 0: information bottleneck on the masked latent (sufficiency reads m + N(0, I) noise, plus
-                        # rate * KL(N(m, I) || N(0, I))); 0: none (the paper's objective). Research switch
   sufficiency: 1.0      # weight of the masked reward NLL (0: "w/o sufficiency")
   descriptor: auto      # MINE's task descriptor g: auto (the encoded instruction when env.task_descriptor is set, else reward) | reward | task
-  imagination_reward: world_model  # reward head of imagined steps: world_model (its own) | masked (the MIST reward head)
   sufficiency_horizon: 1  # 1: Eq. 2 (same-step reward); H > 1: also the next H-1 rewards through masked dynamics
   mi_weight: 0.1        # final weight of -MI(masked latent, task descriptor) on the mask (0: "w/o MI")
   sparsity: 1.0         # final weight of the gate L1 (as a fraction of masked coordinates)
@@ -109,7 +86,7 @@ optim:
   model_lr: 3.0e-3      # world model (encoder, RSSM, decoder, reward and continuation heads)
   lr: 1.0e-3            # actor and value
   agc: 0.3              # adaptive gradient clip (DreamerV3Optimizer)
-  foreach: true         # true: mist_torchrl.optim.ForeachDreamerV3Optimizer (same numerics, fewer kernel launches);
+  foreach: true         # true: mist_torchrl.training.optim.ForeachDreamerV3Optimizer (same numerics, fewer kernel launches);
                         # false: TorchRL's DreamerV3Optimizer
   compile: false        # true: torch.compile the learner step (TorchRL's stepper, compile_train_step=True). On CPU at
                         # the default sizes it compiles in ~9 min for 0.71x the eager update, so it pays after ~4,900

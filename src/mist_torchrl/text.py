@@ -28,7 +28,8 @@ from torchrl.envs.transforms import Transform
 
 from mist_torchrl import keys
 
-__all__ = ["CachedTextEncoder", "MiniLMEncoder", "TaskDescriptor", "TransformersEncoder", "make_text_encoder"]
+__all__ = ["CachedTextEncoder", "MiniLMEncoder", "TaskDescriptor", "TransformersEncoder", "make_text_encoder",
+           "shared_text_encoder"]
 
 
 def _offline() -> None:
@@ -154,6 +155,17 @@ def make_text_encoder(name: str = "minilm", *, model: str | None = None, cache_d
     if name in ("transformers", "roberta"):
         return CachedTextEncoder(TransformersEncoder(model or "roberta-base", device=device), cache_dir=cache_dir)
     raise ValueError(f"unknown text encoder {name!r}; valid: minilm, roberta, transformers")
+
+
+_SHARED_ENCODERS: dict[str, CachedTextEncoder] = {}
+
+
+def shared_text_encoder(name: str) -> CachedTextEncoder:
+    """:func:`make_text_encoder` ``(name)``, built once per process and shared: every env of a run (training,
+    evaluation, probing, each worker's) encodes its instruction with one model load."""
+    if name not in _SHARED_ENCODERS:
+        _SHARED_ENCODERS[name] = make_text_encoder(name)
+    return _SHARED_ENCODERS[name]
 
 
 class TaskDescriptor(Transform):

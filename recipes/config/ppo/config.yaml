@@ -39,7 +39,7 @@ ppo:
   max_grad_norm: 0.5
   normalize_advantage: true
 
-adapt:                  # the paper's "Adaptation" rows (mist_torchrl.adaptation.WorldModelAdapter)
+adapt:                  # the paper's "Adaptation" rows (mist_torchrl.policies.adaptation.WorldModelAdapter)
   enabled: false        # true: keep training the world model and its mask on the collected data (model loss +
                         # structure terms at the checkpoint's final weights); false: the world model is frozen
   train_ratio: 4        # replayed steps per collected env step: updates per batch =

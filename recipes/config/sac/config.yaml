@@ -39,7 +39,7 @@ sac:
   alpha_init: 1.0
   fixed_alpha: false
 
-adapt:                  # the paper's "Adaptation" rows (mist_torchrl.adaptation.WorldModelAdapter)
+adapt:                  # the paper's "Adaptation" rows (mist_torchrl.policies.adaptation.WorldModelAdapter)
   enabled: false        # true: keep training the world model and its mask on the collected data (model loss +
                         # structure terms at the checkpoint's final weights); false: the world model is frozen
   train_ratio: 4        # replayed steps per collected env step: updates per batch =

@@ -4,13 +4,16 @@ RoboSuite, Franka Kitchen), all built by :func:`make_env` with one tensordict la
 from mist_torchrl.envs.common import MissingDependencyError, SimulatorGuard, SuiteInfo, UnknownTaskError
 from mist_torchrl.envs.distractors import DistractorTransform
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
+from mist_torchrl.envs.factory import DESCRIPTORS, EnvFactory, WorkerEnv
 from mist_torchrl.envs.make import SUITE_EXTRAS, SUITES, add_recurrent_primer, canonical_task, make_env, suite_tasks
 from mist_torchrl.envs.spec import FactoredSpec, SpecError, builtin_specs, load_spec, mist_set
 
 __all__ = [
+    "DESCRIPTORS",
     "SUITES",
     "SUITE_EXTRAS",
     "DistractorTransform",
+    "EnvFactory",
     "FactoredPOMDPEnv",
     "FactoredSpec",
     "MissingDependencyError",
@@ -18,6 +21,7 @@ __all__ = [
     "SpecError",
     "SuiteInfo",
     "UnknownTaskError",
+    "WorkerEnv",
     "add_recurrent_primer",
     "builtin_specs",
     "canonical_task",

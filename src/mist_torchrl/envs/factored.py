@@ -335,7 +335,7 @@ class FactoredPOMDPEnv(EnvBase):
 
     def sim_state(self) -> dict:
         """The hidden state of the episodes in flight (factor values, step counts, the generator), for a
-        checkpoint that continues them exactly (:func:`mist_torchrl.checkpoint.collector_state`)."""
+        checkpoint that continues them exactly (:func:`mist_torchrl.training.checkpoint.collector_state`)."""
         return {"factors": self._factors.clone(), "steps": self._steps.clone(), "generator": self.generator.get_state()}
 
     def load_sim_state(self, state: Mapping) -> None:

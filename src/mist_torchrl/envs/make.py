@@ -148,66 +148,13 @@ def make_env(
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
     if suite == "factored":
-        if spec is None:
-            names = builtin_specs()
-            if task not in names:
-                raise ValueError(f"unknown factored task {task!r}; valid tasks: {', '.join(sorted(names))}")
-            spec = task
-        base: EnvBase = FactoredPOMDPEnv(spec, num_envs=num_envs, device=device, seed=seed)
-        info = SuiteInfo(
-            suite="factored",
-            task=str(task if spec == task else spec),
-            obs_key=base.obs_key,
-            factor_names=tuple(base.factor_names),
-            episode_length=base.spec_.episode_length,
-            instruction="",
-            mist_factors=tuple(base.mist_factors),
-        )
-        env = TransformedEnv(base)
+        env, info = _make_factored(task, spec, num_envs=num_envs, device=device, seed=seed)
     else:
         factory = _worker_factory(suite)
-        render = dict(render or {})
-        unknown = set(render) - {"width", "height", "camera", "fast"}
-        if unknown:
-            raise ValueError(f"unknown render option(s) {sorted(unknown)}; valid: camera, fast, height, width")
-        options = dict(suite_kwargs or {})
-        options.update(from_pixels=from_pixels, device="cpu", seed=seed)
-        if action_repeat is not None:
-            options["action_repeat"] = action_repeat
-        for key, name in (("width", "width"), ("height", "height"), ("fast", "fast_render"), ("camera", "camera")):
-            if render.get(key) is not None:
-                options[name] = render[key]
-        if batched:
-            if suite not in BATCHED_SUITES:
-                raise ValueError(f"batched=True is for suites {', '.join(BATCHED_SUITES)}, got {suite!r}")
-            if parallel:
-                raise ValueError("batched=True and parallel=True exclude each other: pick one")
-            if suite == "dmc":
-                from mist_torchrl.envs.dmc_batched import make_dmc_batched
-
-                base, info = make_dmc_batched(task, num_envs=num_envs, **{**options, "device": device})
-            elif suite == "robosuite":
-                from mist_torchrl.envs.robosuite import make_robosuite_batched
-
-                base, info = make_robosuite_batched(canonical_task(suite, task), num_envs=num_envs,
-                                                    **{**options, "device": device})
-            else:
-                from mist_torchrl.envs.batched import BatchedAdapterEnv
-
-                workers = [factory(canonical_task(suite, task), **options) for _ in range(num_envs)]
-                base, info = BatchedAdapterEnv([w for w, _ in workers], device=device), workers[0][1]
-        else:
-            creator = _WorkerCreator(factory, canonical_task(suite, task), options)
-            base = (ParallelEnv if parallel else SerialEnv)(num_envs, creator, device=device)
-            info = creator.info  # the batched env built one worker in this process for its metadata
-        env = TransformedEnv(base)
-        length = info.episode_length
-        if max_episode_steps is not None:
-            if max_episode_steps < 1:
-                raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
-            length = min(length, max_episode_steps)
-            info = SuiteInfo(**{**info.__dict__, "episode_length": length})
-        env.append_transform(StepCounter(max_steps=length))
+        options = _worker_options(render, suite_kwargs, from_pixels=from_pixels, seed=seed,
+                                  action_repeat=action_repeat)
+        env, info = _make_simulator(suite, task, factory, options, num_envs=num_envs, device=device,
+                                    parallel=parallel, batched=batched, max_episode_steps=max_episode_steps)
     for transform in transforms:
         env.append_transform(transform)
         extra = getattr(transform, "factor_names", None)  # e.g. DistractorTransform's processes
@@ -217,6 +164,87 @@ def make_env(
     env.suite_info = info
     env.set_seed(seed)
     return env
+
+
+def _make_factored(task: str | None, spec: str | Path | dict | None, *, num_envs: int, device: str | torch.device,
+                   seed: int) -> tuple[TransformedEnv, SuiteInfo]:
+    """The built-in factored POMDP from a built-in ``task`` name or a ``spec`` (which overrides it)."""
+    if spec is None:
+        names = builtin_specs()
+        if task not in names:
+            raise ValueError(f"unknown factored task {task!r}; valid tasks: {', '.join(sorted(names))}")
+        spec = task
+    base: EnvBase = FactoredPOMDPEnv(spec, num_envs=num_envs, device=device, seed=seed)
+    info = SuiteInfo(
+        suite="factored",
+        task=str(task if spec == task else spec),
+        obs_key=base.obs_key,
+        factor_names=tuple(base.factor_names),
+        episode_length=base.spec_.episode_length,
+        instruction="",
+        mist_factors=tuple(base.mist_factors),
+    )
+    return TransformedEnv(base), info
+
+
+def _worker_options(render: Mapping | None, suite_kwargs: Mapping | None, *, from_pixels: bool, seed: int,
+                    action_repeat: int | None) -> dict:
+    """Keyword arguments of a simulator suite's worker factory (render options checked)."""
+    render = dict(render or {})
+    unknown = set(render) - {"width", "height", "camera", "fast"}
+    if unknown:
+        raise ValueError(f"unknown render option(s) {sorted(unknown)}; valid: camera, fast, height, width")
+    options = dict(suite_kwargs or {})
+    options.update(from_pixels=from_pixels, device="cpu", seed=seed)
+    if action_repeat is not None:
+        options["action_repeat"] = action_repeat
+    for key, name in (("width", "width"), ("height", "height"), ("fast", "fast_render"), ("camera", "camera")):
+        if render.get(key) is not None:
+            options[name] = render[key]
+    return options
+
+
+def _make_batched(suite: str, task: str | None, options: dict, factory: Callable, *, num_envs: int,
+                  device: str | torch.device, parallel: bool) -> tuple[EnvBase, SuiteInfo]:
+    """One env stepping every simulator of a :data:`BATCHED_SUITES` suite."""
+    if suite not in BATCHED_SUITES:
+        raise ValueError(f"batched=True is for suites {', '.join(BATCHED_SUITES)}, got {suite!r}")
+    if parallel:
+        raise ValueError("batched=True and parallel=True exclude each other: pick one")
+    if suite == "dmc":
+        from mist_torchrl.envs.dmc_batched import make_dmc_batched
+
+        return make_dmc_batched(task, num_envs=num_envs, **{**options, "device": device})
+    if suite == "robosuite":
+        from mist_torchrl.envs.robosuite import make_robosuite_batched
+
+        return make_robosuite_batched(canonical_task(suite, task), num_envs=num_envs, **{**options, "device": device})
+    from mist_torchrl.envs.batched import BatchedAdapterEnv
+
+    workers = [factory(canonical_task(suite, task), **options) for _ in range(num_envs)]
+    return BatchedAdapterEnv([w for w, _ in workers], device=device), workers[0][1]
+
+
+def _make_simulator(suite: str, task: str | None, factory: Callable, options: dict, *, num_envs: int,
+                    device: str | torch.device, parallel: bool, batched: bool,
+                    max_episode_steps: int | None) -> tuple[TransformedEnv, SuiteInfo]:
+    """A simulator suite's batched env with ``StepCounter`` at the episode length (capped by
+    ``max_episode_steps``)."""
+    if batched:
+        base, info = _make_batched(suite, task, options, factory, num_envs=num_envs, device=device, parallel=parallel)
+    else:
+        creator = _WorkerCreator(factory, canonical_task(suite, task), options)
+        base = (ParallelEnv if parallel else SerialEnv)(num_envs, creator, device=device)
+        info = creator.info  # the batched env built one worker in this process for its metadata
+    env = TransformedEnv(base)
+    length = info.episode_length
+    if max_episode_steps is not None:
+        if max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+        length = min(length, max_episode_steps)
+        info = SuiteInfo(**{**info.__dict__, "episode_length": length})
+    env.append_transform(StepCounter(max_steps=length))
+    return env, info
 
 
 def add_recurrent_primer(env: TransformedEnv, *, state_dim: int, belief_dim: int) -> TransformedEnv:

@@ -98,6 +98,88 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     ])
 
 
+def _probe_scene_model(env) -> None:
+    """Build the probing scene's MJCF model on ``env`` (a robosuite ``Lift``): the table, the three cubes
+    (``env.cubes``; ``env.cube`` is the green one Lift's reward reads) and their placement sampler."""
+    from robosuite.models.arenas import TableArena
+    from robosuite.models.objects import BoxObject
+    from robosuite.models.tasks import ManipulationTask
+    from robosuite.utils.mjcf_utils import CustomMaterial
+    from robosuite.utils.placement_samplers import UniformRandomSampler
+
+    robot = env.robots[0].robot_model
+    robot.set_base_xpos(robot.base_xpos_offset["table"](env.table_full_size[0]))
+    arena = TableArena(table_full_size=env.table_full_size, table_friction=env.table_friction,
+                       table_offset=env.table_offset)
+    arena.set_origin([0, 0, 0])
+    wood = CustomMaterial(texture="WoodRed", tex_name="redwood", mat_name="redwood_mat",
+                          tex_attrib={"type": "cube"}, mat_attrib={"texrepeat": "1 1", "specular": "0.4"})
+    green = CustomMaterial(texture="WoodGreen", tex_name="greenwood", mat_name="greenwood_mat",
+                           tex_attrib={"type": "cube"}, mat_attrib={"texrepeat": "1 1", "specular": "0.4"})
+    size = [0.022, 0.022, 0.022]
+    env.cubes = [
+        BoxObject(name="cube0", size=size, rgba=[0, 1, 0, 1], material=green, rng=env.rng),
+        BoxObject(name="cube1", size=size, rgba=[1, 0, 0, 1], material=wood, rng=env.rng),
+        BoxObject(name="cube2", size=size, rgba=[1, 0, 0, 1], material=wood, rng=env.rng),
+    ]
+    env.cube = env.cubes[0]  # Lift's reward and success read self.cube
+    env.placement_initializer = UniformRandomSampler(
+        name="ProbeSampler", mujoco_objects=env.cubes, x_range=[-0.12, 0.12], y_range=[-0.12, 0.12],
+        rotation=0.0, ensure_object_boundary_in_range=False, ensure_valid_placement=True,
+        reference_pos=env.table_offset, z_offset=0.01, rng=env.rng,
+    )
+    env.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=env.cubes)
+
+
+def _add_cube_observables(env, observables: dict) -> None:
+    """Position and (x, y, z, w) quaternion sensors of ``cube1`` and ``cube2`` (Lift observes ``cube0``)."""
+    from robosuite.utils.observables import Observable, sensor
+
+    for i in (1, 2):
+        body = env.cube_body_ids[i]
+
+        @sensor(modality="object")
+        def pos(obs_cache, body=body):
+            return np.array(env.sim.data.body_xpos[body])
+
+        @sensor(modality="object")
+        def quat(obs_cache, body=body):
+            return np.array(env.sim.data.body_xquat[body])[[1, 2, 3, 0]]
+
+        for name, fn in ((f"cube{i}_pos", pos), (f"cube{i}_quat", quat)):
+            fn.__name__ = name
+            observables[name] = Observable(name=name, sensor=fn, sampling_rate=env.control_freq)
+
+
+def _apply_probe_variant(env) -> None:
+    """At a reset: restore every cube's baseline, then give two cubes this episode's variant (the pending
+    intervention, else ``env.probe_variant`` or a random one, on two random cubes)."""
+    model = env.sim.model
+    for i, body in enumerate(env.cube_body_ids):
+        model.body_mass[body] = env.base_mass[i]
+        model.geom_friction[env.cube_geom_ids[i], 0] = env.base_friction[i]
+    forced, env.next_intervention = env.next_intervention, None
+    if forced is not None:  # an intervention: this variant, every cube but ``kept`` takes it
+        index, kept = forced
+        varied = tuple(i for i in range(3) if i != kept)
+    else:
+        index = (env.probe_variant if env.probe_variant is not None
+                 else int(env.rng.integers(len(PROBE_VARIANTS))))
+        varied = tuple(sorted(env.rng.choice(3, size=2, replace=False).tolist()))
+    factor, value = PROBE_VARIANTS[index]
+    for i in varied:
+        cube = env.cubes[i]
+        if factor == "mass":
+            model.body_mass[env.cube_body_ids[i]] = env.base_mass[i] * value
+        elif factor == "friction":
+            model.geom_friction[env.cube_geom_ids[i], 0] = env.base_friction[i] * value
+        else:
+            qpos = env.sim.data.get_joint_qpos(cube.joints[0]).copy()
+            qpos[3:7] = _quat_mul(_quat_about(factor, value), qpos[3:7])
+            env.sim.data.set_joint_qpos(cube.joints[0], qpos)
+    env.episode_variant, env.varied_cubes = index, varied
+
+
 def probe_env_class():
     """The probing scene as a robosuite environment (registered as ``"MistProbeCubes"`` on first use)."""
     global _PROBE_CLASS
@@ -105,12 +187,6 @@ def probe_env_class():
         return _PROBE_CLASS
     from robosuite.environments.manipulation.lift import Lift
     from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
-    from robosuite.models.arenas import TableArena
-    from robosuite.models.objects import BoxObject
-    from robosuite.models.tasks import ManipulationTask
-    from robosuite.utils.mjcf_utils import CustomMaterial
-    from robosuite.utils.observables import Observable, sensor
-    from robosuite.utils.placement_samplers import UniformRandomSampler
 
     class MistProbeCubes(Lift):
         """Three cubes, two identical in look, one physical factor varied on two of them per episode.
@@ -132,28 +208,7 @@ def probe_env_class():
 
         def _load_model(self):
             ManipulationEnv._load_model(self)
-            robot = self.robots[0].robot_model
-            robot.set_base_xpos(robot.base_xpos_offset["table"](self.table_full_size[0]))
-            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction,
-                               table_offset=self.table_offset)
-            arena.set_origin([0, 0, 0])
-            wood = CustomMaterial(texture="WoodRed", tex_name="redwood", mat_name="redwood_mat",
-                                  tex_attrib={"type": "cube"}, mat_attrib={"texrepeat": "1 1", "specular": "0.4"})
-            green = CustomMaterial(texture="WoodGreen", tex_name="greenwood", mat_name="greenwood_mat",
-                                   tex_attrib={"type": "cube"}, mat_attrib={"texrepeat": "1 1", "specular": "0.4"})
-            size = [0.022, 0.022, 0.022]
-            self.cubes = [
-                BoxObject(name="cube0", size=size, rgba=[0, 1, 0, 1], material=green, rng=self.rng),
-                BoxObject(name="cube1", size=size, rgba=[1, 0, 0, 1], material=wood, rng=self.rng),
-                BoxObject(name="cube2", size=size, rgba=[1, 0, 0, 1], material=wood, rng=self.rng),
-            ]
-            self.cube = self.cubes[0]  # Lift's reward and success read self.cube
-            self.placement_initializer = UniformRandomSampler(
-                name="ProbeSampler", mujoco_objects=self.cubes, x_range=[-0.12, 0.12], y_range=[-0.12, 0.12],
-                rotation=0.0, ensure_object_boundary_in_range=False, ensure_valid_placement=True,
-                reference_pos=self.table_offset, z_offset=0.01, rng=self.rng,
-            )
-            self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[robot], mujoco_objects=self.cubes)
+            _probe_scene_model(self)
 
         def set_next_intervention(self, variant: int, kept_cube: int) -> None:
             """Fix the next reset's variant (index into :data:`PROBE_VARIANTS`) and the cube that keeps the
@@ -176,48 +231,12 @@ def probe_env_class():
         def _setup_observables(self):
             observables = super()._setup_observables()
             if self.use_object_obs:
-                for i in (1, 2):
-                    body = self.cube_body_ids[i]
-
-                    @sensor(modality="object")
-                    def pos(obs_cache, body=body):
-                        return np.array(self.sim.data.body_xpos[body])
-
-                    @sensor(modality="object")
-                    def quat(obs_cache, body=body):
-                        return np.array(self.sim.data.body_xquat[body])[[1, 2, 3, 0]]
-
-                    for name, fn in ((f"cube{i}_pos", pos), (f"cube{i}_quat", quat)):
-                        fn.__name__ = name
-                        observables[name] = Observable(name=name, sensor=fn, sampling_rate=self.control_freq)
+                _add_cube_observables(self, observables)
             return observables
 
         def _reset_internal(self):
             super()._reset_internal()
-            model = self.sim.model
-            for i, body in enumerate(self.cube_body_ids):
-                model.body_mass[body] = self.base_mass[i]
-                model.geom_friction[self.cube_geom_ids[i], 0] = self.base_friction[i]
-            forced, self.next_intervention = self.next_intervention, None
-            if forced is not None:  # an intervention: this variant, every cube but ``kept`` takes it
-                index, kept = forced
-                varied = tuple(i for i in range(3) if i != kept)
-            else:
-                index = (self.probe_variant if self.probe_variant is not None
-                         else int(self.rng.integers(len(PROBE_VARIANTS))))
-                varied = tuple(sorted(self.rng.choice(3, size=2, replace=False).tolist()))
-            factor, value = PROBE_VARIANTS[index]
-            for i in varied:
-                cube = self.cubes[i]
-                if factor == "mass":
-                    model.body_mass[self.cube_body_ids[i]] = self.base_mass[i] * value
-                elif factor == "friction":
-                    model.geom_friction[self.cube_geom_ids[i], 0] = self.base_friction[i] * value
-                else:
-                    qpos = self.sim.data.get_joint_qpos(cube.joints[0]).copy()
-                    qpos[3:7] = _quat_mul(_quat_about(factor, value), qpos[3:7])
-                    self.sim.data.set_joint_qpos(cube.joints[0], qpos)
-            self.episode_variant, self.varied_cubes = index, varied
+            _apply_probe_variant(self)
 
     _PROBE_CLASS = MistProbeCubes
     return MistProbeCubes

@@ -170,6 +170,17 @@ def _as_float(value: Any, field_name: str, minimum: float, *, strict: bool = Fal
     return value
 
 
+def _interval(raw: Any, where: str) -> tuple[float, float]:
+    """A ``[low, high]`` pair inside ``[-1, 1]``."""
+    if not isinstance(raw, (list, tuple)) or len(raw) != 2:
+        _fail(where, f"expected [low, high], got {raw!r}")
+    lo = _as_float(raw[0], f"{where}[0]", -1.0)
+    hi = _as_float(raw[1], f"{where}[1]", -1.0)
+    if not lo <= hi <= 1.0:
+        _fail(where, f"expected -1 <= low <= high <= 1, got {list(raw)}")
+    return lo, hi
+
+
 def _reveal(raw: Any, where: str, name: str, observed: bool, names: list[str],
             action_dim: int) -> tuple[tuple[str, float, float], ...]:
     """The ``reveal`` conditions of factor ``name`` as ``((parent, low, high), ...)``."""
@@ -184,12 +195,7 @@ def _reveal(raw: Any, where: str, name: str, observed: bool, names: list[str],
     for key, interval in raw.items():
         if key not in valid:
             _fail(f"{where}.{key}", f"unknown condition; valid: {', '.join(valid)} (a factor cannot reveal itself)")
-        if not isinstance(interval, (list, tuple)) or len(interval) != 2:
-            _fail(f"{where}.{key}", f"expected [low, high], got {interval!r}")
-        lo = _as_float(interval[0], f"{where}.{key}[0]", -1.0)
-        hi = _as_float(interval[1], f"{where}.{key}[1]", -1.0)
-        if not lo <= hi <= 1.0:
-            _fail(f"{where}.{key}", f"expected -1 <= low <= high <= 1, got {list(interval)}")
+        lo, hi = _interval(interval, f"{where}.{key}")
         out.append((str(key), lo, hi))
     return tuple(out)
 
@@ -217,6 +223,162 @@ def _read(spec: str | Path | Mapping) -> tuple[dict, str]:
     return data, str(data.get("name", path.stem))
 
 
+def _check_fields(data: dict) -> None:
+    """No unknown top-level field, every required one present."""
+    unknown = sorted(set(data) - set(_TOP_FIELDS))
+    if unknown:
+        _fail(unknown[0], f"unknown field; valid fields: {', '.join(_TOP_FIELDS)}")
+    for required in ("action_dim", "obs", "episode_length", "factors", "reward_parents"):
+        if required not in data:
+            _fail(required, "missing required field")
+
+
+def _obs(obs: Any) -> tuple[str, int, int, float]:
+    """The ``obs`` field as ``(kind, dim, pixel size, noise std)``."""
+    if not isinstance(obs, Mapping):
+        _fail("obs", f"expected a mapping like {{kind: vector, dim: 32}}, got {obs!r}")
+    kind = obs.get("kind")
+    if kind not in _OBS_KINDS:
+        _fail("obs.kind", f"got {kind!r}; valid kinds: {', '.join(_OBS_KINDS)}")
+    allowed_obs = {"vector": ("kind", "dim", "noise_std"), "pixels": ("kind", "size", "noise_std")}[kind]
+    bad = sorted(set(obs) - set(allowed_obs))
+    if bad:
+        _fail(f"obs.{bad[0]}", f"unknown field for kind {kind}; valid fields: {', '.join(allowed_obs)}")
+    obs_dim = _as_int(obs.get("dim", 32), "obs.dim", 1) if kind == "vector" else 0
+    pixel_size = _as_int(obs.get("size", 64), "obs.size", 8) if kind == "pixels" else 0
+    obs_noise_std = _as_float(obs.get("noise_std", 0.0), "obs.noise_std", 0.0)
+    return kind, obs_dim, pixel_size, obs_noise_std
+
+
+def _parents(parents: Any, where: str, valid_parents: list[str]) -> tuple[list[str], list[int]]:
+    """A factor's ``parents`` list split into factor names and action indices."""
+    if not isinstance(parents, (list, tuple)):
+        _fail(f"{where}.parents", f"expected a list, got {parents!r}")
+    factor_parents, action_parents = [], []
+    for i, p in enumerate(parents):
+        if p not in valid_parents:
+            _fail(f"{where}.parents[{i}]", f"unknown parent {p!r}; valid parents: {', '.join(valid_parents)}")
+        if p in factor_parents or (isinstance(p, str) and p.startswith("action:") and int(p[7:]) in action_parents):
+            _fail(f"{where}.parents[{i}]", f"duplicate parent {p!r}")
+        if p.startswith("action:"):
+            action_parents.append(int(p[7:]))
+        else:
+            factor_parents.append(p)
+    return factor_parents, action_parents
+
+
+def _factor(n: str, entry: Any, names: list[str], action_dim: int) -> FactorSpec:
+    """One entry of ``factors``, validated."""
+    where = f"factors.{n}"
+    if entry is None:
+        entry = {}
+    if not isinstance(entry, Mapping):
+        _fail(where, f"expected a mapping with 'parents', got {entry!r}")
+    bad = sorted(set(entry) - set(_FACTOR_FIELDS))
+    if bad:
+        _fail(f"{where}.{bad[0]}", f"unknown field; valid fields: {', '.join(_FACTOR_FIELDS)}")
+    parents = entry.get("parents", [])
+    valid_parents = names + [f"action:{i}" for i in range(action_dim)]
+    factor_parents, action_parents = _parents(parents, where, valid_parents)
+    static = entry.get("static", False)
+    if not isinstance(static, bool):
+        _fail(f"{where}.static", f"expected true or false, got {static!r}")
+    if static and (action_parents or set(factor_parents) - {n}):
+        _fail(f"{where}.parents", f"a static factor can only have itself as parent, got {list(parents)}")
+    init = _interval(entry.get("init", [-1.0, 1.0]), f"{where}.init")
+    observed = entry.get("observed", True)
+    if not isinstance(observed, bool):
+        _fail(f"{where}.observed", f"expected true or false, got {observed!r}")
+    reveal = _reveal(entry.get("reveal"), f"{where}.reveal", n, observed, names, action_dim)
+    return FactorSpec(
+        name=n,
+        observed=observed,
+        reveal=reveal,
+        factor_parents=tuple(factor_parents),
+        action_parents=tuple(action_parents),
+        static=static,
+        noise_std=_as_float(entry.get("noise_std", 0.01), f"{where}.noise_std", 0.0),
+        step=_as_float(entry.get("step", 0.1), f"{where}.step", 0.0, strict=True),
+        init=init,
+    )
+
+
+def _factors(raw_factors: Any, action_dim: int) -> list[FactorSpec]:
+    """The ``factors`` mapping, validated, in its order."""
+    if not isinstance(raw_factors, Mapping) or not raw_factors:
+        _fail("factors", f"expected a non-empty mapping of factor name -> {{parents: [...]}}, got {raw_factors!r}")
+    names = list(raw_factors)
+    for n in names:
+        if not isinstance(n, str) or not n or n.startswith("action:"):
+            _fail("factors", f"factor names must be non-empty strings not starting with 'action:', got {n!r}")
+    return [_factor(n, raw_factors[n], names, action_dim) for n in names]
+
+
+def _reward_parents(reward_parents: Any, names: list[str]) -> Any:
+    """The ``reward_parents`` list, checked against the factor names."""
+    if not isinstance(reward_parents, (list, tuple)) or not reward_parents:
+        _fail("reward_parents", f"expected a non-empty list of factor names, got {reward_parents!r}")
+    for i, p in enumerate(reward_parents):
+        if p not in names:
+            _fail(f"reward_parents[{i}]", f"unknown factor {p!r}; valid factors: {', '.join(names)}")
+    if len(set(reward_parents)) != len(reward_parents):
+        _fail("reward_parents", f"duplicate names in {list(reward_parents)}")
+    return reward_parents
+
+
+def _distance_pairs(reward: Mapping, reward_parents: Any) -> list[tuple[str, str]]:
+    """The ``pairs`` of a ``distance`` reward; every reward parent must be in one."""
+    bad = sorted(set(reward) - {"kind", "pairs"})
+    if bad:
+        _fail(f"reward.{bad[0]}", "unknown field for kind distance; valid fields: kind, pairs")
+    raw_pairs = reward.get("pairs")
+    if not isinstance(raw_pairs, (list, tuple)) or not raw_pairs:
+        _fail("reward.pairs", f"expected a non-empty list of [factor, factor] pairs, got {raw_pairs!r}")
+    pairs: list[tuple[str, str]] = []
+    for i, pair in enumerate(raw_pairs):
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2 or pair[0] == pair[1]:
+            _fail(f"reward.pairs[{i}]", f"expected two different factor names, got {pair!r}")
+        for p in pair:
+            if p not in reward_parents:
+                _fail(f"reward.pairs[{i}]", f"{p!r} is not in reward_parents {list(reward_parents)}")
+        pairs.append((pair[0], pair[1]))
+    covered = {p for pair in pairs for p in pair}
+    missing = [p for p in reward_parents if p not in covered]
+    if missing:
+        _fail("reward.pairs", f"reward parent(s) {missing} appear in no pair, so the reward would not depend on them")
+    return pairs
+
+
+def _reward_targets(reward: Mapping, reward_parents: Any) -> dict[str, float]:
+    """The ``targets`` of a ``target`` reward (factor -> value in ``[-1, 1]``)."""
+    bad = sorted(set(reward) - {"kind", "targets"})
+    if bad:
+        _fail(f"reward.{bad[0]}", "unknown field for kind target; valid fields: kind, targets")
+    raw_targets = reward.get("targets", {}) or {}
+    if not isinstance(raw_targets, Mapping):
+        _fail("reward.targets", f"expected a mapping factor -> value, got {raw_targets!r}")
+    targets: dict[str, float] = {}
+    for k, v in raw_targets.items():
+        if k not in reward_parents:
+            _fail(f"reward.targets.{k}", f"not a reward parent; reward_parents: {', '.join(reward_parents)}")
+        targets[k] = _as_float(v, f"reward.targets.{k}", -1.0)
+        if targets[k] > 1.0:
+            _fail(f"reward.targets.{k}", f"expected a value in [-1, 1], got {targets[k]}")
+    return targets
+
+
+def _reward(reward: Any, reward_parents: Any) -> tuple[str, list[tuple[str, str]], dict[str, float]]:
+    """The ``reward`` field as ``(kind, pairs, targets)``."""
+    if not isinstance(reward, Mapping):
+        _fail("reward", f"expected a mapping like {{kind: target}}, got {reward!r}")
+    reward_kind = reward.get("kind")
+    if reward_kind not in _REWARD_KINDS:
+        _fail("reward.kind", f"got {reward_kind!r}; valid kinds: {', '.join(_REWARD_KINDS)}")
+    if reward_kind == "distance":
+        return reward_kind, _distance_pairs(reward, reward_parents), {}
+    return reward_kind, [], _reward_targets(reward, reward_parents)
+
+
 def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
     """Parse and validate a spec given as a dict, a YAML path or a built-in name.
 
@@ -231,141 +393,15 @@ def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
     if isinstance(spec, FactoredSpec):
         return spec
     data, name = _read(spec)
-    unknown = sorted(set(data) - set(_TOP_FIELDS))
-    if unknown:
-        _fail(unknown[0], f"unknown field; valid fields: {', '.join(_TOP_FIELDS)}")
-    for required in ("action_dim", "obs", "episode_length", "factors", "reward_parents"):
-        if required not in data:
-            _fail(required, "missing required field")
-
+    _check_fields(data)
     action_dim = _as_int(data["action_dim"], "action_dim", 1)
     episode_length = _as_int(data["episode_length"], "episode_length", 1)
     seed = _as_int(data.get("seed", 0), "seed", 0)
-
-    obs = data["obs"]
-    if not isinstance(obs, Mapping):
-        _fail("obs", f"expected a mapping like {{kind: vector, dim: 32}}, got {obs!r}")
-    kind = obs.get("kind")
-    if kind not in _OBS_KINDS:
-        _fail("obs.kind", f"got {kind!r}; valid kinds: {', '.join(_OBS_KINDS)}")
-    allowed_obs = {"vector": ("kind", "dim", "noise_std"), "pixels": ("kind", "size", "noise_std")}[kind]
-    bad = sorted(set(obs) - set(allowed_obs))
-    if bad:
-        _fail(f"obs.{bad[0]}", f"unknown field for kind {kind}; valid fields: {', '.join(allowed_obs)}")
-    obs_dim = _as_int(obs.get("dim", 32), "obs.dim", 1) if kind == "vector" else 0
-    pixel_size = _as_int(obs.get("size", 64), "obs.size", 8) if kind == "pixels" else 0
-    obs_noise_std = _as_float(obs.get("noise_std", 0.0), "obs.noise_std", 0.0)
-
-    raw_factors = data["factors"]
-    if not isinstance(raw_factors, Mapping) or not raw_factors:
-        _fail("factors", f"expected a non-empty mapping of factor name -> {{parents: [...]}}, got {raw_factors!r}")
-    names = list(raw_factors)
-    for n in names:
-        if not isinstance(n, str) or not n or n.startswith("action:"):
-            _fail("factors", f"factor names must be non-empty strings not starting with 'action:', got {n!r}")
-    valid_parents = names + [f"action:{i}" for i in range(action_dim)]
-    factors = []
-    for n in names:
-        entry = raw_factors[n]
-        where = f"factors.{n}"
-        if entry is None:
-            entry = {}
-        if not isinstance(entry, Mapping):
-            _fail(where, f"expected a mapping with 'parents', got {entry!r}")
-        bad = sorted(set(entry) - set(_FACTOR_FIELDS))
-        if bad:
-            _fail(f"{where}.{bad[0]}", f"unknown field; valid fields: {', '.join(_FACTOR_FIELDS)}")
-        parents = entry.get("parents", [])
-        if not isinstance(parents, (list, tuple)):
-            _fail(f"{where}.parents", f"expected a list, got {parents!r}")
-        factor_parents, action_parents = [], []
-        for i, p in enumerate(parents):
-            if p not in valid_parents:
-                _fail(f"{where}.parents[{i}]", f"unknown parent {p!r}; valid parents: {', '.join(valid_parents)}")
-            if p in factor_parents or (isinstance(p, str) and p.startswith("action:") and int(p[7:]) in action_parents):
-                _fail(f"{where}.parents[{i}]", f"duplicate parent {p!r}")
-            if p.startswith("action:"):
-                action_parents.append(int(p[7:]))
-            else:
-                factor_parents.append(p)
-        static = entry.get("static", False)
-        if not isinstance(static, bool):
-            _fail(f"{where}.static", f"expected true or false, got {static!r}")
-        if static and (action_parents or set(factor_parents) - {n}):
-            _fail(f"{where}.parents", f"a static factor can only have itself as parent, got {list(parents)}")
-        init = entry.get("init", [-1.0, 1.0])
-        if not isinstance(init, (list, tuple)) or len(init) != 2:
-            _fail(f"{where}.init", f"expected [low, high], got {init!r}")
-        lo = _as_float(init[0], f"{where}.init[0]", -1.0)
-        hi = _as_float(init[1], f"{where}.init[1]", -1.0)
-        if not lo <= hi <= 1.0:
-            _fail(f"{where}.init", f"expected -1 <= low <= high <= 1, got {list(init)}")
-        observed = entry.get("observed", True)
-        if not isinstance(observed, bool):
-            _fail(f"{where}.observed", f"expected true or false, got {observed!r}")
-        reveal = _reveal(entry.get("reveal"), f"{where}.reveal", n, observed, names, action_dim)
-        factors.append(
-            FactorSpec(
-                name=n,
-                observed=observed,
-                reveal=reveal,
-                factor_parents=tuple(factor_parents),
-                action_parents=tuple(action_parents),
-                static=static,
-                noise_std=_as_float(entry.get("noise_std", 0.01), f"{where}.noise_std", 0.0),
-                step=_as_float(entry.get("step", 0.1), f"{where}.step", 0.0, strict=True),
-                init=(lo, hi),
-            )
-        )
-
-    reward_parents = data["reward_parents"]
-    if not isinstance(reward_parents, (list, tuple)) or not reward_parents:
-        _fail("reward_parents", f"expected a non-empty list of factor names, got {reward_parents!r}")
-    for i, p in enumerate(reward_parents):
-        if p not in names:
-            _fail(f"reward_parents[{i}]", f"unknown factor {p!r}; valid factors: {', '.join(names)}")
-    if len(set(reward_parents)) != len(reward_parents):
-        _fail("reward_parents", f"duplicate names in {list(reward_parents)}")
-
-    reward = data.get("reward", {"kind": "target"})
-    if not isinstance(reward, Mapping):
-        _fail("reward", f"expected a mapping like {{kind: target}}, got {reward!r}")
-    reward_kind = reward.get("kind")
-    if reward_kind not in _REWARD_KINDS:
-        _fail("reward.kind", f"got {reward_kind!r}; valid kinds: {', '.join(_REWARD_KINDS)}")
-    pairs: list[tuple[str, str]] = []
-    targets: dict[str, float] = {}
-    if reward_kind == "distance":
-        bad = sorted(set(reward) - {"kind", "pairs"})
-        if bad:
-            _fail(f"reward.{bad[0]}", "unknown field for kind distance; valid fields: kind, pairs")
-        raw_pairs = reward.get("pairs")
-        if not isinstance(raw_pairs, (list, tuple)) or not raw_pairs:
-            _fail("reward.pairs", f"expected a non-empty list of [factor, factor] pairs, got {raw_pairs!r}")
-        for i, pair in enumerate(raw_pairs):
-            if not isinstance(pair, (list, tuple)) or len(pair) != 2 or pair[0] == pair[1]:
-                _fail(f"reward.pairs[{i}]", f"expected two different factor names, got {pair!r}")
-            for p in pair:
-                if p not in reward_parents:
-                    _fail(f"reward.pairs[{i}]", f"{p!r} is not in reward_parents {list(reward_parents)}")
-            pairs.append((pair[0], pair[1]))
-        covered = {p for pair in pairs for p in pair}
-        missing = [p for p in reward_parents if p not in covered]
-        if missing:
-            _fail("reward.pairs", f"reward parent(s) {missing} appear in no pair, so the reward would not depend on them")
-    else:
-        bad = sorted(set(reward) - {"kind", "targets"})
-        if bad:
-            _fail(f"reward.{bad[0]}", "unknown field for kind target; valid fields: kind, targets")
-        raw_targets = reward.get("targets", {}) or {}
-        if not isinstance(raw_targets, Mapping):
-            _fail("reward.targets", f"expected a mapping factor -> value, got {raw_targets!r}")
-        for k, v in raw_targets.items():
-            if k not in reward_parents:
-                _fail(f"reward.targets.{k}", f"not a reward parent; reward_parents: {', '.join(reward_parents)}")
-            targets[k] = _as_float(v, f"reward.targets.{k}", -1.0)
-            if targets[k] > 1.0:
-                _fail(f"reward.targets.{k}", f"expected a value in [-1, 1], got {targets[k]}")
+    kind, obs_dim, pixel_size, obs_noise_std = _obs(data["obs"])
+    factors = _factors(data["factors"], action_dim)
+    names = [f.name for f in factors]
+    reward_parents = _reward_parents(data["reward_parents"], names)
+    reward_kind, pairs, targets = _reward(data.get("reward", {"kind": "target"}), reward_parents)
     for p in reward_parents:
         if reward_kind == "target" and factors[names.index(p)].static:
             _fail(

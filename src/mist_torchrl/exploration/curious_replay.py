@@ -2,28 +2,31 @@
 the world model's own loss, through TorchRL's ``PrioritizedSliceSampler``.
 
 * :func:`prioritized_sequence_replay_buffer`: the ``[batch, seq_len]`` sequence buffer of
-  :func:`mist_torchrl.replay.sequence_replay_buffer` (``[num_envs, time]`` storage, sequences never cross a
+  :func:`mist_torchrl.training.replay.sequence_replay_buffer` (``[num_envs, time]`` storage, sequences never cross a
   trajectory) with TorchRL's :class:`~torchrl.data.replay_buffers.samplers.PrioritizedSliceSampler`: a
   sequence's start point is drawn with probability ``(p_i + eps)^alpha / sum_j (p_j + eps)^alpha``.
 * :func:`sequence_model_loss`: DreamerV3's model loss per sequence (``[B]``: reconstruction summed over
   observation dims plus the posterior-prior KL summed over categoricals, both averaged over time), from the
   output of the ``DreamerV3ModelLoss`` forward.
-* :class:`CuriousReplayAdapter`: :class:`~mist_torchrl.adaptation.WorldModelAdapter` on that buffer; at
+* :class:`CuriousReplayAdapter`: :class:`~mist_torchrl.policies.adaptation.WorldModelAdapter` on that buffer; at
   each update every sampled sequence's start point gets Curious Replay's weight
   ``c * beta^visits + (loss + eps)^alpha`` (``update_priority``); data not replayed yet has weight ``c``.
   The defaults ``c = 1e4, beta = 0.7, alpha = 0.7`` are the values recalled from the paper, not re-checked
   against it. The loss is not importance-weighted (sampler ``beta = 0``).
 
-TorchRL's prioritised samplers need its C++ segment trees (``torchrl._torchrl``); where that extension does
-not load (a TorchRL wheel built against another torch, as in this project's venv), :class:`_ArrayTree` stands
-in: the same interface (``[]``, ``query``, ``scan_lower_bound``) over a numpy array, ``O(capacity)`` per
-query instead of ``O(log capacity)``, which is cheap at the probing table's buffer sizes.
+TorchRL's prioritised samplers keep their priorities in TorchRL's compiled segment trees (``torchrl._torchrl``).
+That extension loads only with the torch its wheel was built against (TorchRL 0.14.1: torch 2.14; with torch 2.13 it
+fails on undefined symbols): :func:`prioritized_sequence_replay_buffer` checks it first and raises
+:class:`SegmentTreesUnavailableError`, naming the fix, where it does not load.
 """
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import torch
+import torchrl
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
@@ -32,55 +35,45 @@ from torchrl.data.replay_buffers.samplers import PrioritizedSliceSampler
 from torchrl.data.replay_buffers.samplers import prioritized as _prioritized
 from torchrl.modules.functional import symlog
 
-from mist_torchrl.adaptation import WorldModelAdapter
-from mist_torchrl.replay import TRAJ_KEY
+from mist_torchrl.policies.adaptation import WorldModelAdapter
+from mist_torchrl.training.replay import TRAJ_KEY
 
-__all__ = ["CuriousReplayAdapter", "SequencePrioritizedSampler", "prioritized_sequence_replay_buffer",
-           "sequence_model_loss"]
+__all__ = ["CuriousReplayAdapter", "SegmentTreesUnavailableError", "SequencePrioritizedSampler",
+           "prioritized_sequence_replay_buffer", "require_segment_trees", "sequence_model_loss"]
 
-NATIVE_TREES = _prioritized.SumSegmentTreeFp32 is not None
-"""Whether TorchRL's C++ segment trees loaded (else :class:`_ArrayTree` is used)."""
-
-
-class _ArrayTree:
-    """A sum or min "segment tree" over a flat numpy array, with the interface ``PrioritizedSampler`` uses."""
-
-    def __init__(self, size: int, kind: str):
-        self.kind = kind
-        self.values = np.full(size, 0.0 if kind == "sum" else np.inf, dtype=np.float64)
-
-    def __len__(self) -> int:
-        return self.values.shape[0]
-
-    def __getitem__(self, index):
-        return self.values[_np_index(index)]
-
-    def __setitem__(self, index, value):
-        self.values[_np_index(index)] = np.asarray(value.cpu() if torch.is_tensor(value) else value, dtype=np.float64)
-
-    def query(self, start, stop) -> float:
-        part = self.values[int(start):int(stop)]
-        return float(part.sum() if self.kind == "sum" else part.min())
-
-    def scan_lower_bound(self, mass):
-        """The first index whose prefix sum exceeds ``mass`` (``mass`` an array)."""
-        mass = np.asarray(mass.cpu() if torch.is_tensor(mass) else mass, dtype=np.float64)
-        return np.minimum(np.searchsorted(np.cumsum(self.values), mass, side="right"), len(self) - 1)
+TORCH_FOR_TORCHRL = "2.14.1"
+"""The torch release TorchRL's compiled extension loads with (the project's pin; see pyproject.toml)."""
 
 
-def _np_index(index):
-    if torch.is_tensor(index):
-        index = index.cpu().numpy()
-    return index
+class SegmentTreesUnavailableError(RuntimeError):
+    """TorchRL's compiled segment trees (``torchrl._torchrl``) did not load, so no prioritised sampler works."""
+
+
+def require_segment_trees() -> None:
+    """Raise :class:`SegmentTreesUnavailableError` unless TorchRL's C++ segment trees loaded.
+
+    TorchRL's ``PrioritizedSampler`` then fails only at construction with "SumSegmentTreeFp32 is not available";
+    this names the cause (the import error of ``torchrl._torchrl``) and the fix."""
+    if _prioritized.SumSegmentTreeFp32 is not None:
+        return
+    try:
+        importlib.import_module("torchrl._torchrl")
+        reason = "its segment trees are missing from it"
+    except ImportError as err:
+        reason = f"import torchrl._torchrl failed: {err}"
+    raise SegmentTreesUnavailableError(
+        f"TorchRL's prioritised replay needs its compiled extension torchrl._torchrl, which did not load with "
+        f"torch {torch.__version__} and torchrl {torchrl.__version__} ({reason}). Install the torch it was built "
+        f"against: pip install torch=={TORCH_FOR_TORCHRL} (then reinstall this project).")
 
 
 class SequencePrioritizedSampler(PrioritizedSliceSampler):
-    """TorchRL's ``PrioritizedSliceSampler``, with :class:`_ArrayTree` trees where its C++ extension is missing
-    (CPU only; with the extension, or trees on CUDA, it is TorchRL's sampler unchanged).
+    """TorchRL's ``PrioritizedSliceSampler`` with a fixed priority for data not replayed yet.
 
     Keyword Args:
         initial_priority (float, optional): the raw priority of data not replayed yet (``None``: TorchRL's
-            default, the largest priority seen so far, 1 before any update). Others: as the parent.
+            default, the largest priority seen so far, 1 before any update). TorchRL's sampler has no such
+            argument; Curious Replay needs it for its count bonus ``c`` on new data. Others: as the parent.
     """
 
     def __init__(self, *args, initial_priority: float | None = None, **kwargs):
@@ -93,18 +86,13 @@ class SequencePrioritizedSampler(PrioritizedSliceSampler):
             return super().default_priority
         return self.initial_priority
 
-    def _init(self) -> None:
-        if NATIVE_TREES or (self._device is not None and self._device.type == "cuda"):
-            return super()._init()
-        self._sum_tree = _ArrayTree(self._max_capacity, "sum")
-        self._min_tree = _ArrayTree(self._max_capacity, "min")
-        self._max_priority = None
-
 
 def prioritized_sequence_replay_buffer(*, size: int, batch_size: int, seq_len: int, alpha: float = 0.7,
                                        beta: float = 0.0, eps: float = 1e-6, initial_priority: float | None = None,
                                        traj_key: NestedKey = TRAJ_KEY, device: str = "cpu") -> ReplayBuffer:
-    """:func:`~mist_torchrl.replay.sequence_replay_buffer` with prioritised start points.
+    """:func:`~mist_torchrl.training.replay.sequence_replay_buffer` with prioritised start points.
+
+    Raises :class:`SegmentTreesUnavailableError` where TorchRL's compiled extension did not load.
 
     ``sample(return_info=True)`` gives ``(batch, info)``; ``info["index"]`` is the ``(row, time)`` index of
     the ``batch_size * seq_len`` steps, so ``start_index(info["index"], seq_len)`` names each sequence for
@@ -121,6 +109,7 @@ def prioritized_sequence_replay_buffer(*, size: int, batch_size: int, seq_len: i
             raise ValueError(f"{name} must be a positive int, got {value!r}")
     if not alpha >= 0 or not beta >= 0 or not eps > 0:
         raise ValueError(f"need alpha >= 0, beta >= 0, eps > 0; got {alpha!r}, {beta!r}, {eps!r}")
+    require_segment_trees()
     sampler = SequencePrioritizedSampler(max_capacity=size, alpha=alpha, beta=beta, eps=eps, slice_len=seq_len,
                                          traj_key=traj_key, strict_length=True, initial_priority=initial_priority)
     return ReplayBuffer(storage=LazyTensorStorage(max_size=size, device=device, ndim=2), sampler=sampler,
@@ -212,7 +201,7 @@ class _PriorityFromModelLoss(nn.Module):
 
 
 class CuriousReplayAdapter(WorldModelAdapter):
-    """:class:`~mist_torchrl.adaptation.WorldModelAdapter` whose replay is prioritised by the world model's
+    """:class:`~mist_torchrl.policies.adaptation.WorldModelAdapter` whose replay is prioritised by the world model's
     per-sequence loss (:func:`prioritized_sequence_replay_buffer`, :func:`sequence_model_loss`).
 
     Keyword Args:
@@ -229,6 +218,7 @@ class CuriousReplayAdapter(WorldModelAdapter):
 
     def __init__(self, parts, *, alpha: float = 0.7, eps: float = 1e-6, count_bonus: float = 1e4,
                  count_decay: float = 0.7, **kwargs):
+        require_segment_trees()  # before the adapter builds anything
         super().__init__(parts, **kwargs)
         if not alpha > 0 or not count_bonus >= 0 or not 0 <= count_decay <= 1:
             raise ValueError(f"need alpha > 0, count_bonus >= 0, 0 <= count_decay <= 1; got {alpha!r}, "

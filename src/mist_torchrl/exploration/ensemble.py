@@ -10,7 +10,7 @@ dimensions (:func:`disagreement`). Members differ by their independent initialis
 masks): every member fits the same batch (:class:`EnsembleLoss`), as in Plan2Explore.
 
 What ``x`` and ``y'`` are is the caller's choice of keys. In the probing table
-(:mod:`~mist_torchrl.exploration.probing`) ``x`` is the raw observation and the target the next
+(:mod:`~mist_torchrl.exploration.phase`) ``x`` is the raw observation and the target the next
 observation by default, as DIAYN / METRA's networks read there; with ``DisagreementExplorer(latent=...)``
 (:class:`~mist_torchrl.exploration.latent.WorldModelLatent` in the env) ``x`` is the world model's ``[s, h]``
 and the target the next one, the paper's latent version, through these classes' keys.

@@ -5,14 +5,14 @@ fixed during skill learning).
 :class:`WorldModelLatent` is a TorchRL ``Transform`` that runs the RSSM posterior along each episode while an env
 steps: at reset ``h_0 = 0`` and ``s_0 ~ q(h_0, e(o_0))`` (as the DreamerV3 collection policy starts), at every step
 ``h_{t+1} = f(s_t, h_t, a_t)`` (the prior's recurrent update) and ``s_{t+1} ~ q(h_{t+1}, e(o_{t+1}))``. It writes
-``"wm_latent"`` = ``[posterior class probabilities of s, h]`` (the features :func:`~.probing.posterior_features`
+``"wm_latent"`` = ``[posterior class probabilities of s, h]`` (the features :func:`~.wm_probes.posterior_features`
 probes) and carries the sampled ``s`` and ``h`` in the tensordict (``("wm_state", "state" | "belief")``, part of
 the observation spec like a recurrent policy's state, so collectors carry them and a partial reset restarts only
 the envs that reset). It runs without gradients: skill losses never reach the world model.
 
-:class:`LatentWorldModel` pairs it with the :class:`~mist_torchrl.adaptation.WorldModelAdapter` that trains that
+:class:`LatentWorldModel` pairs it with the :class:`~mist_torchrl.policies.adaptation.WorldModelAdapter` that trains that
 world model (DreamerV3's model loss only) on the batches the explorer trains on, ``updates_per_frame`` updates per
-env step. A :class:`~.probing.SkillLibrary` or :class:`~.probing.DisagreementExplorer` built with
+env step. A :class:`~.library.SkillLibrary` or :class:`~.library.DisagreementExplorer` built with
 ``latent=LatentWorldModel(...)`` reads ``"wm_latent"`` instead of ``"observation"``.
 
 The explorer's replay keeps the latent computed when a step was collected (as the world model was then); it is not
@@ -27,14 +27,11 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
 from mist_torchrl import keys
-from mist_torchrl.adaptation import WorldModelAdapter
+from mist_torchrl.policies.adaptation import WorldModelAdapter
 
 __all__ = ["LATENT", "LATENT_STATE", "LatentWorldModel", "WorldModelLatent"]
 
-LATENT = "wm_latent"
-"""``[posterior class probabilities of s, belief h]`` of the world model after each observation."""
-LATENT_STATE = "wm_state"
-"""The carried recurrent state: ``("wm_state", "state")`` (the sampled ``s``) and ``("wm_state", "belief")``."""
+LATENT, LATENT_STATE = keys.WM_LATENT, keys.WM_STATE
 
 
 class WorldModelLatent(Transform):
@@ -126,11 +123,11 @@ class LatentWorldModel:
 
     Keyword Args:
         updates_per_frame: world-model updates per env step passed to :meth:`train_on` (> 0).
-        batch_size, seq_len, size, model_lr, device: the :class:`~mist_torchrl.adaptation.WorldModelAdapter`
+        batch_size, seq_len, size, model_lr, device: the :class:`~mist_torchrl.policies.adaptation.WorldModelAdapter`
             (sequences per update, steps per sequence, transitions kept, Adam-style step size, device).
 
     The batches passed to :meth:`train_on` must carry trajectory ids distinct from every earlier batch's
-    (``("collector", "traj_ids")``, as :class:`~.probing.ExplorationData` numbers them), so that no training
+    (``("collector", "traj_ids")``, as :class:`~.collection.ExplorationData` numbers them), so that no training
     sequence spans two episodes.
     """
 

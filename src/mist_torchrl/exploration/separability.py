@@ -33,12 +33,13 @@ from torchrl.envs.transforms import Transform
 from torchrl.modules import MLP
 from torchrl.objectives import LossModule
 
+from mist_torchrl import keys
 from mist_torchrl.exploration._checks import check_choice, check_int, check_module
 
 __all__ = ["SEGMENTS", "SEPARABILITY_REWARD", "SegmentEncoder", "SegmentSeparabilityLoss", "SeparabilityRewardTransform",
            "segment_infonce"]
 
-SEGMENTS = "segments"
+SEGMENTS = keys.SEGMENTS
 
 
 def _infonce_logits(anchors, positives, negatives, temperature):
@@ -194,8 +195,7 @@ class SegmentSeparabilityLoss(LossModule):
         return segment_infonce(*self._encode(tensordict), self.temperature, reduction="none")
 
 
-SEPARABILITY_REWARD = "separability_reward"
-"""The per-step separability reward under ``"next"`` (:class:`SeparabilityRewardTransform`)."""
+SEPARABILITY_REWARD = keys.SEPARABILITY_REWARD
 
 
 def _pair_index(n: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -219,7 +219,7 @@ class SeparabilityRewardTransform(Transform):
     intervened factors (``V`` different values). Each rollout's observations ``o_0 .. o_T`` are cut into
     ``W = T // k`` segments ``o_{wk : wk+k}`` (``k + 1`` observations each); segment ``w`` of row ``i`` is an
     anchor, the same segment of row ``i``'s pair its positive, that of the other half's rows at the other
-    ``V - 1`` values its negatives (as :func:`~mist_torchrl.exploration.probing.intervention_segments`). Its
+    ``V - 1`` values its negatives (as :func:`~mist_torchrl.exploration.scoring.intervention_segments`). Its
     score is the InfoNCE log-ratio against ``identical segments``:
 
         r_{i,w} = log(1 + N) - L_cl(x_{i,w}; x_{pos}, {x_neg})        (0 for identical segments)

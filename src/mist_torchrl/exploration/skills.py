@@ -20,6 +20,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from mist_torchrl import keys
 from mist_torchrl.exploration._checks import check_int
 
 __all__ = [
@@ -32,12 +33,7 @@ __all__ = [
     "skill_log_prior",
 ]
 
-SKILL = "skill"
-"""z: the skill the exploration policy is conditioned on, ``[*batch, d_z]``, unit norm."""
-SKILL_STEPS = ("skill_state", "steps")
-"""Steps since the current skill was drawn, ``[*batch, 1]`` (int64); per env, reset with it."""
-INTRINSIC_REWARD = "intrinsic_reward"
-"""r_int: a skill reward (DIAYN's log q(z|s') - log p(z), METRA's (phi(s') - phi(s))^T z), under ``"next"``."""
+SKILL, SKILL_STEPS, INTRINSIC_REWARD = keys.SKILL, keys.SKILL_STEPS, keys.INTRINSIC_REWARD
 SKILL_DIM = 8
 """Default d_z. The paper's hyperparameter tables (tab:hparams1/2) do not state the skill dimension."""
 

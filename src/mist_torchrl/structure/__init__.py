@@ -6,7 +6,6 @@ from mist_torchrl.structure.mine import MINE, MINEStatistics, gaussian_mi
 from mist_torchrl.structure.networks import (
     MaskedFeatures,
     MaskedFeaturesModule,
-    MaskedReward,
     MistStructure,
     masked_features_module,
 )
@@ -20,7 +19,6 @@ __all__ = [
     "MINEStatistics",
     "MaskedFeatures",
     "MaskedFeaturesModule",
-    "MaskedReward",
     "MistDreamerV3Loss",
     "MistStructure",
     "MistStructureLoss",

@@ -32,6 +32,7 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import DreamerV3Loss, LossModule, symlog
 
 from mist_torchrl import keys
+from mist_torchrl.structure.dropin import DropInWarning, OptimizerWatch
 from mist_torchrl.structure.networks import MistStructure
 
 __all__ = ["MistDreamerV3Loss", "MistStructureLoss", "cosine_schedule"]
@@ -83,20 +84,15 @@ class MistStructureLoss(LossModule):
             whole run); earlier leaves the actor and value time on a mask that has stopped moving.
         use_task: read the task descriptor ``g`` from the ``task`` key (rename it with ``set_keys``);
             ``False`` uses the symlog reward, the paper's fallback when a task has no instruction.
-        total_steps: the number of training updates. Given, each forward pass in training mode advances
-            the schedules by ``1 / total_steps`` (no :meth:`set_progress` calls needed). Without it and
-            without :meth:`set_progress`, the MI and sparsity weights stay at their start values (0 by
-            default): a warning says so after 1,000 training forwards.
-        projection_decay: weight of the projected mask's decay (``GatedMask.projection_penalty``,
-            ``loss_mist_projection``); 0 without a projection.
-        rate_weight: an information bottleneck on the masked latent ``m`` (a variational one with fixed
-            unit noise): the sufficiency terms read ``m + eps``, ``eps ~ N(0, I)``, and
-            ``loss_mist_rate = rate_weight * mean(0.5 * ||m||^2)`` is ``KL(N(m, I) || N(0, I))`` in nats
-            per step, so a direction of ``m`` that does not help predict the reward costs without paying.
-            The actor and value read ``m`` itself. 0 (default): no bottleneck (the paper's objective).
-        units_weight: weight of the factor units' own terms (``loss_units_*``, see
-            :class:`~mist_torchrl.structure.units.FactorUnits`) when the structure gates units; they read the
-            detached latent, so they train the units' encoder, decoder and dynamics and nothing else.
+        total_steps: the number of training updates: optimizer steps that update the structure's
+            parameters, not environment frames. Given, each such step advances the schedules by
+            ``1 / total_steps`` (no :meth:`set_progress` calls needed); a forward call that no optimizer
+            step follows advances nothing (see :class:`~mist_torchrl.structure.dropin.OptimizerWatch`). A
+            run that ends with the progress below ``schedule_start`` (a frame count passed here) is named
+            by a :class:`~mist_torchrl.structure.dropin.DropInWarning` when the loss is collected. Without
+            ``total_steps`` and without a :meth:`set_progress` call before the first training-mode call,
+            the MI and sparsity weights stay at their start values (0 by default): a warning says so at
+            that first call.
 
     ``forward(td)`` reads ``state``, ``belief`` (``[B, T, .]``), ``action`` and ``reward`` and returns
     ``loss_mist_sufficiency``, ``loss_mist_mi`` (statistics network + mask), ``loss_mist_sparsity``
@@ -134,8 +130,7 @@ class MistStructureLoss(LossModule):
         self, structure: MistStructure, *, lambda_sufficiency: float = 1.0, mi_weight_start: float = 0.0,
         mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
         schedule_start: float = 0.1, schedule_end: float = 1.0, use_task: bool = False, sufficiency_horizon: int = 1,
-        projection_decay: float = 0.0, rate_weight: float = 0.0, total_steps: int | None = None,
-        units_weight: float = 1.0,
+        total_steps: int | None = None,
     ):
         super().__init__()
         if total_steps is not None and (isinstance(total_steps, bool) or not isinstance(total_steps, int)
@@ -143,8 +138,7 @@ class MistStructureLoss(LossModule):
             raise ValueError(f"total_steps must be a positive integer or None, got {total_steps!r}")
         for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
                             ("mi_weight_end", mi_weight_end), ("sparsity_start", sparsity_start),
-                            ("sparsity_end", sparsity_end), ("projection_decay", projection_decay),
-                            ("rate_weight", rate_weight), ("units_weight", units_weight)):
+                            ("sparsity_end", sparsity_end)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if isinstance(sufficiency_horizon, bool) or not isinstance(sufficiency_horizon, int) or sufficiency_horizon < 1:
@@ -167,57 +161,100 @@ class MistStructureLoss(LossModule):
         self.schedule_start, self.schedule_end = schedule_start, schedule_end
         self.use_task = use_task
         self.sufficiency_horizon = sufficiency_horizon
-        self.projection_decay = projection_decay
-        self.rate_weight = rate_weight
-        self.units_weight = units_weight
         self.register_buffer("progress", torch.zeros(()))
         self.total_steps = total_steps
         self._checked_descriptor = False
-        self._forwards_at_zero = 0
         self._steps = None  # updates done with total_steps, read once from ``progress`` (which a checkpoint restores)
+        self._progress_set = False  # set_progress was called: the caller drives the schedules
+        self._progress_value = None  # the last fraction set_progress wrote
+        self._model_keys = None  # the tensor keys of the DreamerV3ModelLoss this loss reads (from_model_loss)
+        self._first_call_checked = False
+        self._watch = None  # the optimizer watch (dropin.py): at construction with total_steps, else at the first call
+        if total_steps is not None:
+            self._watch = OptimizerWatch(self)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
-    def param_groups(self, lr: float = 1e-3) -> list[dict]:
-        """The structure's parameters as one optimizer group (``{"params", "lr"}``). They belong to no
-        TorchRL DreamerV3 loss: an optimizer built from the model, actor and value losses alone never
-        trains the mask, the masked reward head or MINE. Add these groups to it."""
-        return [{"params": list(self.structure.parameters()), "lr": lr}]
+    def param_groups(self, lr: float = 1e-3, **options) -> list[dict]:
+        """The structure's parameters as one optimizer group (``{"params", "lr", **options}``). They belong to no
+        TorchRL DreamerV3 loss: an optimizer built from the model, actor and value losses alone never trains the
+        mask, the masked reward head or MINE; a warning names the parts that no optimizer stepped in the first
+        update. ``options`` are further group keys, e.g. ``warmup_steps=0`` under TorchRL's ``DreamerV3Optimizer``,
+        whose default warm-up (1,000 updates) would otherwise hold the structure's rate down too (also warned)."""
+        if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+            raise ValueError(f"lr must be a finite number > 0, got {lr!r}")
+        return [{"params": list(self.structure.parameters()), "lr": lr, **options}]
 
     def set_progress(self, fraction: float) -> None:
-        self.progress.fill_(min(max(float(fraction), 0.0), 1.0))
+        value = min(max(float(fraction), 0.0), 1.0)
+        self.progress.fill_(value)
         self._steps = None
+        self._progress_set = True
+        self._progress_value = value  # what the watch reads (a float: no device read per update)
 
     def _load_from_state_dict(self, *args, **kwargs):
         super()._load_from_state_dict(*args, **kwargs)
         self._steps = None  # re-read from the loaded progress
 
-    def _advance(self) -> None:
-        if not self.training:
+    def __getstate__(self):
+        state = super().__getstate__()
+        state["_watch"] = None  # a process-wide optimizer hook: a copy starts without one (its first call adds it)
+        return state
+
+    def _count_update(self) -> None:
+        """One optimizer update of the structure (called by the watch): moves the progress with ``total_steps``."""
+        if self.total_steps is None:
             return
-        if self.total_steps is not None:  # counted in whole updates: no drift from float sums, no device read
-            if self._steps is None:
-                self._steps = round(float(self.progress) * self.total_steps)
-            self._steps = min(self._steps + 1, self.total_steps)
-            self.progress.fill_(self._steps / self.total_steps)
+        if self._steps is None:  # counted in whole updates: no drift from float sums, one device read per resume
+            self._steps = round(float(self.progress) * self.total_steps)
+        self._steps = min(self._steps + 1, self.total_steps)
+        self.progress.fill_(self._steps / self.total_steps)
+
+    def _training_call(self) -> None:
+        """The drop-in checks of a training-mode call (eager only: inside ``torch.compile`` they are skipped)."""
+        if not self.training or torch.compiler.is_compiling():
             return
-        if self._forwards_at_zero >= 0:
-            if float(self.progress) > 0.0:
-                self._forwards_at_zero = -1  # set_progress is being called: stop counting
-            else:
-                self._forwards_at_zero += 1
-                if self._forwards_at_zero == 1000:
-                    self._forwards_at_zero = -1
-                    warnings.warn("MistStructureLoss: 1,000 training updates and the progress is still 0, so the MI "
-                                  "and sparsity weights have not moved from their start values; call "
-                                  "set_progress(fraction_done) each update, or build the loss with total_steps=N",
-                                  stacklevel=3)
+        if self._watch is None:
+            self._watch = OptimizerWatch(self)
+        if not self._first_call_checked:
+            self._first_call_checked = True
+            if self.total_steps is None and not self._progress_set and float(self.progress) == 0.0:
+                warnings.warn("MistStructureLoss: no total_steps and no set_progress call, so the MI and sparsity "
+                              "weights stay at their start values for the whole run; build the loss with "
+                              "total_steps=<number of updates>, or call set_progress(fraction_done) before each "
+                              "update", DropInWarning, stacklevel=3)
+            if not self.structure.__dict__.get("_masked_readers", 0):
+                warnings.warn("MistStructureLoss: no masked-features module was built over this structure, so no "
+                              "actor or value reads the MIST states; put masked_features_module(structure) first in "
+                              "the actor and value networks and have them read mist_state / mist_belief",
+                              DropInWarning, stacklevel=3)
+        self._watch.on_forward()
+
+    def _true_reward_key(self) -> NestedKey:
+        """The reward key, following the model loss's ``true_reward`` key when built by :meth:`from_model_loss`
+        (``model_loss.set_keys(true_reward=...)`` after it is seen) unless ``set_keys(reward=...)`` renamed it."""
+        linked = self._model_keys
+        if linked is not None and self.tensor_keys.reward == linked[1]:
+            return ("next", linked[0].true_reward)
+        return self.tensor_keys.reward
+
+    def _looks_predicted(self, tensordict: TensorDictBase, value: torch.Tensor) -> bool:
+        """Whether ``tensordict`` is a world-model output, whose ``("next", "reward")`` is the prediction: it carries
+        the reward head's logits, or the reward has a gradient history (a replay sample's reward never does)."""
+        logits = "reward_logits" if self._model_keys is None else self._model_keys[0].reward_logits
+        return value.requires_grad or tensordict.get(("next", logits), None) is not None
 
     def _read(self, tensordict: TensorDictBase, key: NestedKey, *, fallback: NestedKey | None = None) -> torch.Tensor:
         value = tensordict.get(key, None)
         if value is None and fallback is not None:
             value = tensordict.get(fallback, None)
+            if value is not None and self._looks_predicted(tensordict, value):
+                raise KeyError(f"MistStructureLoss reads the true reward from {key!r}, which the input does not have; "
+                               f"its {fallback!r} is the world model's prediction (the input is a model loss's "
+                               f"output), not the reward. Build the loss with MistStructureLoss.from_model_loss("
+                               f"model_loss, ...) (it follows model_loss.set_keys(true_reward=...)), or name the key "
+                               f"with set_keys(reward=('next', <the model loss's true_reward key>))")
         if value is None:
             tried = f"{key!r}" + (f" or {fallback!r}" if fallback is not None else "")
             raise KeyError(f"MistStructureLoss reads {tried}, which the input does not have (keys: "
@@ -252,14 +289,16 @@ class MistStructureLoss(LossModule):
         k = self.tensor_keys
         state, belief = self._read(tensordict, k.state), self._read(tensordict, k.belief)
         action = self._read(tensordict, k.action)
-        reward = self._read(tensordict, k.reward, fallback=k.raw_reward)
+        if self._model_keys is None:
+            reward = self._read(tensordict, k.reward, fallback=k.raw_reward)
+        else:  # a model loss's output: its true reward is there, and its ("next", "reward") is the prediction
+            reward = self._read(tensordict, self._true_reward_key())
         s.check_sizes(state, belief, action)
-        self._advance()
+        self._training_call()
         mi_weight, sparsity_weight = self.weights()
         masked, gate = s.masked(state, belief)
         out = {}
-        read = masked + torch.randn_like(masked) if self.rate_weight > 0 else masked
-        sufficiency = self._sufficiency(read, action, reward)
+        sufficiency = self._sufficiency(masked, action, reward)
         out["loss_mist_sufficiency"] = self.lambda_sufficiency * sufficiency
         x = masked.reshape(-1, masked.shape[-1])
         y = symlog(reward).reshape(x.shape[0], -1).to(x.dtype)
@@ -291,13 +330,6 @@ class MistStructureLoss(LossModule):
         out["loss_mist_mi"] = loss_mi
         out["loss_mist_sparsity"] = sparsity_weight * s.mask.sparsity(torch.cat([state, belief], -1)) / max(
             int(s.mask.active.sum()), 1)
-        if self.rate_weight > 0:
-            out["loss_mist_rate"] = self.rate_weight * 0.5 * masked.pow(2).sum(-1).mean()
-        if s.mask.projected:
-            out["loss_mist_projection"] = self.projection_decay * s.mask.projection_penalty()
-        if s.mask.units is not None:  # the units' own objective: the only one that trains their encoder
-            for name, term in s.mask.units.loss(torch.cat([state, belief], -1), action).items():
-                out[name] = self.units_weight * term
         active = gate[..., s.mask.active]
         out.update(
             mist_mi_estimate=estimate,
@@ -322,6 +354,9 @@ def _from_model_loss(cls, model_loss, structure: MistStructure, **kwargs) -> Mis
     loss = cls(structure, **kwargs)
     k = model_loss.tensor_keys
     loss.set_keys(reward=("next", k.true_reward), raw_reward=("next", k.reward))
+    # The model loss's keys object itself (set_keys changes it in place): a later
+    # model_loss.set_keys(true_reward=...) is followed, and the prediction is never read in its place.
+    loss._model_keys = (k, loss.tensor_keys.reward)
     return loss
 
 

@@ -14,7 +14,7 @@ straight-through path needs nothing beyond the mask and lets the sufficiency
 loss open exactly the coordinates it uses. The sparsity term of Eq. (l1mask),
 ``||ReLU(Gate)||_1``, is taken on the relaxed gate ``sigmoid(pi / temperature)``
 (see :meth:`GatedMask.sparsity`), whose gradient pushes ``b_gate`` down.
-Readers that must not train the mask (actor, value, imagination reward) call
+Readers that must not train the mask (actor, value) call
 :meth:`GatedMask.frozen`: same values, no straight-through term, and the exact
 derivative ``gate * exp(r_mag)`` to the latent. In a TensorDict pipeline the mask is applied by
 :class:`~mist_torchrl.structure.networks.MaskedFeaturesModule` (frozen or not), the one module that does.
@@ -30,19 +30,19 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from mist_torchrl import keys
+from mist_torchrl.arguments import check_choice
+
 __all__ = ["GATES", "MASKED_BELIEF", "MASKED_STATE", "MASK_GATE", "GatedMask", "cover_mask"]
 
-MASKED_STATE = "mist_state"
-MASKED_BELIEF = "mist_belief"
-MASK_GATE = "mask_gate"
-_COVERS = ("both", "belief", "state")
+MASKED_STATE, MASKED_BELIEF, MASK_GATE = keys.MASKED_STATE, keys.MASKED_BELIEF, keys.MASK_GATE
+_COVERS = COVERS = ("both", "belief", "state")
 GATES = ("paper", "coordinate", "block")
 
 
 def cover_mask(state_dim: int, belief_dim: int, cover: str) -> torch.Tensor:
     """Boolean ``[state_dim + belief_dim]``: the coordinates of ``[state, belief]`` the mask covers."""
-    if cover not in _COVERS:
-        raise ValueError(f"cover must be one of {', '.join(_COVERS)}, got {cover!r}")
+    check_choice("cover", cover, _COVERS)
     return torch.cat([torch.full((state_dim,), cover in ("both", "state")),
                       torch.full((belief_dim,), cover in ("both", "belief"))])
 
@@ -79,23 +79,6 @@ class GatedMask(nn.Module):
             independent blocks (:func:`~mist_torchrl.world_model.make_independent_blocks`); the
             group's gate bias is the mean of its coordinates' ``b_gate``. Default: ``"paper"``.
         groups (Tensor, optional): long ``[dim]``, the group of each coordinate (``gate="block"`` only).
-        closed (Tensor, optional): boolean ``[dim]``; coordinates that are always closed (gate fixed
-            to 0) and never counted: the part of a latent that the MIST states must never read (the
-            rest part of a split latent). Default: none.
-        projected (bool): gate a learned linear map of the latent, ``gate * magnitude(W s)``, instead of
-            its coordinates (``W`` starts as the identity). On an entangled latent, where every
-            coordinate carries every factor, no coordinate mask can drop a distractor; a learned
-            basis can, if what trains ``W`` (the sufficiency term) only pulls task directions into
-            the open rows and a decay (:meth:`projection_penalty`) shrinks the rest. A departure from
-            the paper's coordinate mask. Needs every coordinate active and none closed. Default: False.
-        projection_init (str): ``W`` at the start: ``"identity"`` (the mask starts as the coordinate mask)
-            or ``"small"`` (entries ``N(0, 0.01^2 / dim)``: every row starts close to empty, so what it
-            carries is what the losses that train it put there). Default: ``"identity"``.
-        units (FactorUnits, optional): gate ``dim`` learned scalar units of the latent
-            (:class:`~mist_torchrl.structure.units.FactorUnits`, ``units == latent_dim == dim``) instead of
-            its coordinates. The units are trained by their own loss only: every call here reads them with
-            the encoder's weights held fixed. A departure from the paper's coordinate mask. Needs every
-            coordinate active and none closed, and excludes ``projected``. Default: None.
 
     Examples:
         >>> mask = GatedMask(4)
@@ -105,12 +88,9 @@ class GatedMask(nn.Module):
     """
 
     def __init__(self, dim: int, *, temperature: float = 0.1, init_open: float = 1.0,
-                 active: torch.Tensor | None = None, gate: str = "paper", groups: torch.Tensor | None = None,
-                 closed: torch.Tensor | None = None, projected: bool = False, projection_init: str = "identity",
-                 units: nn.Module | None = None):
+                 active: torch.Tensor | None = None, gate: str = "paper", groups: torch.Tensor | None = None):
         super().__init__()
-        if gate not in GATES:
-            raise ValueError(f"gate must be one of {', '.join(GATES)}, got {gate!r}")
+        check_choice("gate", gate, GATES)
         if (gate == "block") != (groups is not None):
             raise ValueError("gate='block' needs groups (the block of each coordinate), and only it takes them")
         self.gate = gate
@@ -123,70 +103,38 @@ class GatedMask(nn.Module):
         self.b_mag = nn.Parameter(torch.zeros(dim))
         self.temperature = temperature
         active = torch.ones(dim, dtype=torch.bool) if active is None else active.to(torch.bool).reshape(dim)
-        closed = torch.zeros(dim, dtype=torch.bool) if closed is None else closed.to(torch.bool).reshape(dim)
-        self.register_buffer("active", active & ~closed)
-        self.register_buffer("closed", closed)
+        self.register_buffer("active", active)
         if groups is not None:
             groups = torch.as_tensor(groups, dtype=torch.long).reshape(-1)
             if groups.numel() != dim:
                 raise ValueError(f"groups has {groups.numel()} entries, expected dim={dim}")
             same = (groups[:, None] == groups[None, :]).float()
             self.register_buffer("group_average", same / same.sum(1, keepdim=True))
-        self.projected = bool(projected)
-        if self.projected:
-            if not bool(self.active.all()) or bool(closed.any()):
-                raise ValueError("projected=True mixes every coordinate: it needs all of them active (cover='both', "
-                                 "use_mask=True) and none closed")
-            if projection_init not in ("identity", "small"):
-                raise ValueError(f"projection_init must be 'identity' or 'small', got {projection_init!r}")
-            init = torch.eye(dim) if projection_init == "identity" else torch.randn(dim, dim) * (0.01 / dim ** 0.5)
-            self.weight = nn.Parameter(init)
-        if units is not None:
-            if self.projected:
-                raise ValueError("units and projected=True are two different maps under the mask: choose one")
-            if not bool(self.active.all()) or bool(closed.any()):
-                raise ValueError("units mix every coordinate: they need all of them active (cover='both', "
-                                 "use_mask=True) and none closed")
-            if (units.latent_dim, units.units) != (dim, dim):
-                raise ValueError(f"units must map the {dim}-dim latent to {dim} units, got latent_dim="
-                                 f"{units.latent_dim}, units={units.units}")
-        self.units = units
 
-    def project(self, latent: torch.Tensor, *, detach: bool = False) -> torch.Tensor:
-        """``W s`` for a projected mask (``detach``: with ``W`` held fixed), the units ``E(s)`` (always with the
-        encoder held fixed: only their own loss trains them), else ``latent`` itself."""
-        if self.units is not None:
-            return self.units(latent, detach=True)
-        if not self.projected:
-            return latent
-        weight = self.weight.detach() if detach else self.weight
-        return latent @ weight.to(latent.dtype).T
-
-    def projection_penalty(self) -> torch.Tensor:
-        """Mean squared entry of ``W`` times ``dim`` (the identity scores 1): a decay that empties the rows
-        the sufficiency term does not use. Zero without a projection."""
-        if not self.projected:
-            return self.b_gate.new_zeros(())
-        return self.weight.pow(2).sum() / self.weight.shape[0]
+    def _check_size(self, latent: torch.Tensor) -> None:
+        """A ``ValueError`` naming the sizes, before a bare broadcast error deeper in (shapes only: no device read)."""
+        if latent.shape[-1] != self.b_gate.shape[0]:
+            raise ValueError(f"GatedMask over {self.b_gate.shape[0]} coordinates got a latent of shape "
+                             f"{tuple(latent.shape)}: over a world model's [state, belief] the last size must be "
+                             f"state_dim + belief_dim, the sizes the MistStructure was built with")
 
     def _bias(self) -> torch.Tensor:
         return self.group_average @ self.b_gate if self.gate == "block" else self.b_gate
 
     def _folded_bias(self) -> torch.Tensor:
-        """Gate bias with the fixed coordinates folded in: +inf (always open) outside ``active``, -inf if closed."""
-        fixed = torch.where(self.closed, float("-inf"), float("inf")).to(self.b_gate.dtype)
-        return torch.where(self.active, self._bias(), fixed)
+        """Gate bias with the uncovered coordinates folded in: +inf (always open) outside ``active``."""
+        return torch.where(self.active, self._bias(), torch.full_like(self.b_gate, float("inf")))
 
     def pre_gate(self, latent: torch.Tensor) -> torch.Tensor:
         if self.gate == "paper":
-            return self.project(latent).abs() + self.b_gate
+            return latent.abs() + self.b_gate
         return self._bias().expand_as(latent)
 
     def forward(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Return ``(masked latent, binary gate)``, both shaped like ``latent``."""
         # Uncovered coordinates: gate bias +inf (always open), magnitude the identity. Folding
         # ``active`` into the per-coordinate parameters keeps the batch-sized work to a few ops.
-        latent = self.project(latent)
+        self._check_size(latent)
         bias = self._folded_bias()
         scale = torch.where(self.active, torch.exp(self.r_mag), torch.ones_like(self.r_mag))
         shift = torch.where(self.active, self.b_mag, torch.zeros_like(self.b_mag))
@@ -205,8 +153,7 @@ class GatedMask(nn.Module):
         """
         if torch.compiler.is_compiling():
             return self._coefficients_now()
-        tracked = (self.b_gate, self.r_mag, self.b_mag, self.active, self.closed)
-        tracked += (self.weight,) if self.projected else ()
+        tracked = (self.b_gate, self.r_mag, self.b_mag, self.active)
         # Keyed on the weights' values, not their version counters: a weight sync into shared memory (TorchRL's
         # SharedMemWeightSyncScheme, a collector worker reading the learner's weights) writes them from another
         # process, which bumps no version counter here.
@@ -229,15 +176,15 @@ class GatedMask(nn.Module):
             return scale * open_, shift * open_, None, open_
 
     def frozen(self, latent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`forward` with the weights held fixed: the actor's, value's and imagination's path.
+        """:meth:`forward` with the weights held fixed: the actor's and value's path (in imagination too).
 
         Same values as :meth:`forward`. No gradient reaches the weights, and the gradient to
         ``latent`` is the exact (almost-everywhere) derivative of the gated map, ``gate * scale``:
         the straight-through surrogate exists to train ``b_gate``, which these calls do not.
         The coefficients are computed once per weight update, so a call costs a handful of ops.
         """
+        self._check_size(latent)
         scale, shift, threshold, fixed_gate = self._frozen_coefficients()
-        latent = self.project(latent, detach=True)
         if threshold is None:
             return torch.addcmul(shift, latent, scale), fixed_gate.to(latent.dtype).expand_as(latent)
         open_ = latent.abs() > threshold

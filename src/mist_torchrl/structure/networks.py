@@ -1,6 +1,6 @@
 """The structure networks of MIST-WM: the gated mask with its masked reward head and MINE
-(:class:`MistStructure`), and the views of the mask the actor, the value and imagination read
-(:class:`MaskedFeatures`, :class:`MaskedReward`). The objectives that train them are in
+(:class:`MistStructure`), and the view of the mask the actor and the value read
+(:class:`MaskedFeatures`). The objectives that train them are in
 :mod:`mist_torchrl.structure.loss`.
 """
 
@@ -14,11 +14,11 @@ from torchrl.modules import DreamerV3MLP, SymExpTwoHot
 from torchrl.objectives.utils import hold_out_net
 
 from mist_torchrl import keys
+from mist_torchrl.structure.dropin import check_masked_readers
 from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE, GatedMask, cover_mask
 from mist_torchrl.structure.mine import MINE
-from mist_torchrl.structure.units import FactorUnits
 
-__all__ = ["MaskedFeatures", "MaskedFeaturesModule", "MaskedReward", "MistStructure", "masked_features_module"]
+__all__ = ["MaskedFeatures", "MaskedFeaturesModule", "MistStructure", "masked_features_module"]
 
 
 class MistStructure(nn.Module):
@@ -39,33 +39,19 @@ class MistStructure(nn.Module):
         groups: block of each ``[state, belief]`` coordinate, for ``gate="block"``.
         masked_dynamics: add a residual one-step model in the masked space (``dynamics``), needed by
             :class:`MistStructureLoss` with ``sufficiency_horizon > 1``.
-        closed: boolean ``[state_dim + belief_dim]``, coordinates the MIST states never read (gate fixed
-            to 0, also with ``use_mask=False``): the rest part of a split latent
-            (:meth:`~mist_torchrl.world_model.DreamerV3Parts.task_coordinates` gives the task part).
-        projected: gate a learned linear map of the latent instead of its coordinates (see
-            :class:`~mist_torchrl.structure.mask.GatedMask`); a departure from the paper's mask.
-        projection_init: ``"identity"`` or ``"small"``, the projection's start (``GatedMask``).
-        units: gate ``state_dim + belief_dim`` learned scalar units of the latent, each with its own dynamics
-            (:class:`~mist_torchrl.structure.units.FactorUnits`, trained by ``MistStructureLoss``'s
-            ``loss_units_*`` terms only), instead of its coordinates; a departure from the paper's mask.
-        units_horizon: open-loop steps of the units' mechanisms term.
     """
 
     def __init__(
         self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 0, cover: str = "both",
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
-        masked_dynamics: bool = False, groups: torch.Tensor | None = None, closed: torch.Tensor | None = None,
-        projected: bool = False, projection_init: str = "identity", units: bool = False, units_horizon: int = 8,
+        masked_dynamics: bool = False, groups: torch.Tensor | None = None,
     ):
         super().__init__()
         dim = state_dim + belief_dim
         active = cover_mask(state_dim, belief_dim, cover)
-        factor_units = (FactorUnits(latent_dim=dim, units=dim, action_dim=action_dim, horizon=units_horizon)
-                        if units else None)
         self.mask = GatedMask(dim, temperature=temperature, active=active if use_mask else torch.zeros(dim), gate=gate,
-                              groups=groups, closed=closed, projected=projected,
-                              projection_init=projection_init, units=factor_units)
+                              groups=groups)
         self.use_mask = use_mask
         self.state_dim, self.belief_dim, self.action_dim, self.task_dim = state_dim, belief_dim, action_dim, task_dim
         self.reward_head = DreamerV3MLP(dim + action_dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim,
@@ -94,8 +80,8 @@ class MistStructure(nn.Module):
         """``(masked latent [.., D], gate [.., D])``; ``frozen``: no gradient reaches the mask's weights.
 
         Frozen calls on the very same ``state`` / ``belief`` tensors (unchanged since, same mask
-        weights, same grad mode) return the previous result: in imagination the masked reward
-        of step ``t`` and the actor at step ``t + 1`` read one latent, and mask it once.
+        weights, same grad mode) return the previous result: two frozen readers of one latent mask
+        it once.
         """
         if not frozen:
             return self.mask(torch.cat([state, belief], -1))
@@ -150,6 +136,8 @@ class MaskedFeatures(nn.Module):
     def __init__(self, structure: MistStructure, *, register: bool = True):
         super().__init__()
         self.__dict__["structure"] = structure
+        # Counted on the structure: its loss warns when nothing was ever built to read the masked latent.
+        structure.__dict__["_masked_readers"] = structure.__dict__.get("_masked_readers", 0) + 1
         if register:
             self.mask = structure.mask
 
@@ -159,27 +147,15 @@ class MaskedFeatures(nn.Module):
         # A registered mask is the structure's own (a deepcopy copies both as one object, and weight
         # syncs write into it in place), so the structure's cached frozen path applies it.
         structure = self.structure
+        if (state.shape[-1], belief.shape[-1]) != (structure.state_dim, structure.belief_dim) or \
+                state.shape[:-1] != belief.shape[:-1]:
+            raise ValueError(f"the mask was built for state_dim={structure.state_dim}, belief_dim={structure.belief_dim}; "
+                             f"got state {tuple(state.shape)} and belief {tuple(belief.shape)} (same leading shape "
+                             f"needed). With TorchRL's DreamerV3, state_dim = num_categoricals * num_classes and "
+                             f"belief_dim = the RSSM's hidden size (rnn_hidden_dim)")
         masked, gates = structure.masked(state, belief, frozen=frozen)
         out = masked[..., : structure.state_dim], masked[..., structure.state_dim:]
         return (*out, gates) if gate else out
-
-
-class MaskedReward(nn.Module):
-    """Imagination reward from the masked reward head: ``(state, belief, action) -> reward``.
-
-    Mask and head weights are read-only here: the actor's imagined returns must not train
-    the reward model (``hold_out_net`` of the imagination env cannot see these weights,
-    which the structure owns).
-    """
-
-    def __init__(self, structure: MistStructure):
-        super().__init__()
-        self.__dict__["structure"] = structure
-
-    def forward(self, state, belief, action):
-        masked, _ = self.structure.masked(state, belief, frozen=True)
-        logits = self.structure.reward_logits(masked, action, frozen=True)
-        return logits, self.structure.two_hot(logits)
 
 
 class MaskedFeaturesModule(TensorDictModuleBase):
@@ -212,8 +188,12 @@ class MaskedFeaturesModule(TensorDictModuleBase):
 
         self.in_keys = [state_key, belief_key]
         self.out_keys = [key(MASKED_STATE), key(MASKED_BELIEF)] + ([key(gate_key)] if gate_key else [])
+        self._readers_checked = False
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self._readers_checked and not torch.compiler.is_compiling():
+            self._readers_checked = True  # once: the sequence this module runs in reads mist_state, not state
+            check_masked_readers(self)
         outputs = self.module(tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]), frozen=self.frozen,
                               gate=len(self.out_keys) == 3)
         for key, value in zip(self.out_keys, outputs):

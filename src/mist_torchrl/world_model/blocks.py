@@ -36,8 +36,7 @@ from torch import nn
 from torch.nn.utils import parametrize
 from torchrl.modules import RSSMPosteriorV3, RSSMPriorV3
 
-__all__ = ["GroupRMSNorm", "WeightMask", "latent_blocks", "make_block_dependencies", "make_independent_blocks",
-           "split_dependencies"]
+__all__ = ["GroupRMSNorm", "WeightMask", "latent_blocks", "make_block_dependencies", "make_independent_blocks"]
 
 
 class WeightMask(nn.Module):
@@ -96,19 +95,6 @@ def latent_blocks(*, state_dim: int, belief_dim: int, num_blocks: int) -> torch.
     return torch.cat([_group_of(state_dim, num_blocks), _group_of(belief_dim, num_blocks)])
 
 
-def split_dependencies(num_blocks: int, task_blocks: int) -> torch.Tensor:
-    """Dependency matrix of a task / rest split: blocks ``0 .. task_blocks - 1`` form the task part.
-
-    A task block reads only task blocks (and the action); a rest block reads every block. Nothing
-    of the rest can reach the task part, so the task part is a world model of its own.
-    """
-    if not 0 < task_blocks < num_blocks:
-        raise ValueError(f"task_blocks must be in [1, num_blocks - 1] = [1, {num_blocks - 1}], got {task_blocks}")
-    reads = torch.ones(num_blocks, num_blocks, dtype=torch.bool)
-    reads[:task_blocks, task_blocks:] = False
-    return reads
-
-
 def make_independent_blocks(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, num_blocks: int) -> None:
     """Factorise a DreamerV3 prior / posterior pair into ``num_blocks`` independent blocks, in place.
 
@@ -144,7 +130,9 @@ def make_block_dependencies(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, r
         ...                     num_categoricals=4, num_classes=2, recurrent_model="block_gru", num_blocks=4)
         >>> posterior = RSSMPosteriorV3(hidden_dim=8, num_categoricals=4, num_classes=2, rnn_hidden_dim=8,
         ...                             obs_embed_dim=3, use_rms_norm=True)
-        >>> make_block_dependencies(prior, posterior, reads=split_dependencies(4, 2))
+        >>> reads = torch.eye(4, dtype=torch.bool)
+        >>> reads[1, 0] = True  # block 1 also reads block 0
+        >>> make_block_dependencies(prior, posterior, reads=reads)
     """
     reads = torch.as_tensor(reads, dtype=torch.bool)
     k = reads.shape[0]
@@ -167,8 +155,7 @@ def make_block_dependencies(prior: RSSMPriorV3, posterior: RSSMPosteriorV3, *, r
 
     # Every layer keeps the dependency structure at the level of blocks and is dense within it:
     # output group i of a layer reads input group j where reads[i, j]. With the identity, each block
-    # is a model of its own; with a split, each part is a dense model of its own (the task part),
-    # or reads everything (the rest).
+    # is a model of its own.
     # GRU input projections: hidden group j is a function of the belief / categorical groups j reads.
     _mask_linear(rnn.belief_projection[0], _block_reads(hidden, belief_dim, reads))
     _mask_linear(rnn.state_projection[0], _block_reads(hidden, state_dim, reads))

@@ -4,7 +4,7 @@ Any TorchRL policy (PPO, SAC, ...) can then read what a MIST-WM world model keep
 instead of the raw observation::
 
     from mist_torchrl.agent import load_agent
-    from mist_torchrl.mist_state import MistStateTransform
+    from mist_torchrl.policies.mist_state import MistStateTransform
 
     parts, _ = load_agent("runs/<date>/<time>/checkpoints")       # a mist_dreamer.py checkpoint
     env = make_env("factored", task="default", num_envs=8)
@@ -36,7 +36,7 @@ from mist_torchrl import keys
 
 __all__ = ["FEATURES", "MIST_OBS", "MistStateTransform"]
 
-MIST_OBS = "mist_obs"
+MIST_OBS = keys.MIST_OBS
 FEATURES = ("mist", "latent")
 
 

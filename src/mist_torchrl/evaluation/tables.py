@@ -106,3 +106,32 @@ def write_csv(path: Path, records: Sequence[dict], fields: Sequence[str]) -> Non
         writer.writeheader()
         for record in records:
             writer.writerow({k: ("" if record.get(k) is None else record.get(k)) for k in fields})
+
+
+PAPER_AVERAGE = ("C-pos", "C-orient", "G-pos", "G-orient", "G-openness", "C-mass")
+"""The columns the paper's RoboSuite probing average is taken over (every column but the size)."""
+
+
+def probe_groups(r2: dict[str, float]) -> dict[str, float]:
+    """The RoboSuite probing scene's per-factor R^2 in the paper's columns (mean over each column's factors, as
+    :data:`~mist_torchrl.envs.robosuite.PROBE_GROUPS`, over the factors with an R^2: ``nan`` marks one constant on
+    the held-out episodes, such as every size here), then ``average`` over :data:`PAPER_AVERAGE`; the scene's own
+    ``C-friction`` column is reported but not averaged (the paper has none)."""
+    from mist_torchrl.envs.robosuite import probe_group_members
+
+    out = {}
+    for column, members in probe_group_members(list(r2)).items():
+        defined = [r2[n] for n in members if not math.isnan(r2[n])]
+        out[column] = sum(defined) / len(defined) if defined else float("nan")
+    averaged = [out[c] for c in PAPER_AVERAGE if not math.isnan(out[c])]
+    out["average"] = sum(averaged) / len(averaged) if averaged else float("nan")
+    return out
+
+
+def probing_markdown(results: dict[str, dict[str, float]], names: Sequence[str]) -> str:
+    """The probing table: one row per method, one column per factor of ``names`` and the average (R^2)."""
+    header = "| method | " + " | ".join(names) + " | average |"
+    lines = [header, "|" + "---|" * (len(names) + 2)]
+    for method, r2 in results.items():
+        lines.append(f"| {method} | " + " | ".join(f"{r2[n]:.2f}" for n in names) + f" | {r2['average']:.2f} |")
+    return "\n".join(lines)

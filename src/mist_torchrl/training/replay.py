@@ -17,9 +17,7 @@ from mist_torchrl import keys
 
 __all__ = ["TRAJ_KEY", "SharedFrames", "replay_keys", "sequence_replay_buffer"]
 
-TRAJ_KEY = ("collector", "traj_ids")
-#: Per stored step (with :class:`SharedFrames`): where its observation frame is, and in which env's frames.
-FRAME_INDEX, FRAME_ENV = "frame_index", "frame_env"
+TRAJ_KEY, FRAME_INDEX, FRAME_ENV = keys.TRAJ_KEY, keys.FRAME_INDEX, keys.FRAME_ENV
 
 
 class SharedFrames(Transform):

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 
 from mist_torchrl import keys
-from mist_torchrl.probes import collect_latents, f1_score, kept_factors, probe_r2
+from mist_torchrl.evaluation.probes import collect_latents, f1_score, kept_factors, probe_r2
 
 __all__ = ["plot_active_fraction", "plot_curve", "plot_r2_matrix", "r2_table", "structure_report"]
 
@@ -33,7 +33,7 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         ``factor_r2_full`` and ``factor_r2_masked`` (factor -> R^2, masked ``None`` without a
         structure), ``kept_factors``, ``mask_f1`` (``None`` where the true MIST set is unknown),
         ``mask_active_dims`` (coordinates open on more than half the samples) and ``r2_rows``
-        (latent group -> factor -> R^2: full, masked, open / closed coordinates, parts, z, h, blocks).
+        (latent group -> factor -> R^2: full, masked, open / closed coordinates, z, h, blocks).
     """
     probe_env = make_probe_env(per_round)
     try:
@@ -67,26 +67,16 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
             _, gate = parts.structure.masked(state.to(device), belief.to(device))
         gate = gate.cpu()
         open_dims = gate.float().mean(0) > 0.5
-        # A projected mask gates a learned basis W s: its coordinates are those of W s. Factor units are a
-        # nonlinear map trained on the sampled state, so they are read from it, as the actor reads them.
-        mask = parts.structure.mask
-        with torch.no_grad():
-            gated = (mask.project(torch.cat([state, belief], -1).to(device)).cpu() if mask.units is not None
-                     else mask.project(full, detach=True))
-        masked = probe(gate * gated)
+        masked = probe(gate * full)
         kept = kept_factors(masked)
         out.update(factor_r2_masked=masked, kept_factors=kept, mask_active_dims=int(open_dims.sum()),
                    mask_f1=f1_score(kept, info.mist_factors) if info.mist_factors is not None else None)
         rows["masked latent"] = masked
-        rows["open coordinates"] = probe(gated[:, open_dims])
-        rows["closed coordinates"] = probe(gated[:, ~open_dims])
-    task = parts.task_coordinates()
-    if task is not None:
-        rows["task part"] = probe(full[:, task])
-        rows["rest part"] = probe(full[:, ~task])
+        rows["open coordinates"] = probe(full[:, open_dims])
+        rows["closed coordinates"] = probe(full[:, ~open_dims])
     rows["state (z)"] = probe(probs)
     rows["belief (h)"] = probe(belief)
-    if parts.latent_blocks is not None and task is None:  # the paper's latent groups: one row per block
+    if parts.latent_blocks is not None:  # the paper's latent groups: one row per block
         for block in range(int(parts.latent_blocks.max()) + 1):
             rows[f"block {block}"] = probe(full[:, parts.latent_blocks == block])
     out["r2_rows"] = rows
@@ -122,7 +112,7 @@ def r2_table(full, masked, mist, kept, f1, active_dims, latent_dims, *, episodes
     """``mist`` is the true MIST set, or ``None`` where it is unknown (simulator suites). A ``nan`` R^2 (the probe's
     answer for a factor constant on the held-out steps, such as a Meta-World object that never moved) prints as
     ``const``, explained under the table. ``episodes``: how many probe episodes the R^2 came from (the probe fits
-    on 40 % of them, :func:`~mist_torchrl.probes.probe_r2`); with fewer than :data:`FEW_FIT_EPISODES` to fit on,
+    on 40 % of them, :func:`~mist_torchrl.evaluation.probes.probe_r2`); with fewer than :data:`FEW_FIT_EPISODES` to fit on,
     a line under the table says that R^2 far below 0 is the probe failing to fit, not the latent missing a
     factor."""
     if not full:

@@ -1,6 +1,6 @@
 """Keep training a world model on the data a downstream policy collects (the paper's "Adaptation" rows).
 
-A policy that reads MIST states through :class:`~mist_torchrl.mist_state.MistStateTransform` sees a
+A policy that reads MIST states through :class:`~mist_torchrl.policies.mist_state.MistStateTransform` sees a
 frozen world model by default. :class:`WorldModelAdapter` instead stores every collected batch in a
 sequence replay buffer and takes world-model updates on it: DreamerV3's model loss (reconstruction,
 reward, continuation, KL) and, for a MIST-WM agent, the structure terms (sufficiency, minimality)
@@ -25,8 +25,8 @@ from tensordict import TensorDictBase
 from torchrl.objectives import LossModule
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3Optimizer
 
-from mist_torchrl.replay import replay_keys, sequence_replay_buffer
 from mist_torchrl.training import check_finite
+from mist_torchrl.training.replay import replay_keys, sequence_replay_buffer
 
 __all__ = ["WorldModelAdaptationLoss", "WorldModelAdapter"]
 

@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["ForeachDreamerV3Optimizer"]
+__all__ = ["ForeachDreamerV3Optimizer", "dreamer_param_groups", "make_dreamer_optimizer"]
 
 
 @dataclass
@@ -211,3 +211,39 @@ class ForeachDreamerV3Optimizer(torch.optim.Optimizer):
         else:
             b.low.copy_(b.scratch)
             torch._foreach_add_(b.params, b.low_views, alpha=-lr)
+
+
+def dreamer_param_groups(loss: torch.nn.Module, *, model_lr: float, lr: float, structure: torch.nn.Module | None = None,
+                         structure_lr: float | None = None) -> list[dict]:
+    """The learner's parameter groups over a (MIST-)DreamerV3 ``loss``: the world model (``loss.model_loss``) at
+    ``model_lr``, everything else the loss holds (actor, value) at ``lr``, and, when given, the ``structure``
+    (:class:`~mist_torchrl.structure.MistStructure`: mask, masked reward head, MINE) at ``structure_lr``.
+    Each parameter is in exactly one group."""
+    for name, value in (("model_lr", model_lr), ("lr", lr)) + ((("structure_lr", structure_lr),) if structure else ()):
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
+            raise ValueError(f"{name}={value!r}: a learning rate must be a number > 0")
+    model_params = list(loss.model_loss.parameters())
+    structure_params = list(structure.parameters()) if structure is not None else []
+    taken = {id(p) for p in model_params + structure_params}
+    groups = [
+        {"params": model_params, "lr": model_lr},
+        {"params": [p for p in loss.parameters() if id(p) not in taken], "lr": lr},
+    ]
+    if structure_params:
+        groups.append({"params": structure_params, "lr": structure_lr})
+    return groups
+
+
+def make_dreamer_optimizer(loss: torch.nn.Module, *, model_lr: float, lr: float, agc: float, warmup_steps: int,
+                           structure: torch.nn.Module | None = None, structure_lr: float | None = None,
+                           foreach: bool = True, optimizer_class: type | None = None) -> torch.optim.Optimizer:
+    """DreamerV3's optimizer over :func:`dreamer_param_groups`: :class:`ForeachDreamerV3Optimizer` when
+    ``foreach`` (default), else TorchRL's ``DreamerV3Optimizer`` (same update, same state dict), or
+    ``optimizer_class`` when given (same constructor)."""
+    if optimizer_class is None:
+        from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3Optimizer
+
+        optimizer_class = ForeachDreamerV3Optimizer if foreach else DreamerV3Optimizer
+    groups = dreamer_param_groups(loss, model_lr=model_lr, lr=lr, structure=structure, structure_lr=structure_lr)
+    return optimizer_class(groups, lr=lr, agc=agc, warmup_steps=warmup_steps)
+

@@ -19,6 +19,87 @@ from mist_torchrl import keys
 __all__ = ["collect_latents", "f1_score", "kept_factors", "probe_r2"]
 
 
+def _split(n: int, train_fraction: float, groups: torch.Tensor | None,
+           g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Fitting and held-out sample indices (whole groups when ``groups`` is given), and ``groups`` flattened."""
+    if groups is None:
+        order = torch.randperm(n, generator=g)
+        cut = int(train_fraction * n)
+        return order[:cut], order[cut:], None
+    groups = torch.as_tensor(groups).reshape(-1)
+    if groups.numel() != n:
+        raise ValueError(f"groups has {groups.numel()} entries for {n} samples")
+    labels = groups.unique()
+    if labels.numel() < 2:
+        raise ValueError(f"groups must name at least 2 groups (episodes) to split by, got {labels.numel()}")
+    shuffled = labels[torch.randperm(labels.numel(), generator=g)]
+    n_fit = min(max(int(round(train_fraction * labels.numel())), 1), labels.numel() - 1)
+    fit = torch.isin(groups, shuffled[:n_fit])
+    return fit.nonzero().squeeze(-1), (~fit).nonzero().squeeze(-1), groups
+
+
+def _validation_split(train: torch.Tensor, groups: torch.Tensor | None,
+                      g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """``train`` split into ``(validation, fit)`` indices, a quarter (of the groups) for validation.
+
+    The validation part stops the fit at its best loss: coordinates that carry only noise (one-hot
+    samples, closed gates) then cost the probe nothing, where a fixed number of steps lets it overfit them.
+    """
+    if groups is None:
+        n_val = max(train.numel() // 4, 1)
+        val, fit_idx = train[:n_val], train[n_val:]
+    else:
+        fit_groups = groups[train].unique()
+        fit_groups = fit_groups[torch.randperm(fit_groups.numel(), generator=g)]
+        n_val = max(fit_groups.numel() // 4, 1) if fit_groups.numel() > 1 else 0
+        in_val = torch.isin(groups[train], fit_groups[:n_val])
+        val, fit_idx = train[in_val], train[~in_val]
+    if fit_idx.numel() < 2 or val.numel() == 0:
+        val, fit_idx = train, train
+    return val, fit_idx
+
+
+def _fit_and_predict(x: torch.Tensor, y: torch.Tensor, fit_idx: torch.Tensor, val: torch.Tensor,
+                     test: torch.Tensor, *, hidden: int, steps: int, lr: float, weight_decay: float,
+                     seed: int, g: torch.Generator) -> torch.Tensor:
+    """Fit the MLP probe on ``fit_idx`` and predict ``test``, each factor by the weights best on its own
+    validation loss (checked every 50 steps); the global RNG is left as it was."""
+    num_factors = y.shape[1]
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        net = nn.Sequential(nn.Linear(x.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                            nn.Linear(hidden, num_factors))
+        opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
+        batch = min(1024, fit_idx.numel())
+        best, best_state = float("inf"), None
+        for step in range(steps + 1):
+            if step % 50 == 0 or step == steps:
+                with torch.no_grad():
+                    val_loss = (net(x[val]) - y[val]).square().mean(0)  # per factor
+                if best_state is None:
+                    best, best_state = val_loss.clone(), [[p.detach().clone() for p in net.parameters()]] * num_factors
+                else:
+                    better = val_loss < best
+                    best = torch.where(better, val_loss, best)
+                    current = [p.detach().clone() for p in net.parameters()]
+                    best_state = [current if b else old for b, old in zip(better.tolist(), best_state)]
+            if step == steps:
+                break
+            idx = fit_idx[torch.randint(fit_idx.numel(), (batch,), generator=g)]
+            loss = (net(x[idx]) - y[idx]).square().mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            # each factor is scored by the weights that were best on its own validation loss
+            columns = []
+            for f, params in enumerate(best_state):
+                for p, value in zip(net.parameters(), params):
+                    p.copy_(value)
+                columns.append(net(x[test])[:, f])
+            return torch.stack(columns, -1)
+
+
 def probe_r2(
     latent: torch.Tensor,
     factors: torch.Tensor,
@@ -67,44 +148,16 @@ def probe_r2(
     if len(names) != num_factors:
         raise ValueError(f"{len(names)} names for {num_factors} factors")
     g = torch.Generator().manual_seed(seed)
-    if groups is None:
-        order = torch.randperm(n, generator=g)
-        cut = int(train_fraction * n)
-        train, test = order[:cut], order[cut:]
-    else:
-        groups = torch.as_tensor(groups).reshape(-1)
-        if groups.numel() != n:
-            raise ValueError(f"groups has {groups.numel()} entries for {n} samples")
-        labels = groups.unique()
-        if labels.numel() < 2:
-            raise ValueError(f"groups must name at least 2 groups (episodes) to split by, got {labels.numel()}")
-        shuffled = labels[torch.randperm(labels.numel(), generator=g)]
-        n_fit = min(max(int(round(train_fraction * labels.numel())), 1), labels.numel() - 1)
-        fit = torch.isin(groups, shuffled[:n_fit])
-        train, test = fit.nonzero().squeeze(-1), (~fit).nonzero().squeeze(-1)
-        cut = train.numel()
+    train, test, groups = _split(n, train_fraction, groups, g)
     latent, factors = latent.detach().float().cpu(), factors.detach().float().cpu()
     # A factor that does not vary on the held-out split (a size no episode changes) has no variance to
     # explain: its R^2 is undefined (NaN), where 1 - residual / ~0 would print as a huge negative number.
     held = factors[test]
     flat = (held.std(0) <= 1e-6 * (1.0 + held.abs().mean(0))).tolist()
     nothing_to_fit = {name: float("nan") if c else 0.0 for name, c in zip(names, flat)}
-    if latent.shape[1] == 0 or cut < 2:
+    if latent.shape[1] == 0 or train.numel() < 2:
         return nothing_to_fit
-    # A quarter of the fitting split (whole episodes when grouped) is kept aside to stop the fit at its
-    # best validation loss: coordinates that carry only noise (one-hot samples, closed gates) then cost
-    # the probe nothing, where a fixed number of steps lets it overfit them.
-    if groups is None:
-        n_val = max(cut // 4, 1)
-        val, fit_idx = train[:n_val], train[n_val:]
-    else:
-        fit_groups = groups[train].unique()
-        fit_groups = fit_groups[torch.randperm(fit_groups.numel(), generator=g)]
-        n_val = max(fit_groups.numel() // 4, 1) if fit_groups.numel() > 1 else 0
-        in_val = torch.isin(groups[train], fit_groups[:n_val])
-        val, fit_idx = train[in_val], train[~in_val]
-    if fit_idx.numel() < 2 or val.numel() == 0:
-        val, fit_idx = train, train
+    val, fit_idx = _validation_split(train, groups, g)
     # A coordinate that is constant on the fitting split teaches the probe nothing, and scaling it
     # by a near-zero std would blow up the held-out predictions wherever it moves (a gated
     # coordinate that is almost always closed): drop such coordinates and clip the rest.
@@ -117,39 +170,8 @@ def probe_r2(
     y_mean, y_std = factors[fit_idx].mean(0), factors[fit_idx].std(0).clamp_min(1e-6)
     x = ((latent - x_mean) / x_std).clamp(-10.0, 10.0)
     y = (factors - y_mean) / y_std
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        net = nn.Sequential(nn.Linear(x.shape[1], hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                            nn.Linear(hidden, num_factors))
-        opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=weight_decay)
-        batch = min(1024, fit_idx.numel())
-        best, best_state = float("inf"), None
-        for step in range(steps + 1):
-            if step % 50 == 0 or step == steps:
-                with torch.no_grad():
-                    val_loss = (net(x[val]) - y[val]).square().mean(0)  # per factor
-                if best_state is None:
-                    best, best_state = val_loss.clone(), [[p.detach().clone() for p in net.parameters()]] * num_factors
-                else:
-                    better = val_loss < best
-                    best = torch.where(better, val_loss, best)
-                    current = [p.detach().clone() for p in net.parameters()]
-                    best_state = [current if b else old for b, old in zip(better.tolist(), best_state)]
-            if step == steps:
-                break
-            idx = fit_idx[torch.randint(fit_idx.numel(), (batch,), generator=g)]
-            loss = (net(x[idx]) - y[idx]).square().mean()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        with torch.no_grad():
-            # each factor is scored by the weights that were best on its own validation loss
-            columns = []
-            for f, params in enumerate(best_state):
-                for p, value in zip(net.parameters(), params):
-                    p.copy_(value)
-                columns.append(net(x[test])[:, f])
-            pred = torch.stack(columns, -1)
+    pred = _fit_and_predict(x, y, fit_idx, val, test, hidden=hidden, steps=steps, lr=lr, weight_decay=weight_decay,
+                            seed=seed, g=g)
     residual = (pred - y[test]).square().sum(0)
     total = (y[test] - y[test].mean(0)).square().sum(0).clamp_min(1e-12)
     return {name: float("nan") if c else float(1.0 - r / t) for name, r, t, c in zip(names, residual, total, flat)}
