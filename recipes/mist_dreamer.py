@@ -108,26 +108,11 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
                              batch_size=cfg.replay_buffer.batch_size, seq_len=cfg.replay_buffer.seq_len,
                              train_ratio=cfg.optim.train_ratio, total_frames=cfg.collector.total_frames,
                              compile=cfg.optim.compile, device=device)
-    state = last_checkpoint = None
-    if cfg.resume is not None:
-        last_checkpoint = resolve_checkpoint(cfg.resume)
-        state = load_checkpoint(last_checkpoint, replay_buffer)
-        record.counters, record.history = state["counters"], state["history"]
-        learner.load_state_dict(state, updates=record.counters["updates"], last_checkpoint=last_checkpoint)
-        if state.get("collector") is None:  # fresh episodes after the resume: new trajectory ids
-            record.fresh_episodes()
-        set_rng_state(state["rng"], train_env, reseed=cfg.seed + record.counters["frames"])
-        print(f"resumed from {last_checkpoint} at {record.counters['frames']} frames, {learner.updates} updates")
+    state, last_checkpoint = resume(cfg, record, learner, replay_buffer, train_env)
     counters, history = record.counters, record.history
     logger = build_logger(cfg, run_dir, state_dict=state.get("logger") if state else None)
     if "random_return" not in history:
-        random_eval = evaluate_episodes(eval_env, None, max_steps=episode_length, seed=eval_seed)
-        history["random_return"], history["random_success_rate"] = random_eval["return"], random_eval["success_rate"]
-        # The oracle is the factored POMDP's scripted policy; simulator suites have none.
-        history["oracle_return"] = (
-            average_return(eval_env, OraclePolicy(eval_env.base_env), max_steps=episode_length, seed=eval_seed)
-            if info.suite == "factored" else None
-        )
+        reference_returns(history, eval_env, max_steps=episode_length, seed=eval_seed)
     total, warmup = cfg.collector.total_frames, first_update_frames(cfg)
     eval_every, ckpt_every = cfg.eval.every or total, cfg.checkpoint.every
     ckpt_dir = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"
@@ -150,18 +135,8 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
             "config": OmegaConf.to_container(cfg, resolve=True)}, replay_buffer=replay_buffer, keep=cfg.checkpoint.keep)
 
     if exploration_frames(cfg) and state is None:  # a resumed run has its probing phase in the replay buffer already
-        # The probing phase (exploration.method): its batches go to the same buffer, [num_envs, time] rows with
-        # trajectory ids numbered before every later one, and count in collector.total_frames.
-        if info.obs_key != keys.OBSERVATION:
-            raise ConfigError(f"exploration.method={cfg.exploration.method} reads the state observation; "
-                              f"{info.suite}/{info.task} gives {info.obs_key!r} only")
-        probe_env = env(cfg.collector.num_envs, cfg.seed + PROBING_SEED_OFFSET)
-        data, stats = explore_phase(cfg, probe_env, exploration_frames(cfg), keep=stored_keys, device=device)
-        for batch in data.batches:
-            replay_buffer.extend(batch)
-        counters["frames"] = counters["probing_frames"] = data.frames
-        counters["traj_offset"] = counters["traj_next"] = data.next_traj
-        history["exploration"] = stats
+        probing_phase(cfg, env(cfg.collector.num_envs, cfg.seed + PROBING_SEED_OFFSET), record, replay_buffer,
+                      keep=stored_keys, device=device)
     metrics = None
     if counters.get("probing_frames") and learner.updates == 0 and counters["frames"] >= warmup:
         # The updates a plain run takes from warmup_frames to here (the schedule's first call, then train_ratio):
@@ -209,15 +184,8 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     if ckpt_every and not (ckpt_dir / f"frames_{counters['frames']:09d}" / "state.pt").is_file():
         last_checkpoint = checkpoint()
     record.wall_time()
-    report = {}
-    if cfg.eval.probe_episodes:
-        # The factored POMDP batches all probe episodes at once; a simulator suite runs them in rounds of
-        # collector.num_envs envs (each simulator env costs memory and start-up time).
-        per_round = cfg.eval.probe_episodes if info.suite == "factored" else min(cfg.eval.probe_episodes,
-                                                                                 cfg.collector.num_envs)
-        report = structure_report(parts, lambda n: env(n, eval_seed + 1, parts), episodes=cfg.eval.probe_episodes,
-                                  per_round=per_round, steps=episode_length, seed=cfg.seed, device=device)
-        plot_r2_matrix(run_dir / "r2_matrix.png", report["r2_rows"], info.mist_factors or ())
+    report = probe_structure(cfg, parts, lambda n: env(n, eval_seed + 1, parts), info=info, run_dir=run_dir,
+                             device=device)
     if history.get("active_fraction"):
         plot_active_fraction(run_dir / "active_gates.png", history)
     result = dreamer_result(cfg, record, info=info, parts=parts, report=report, metrics=metrics,
@@ -230,6 +198,63 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     if logger is not None and hasattr(logger, "experiment") and cfg.logger.backend == "wandb":
         logger.experiment.finish()
     return result
+
+
+def resume(cfg: DictConfig, record: RunRecord, learner: DreamerLearner, replay_buffer, train_env):
+    """``cfg.resume``'s checkpoint into the record, the learner, the replay buffer and the envs' random streams:
+    ``(state, checkpoint path)``, or ``(None, None)`` for a fresh run."""
+    if cfg.resume is None:
+        return None, None
+    last_checkpoint = resolve_checkpoint(cfg.resume)
+    state = load_checkpoint(last_checkpoint, replay_buffer)
+    record.counters, record.history = state["counters"], state["history"]
+    learner.load_state_dict(state, updates=record.counters["updates"], last_checkpoint=last_checkpoint)
+    if state.get("collector") is None:  # fresh episodes after the resume: new trajectory ids
+        record.fresh_episodes()
+    set_rng_state(state["rng"], train_env, reseed=cfg.seed + record.counters["frames"])
+    print(f"resumed from {last_checkpoint} at {record.counters['frames']} frames, {learner.updates} updates")
+    return state, last_checkpoint
+
+
+def reference_returns(history: dict, eval_env, *, max_steps: int, seed: int) -> None:
+    """The random policy's return and success rate on the evaluation episodes, and the oracle's (the factored
+    POMDP's scripted policy; simulator suites have none: ``None``), into ``history``."""
+    random_eval = evaluate_episodes(eval_env, None, max_steps=max_steps, seed=seed)
+    history["random_return"], history["random_success_rate"] = random_eval["return"], random_eval["success_rate"]
+    history["oracle_return"] = (
+        average_return(eval_env, OraclePolicy(eval_env.base_env), max_steps=max_steps, seed=seed)
+        if eval_env.suite_info.suite == "factored" else None
+    )
+
+
+def probing_phase(cfg: DictConfig, probe_env, record: RunRecord, replay_buffer, *, keep, device) -> None:
+    """The probing phase (``exploration.method``): its batches go to the run's replay buffer as ``[num_envs, time]``
+    rows with trajectory ids numbered before every later one, and count in ``collector.total_frames``."""
+    info = probe_env.suite_info
+    if info.obs_key != keys.OBSERVATION:
+        raise ConfigError(f"exploration.method={cfg.exploration.method} reads the state observation; "
+                          f"{info.suite}/{info.task} gives {info.obs_key!r} only")
+    data, stats = explore_phase(cfg, probe_env, exploration_frames(cfg), keep=keep, device=device)
+    for batch in data.batches:
+        replay_buffer.extend(batch)
+    counters = record.counters
+    counters["frames"] = counters["probing_frames"] = data.frames
+    counters["traj_offset"] = counters["traj_next"] = data.next_traj
+    record.history["exploration"] = stats
+
+
+def probe_structure(cfg: DictConfig, parts, make_env, *, info, run_dir: Path, device) -> dict:
+    """The structure report on ``eval.probe_episodes`` fresh episodes (``{}`` when 0), with its R^2 plot. The
+    factored POMDP batches all probe episodes at once; a simulator suite runs them in rounds of
+    ``collector.num_envs`` envs (each simulator env costs memory and start-up time)."""
+    episodes = cfg.eval.probe_episodes
+    if not episodes:
+        return {}
+    per_round = episodes if info.suite == "factored" else min(episodes, cfg.collector.num_envs)
+    report = structure_report(parts, make_env, episodes=episodes, per_round=per_round, steps=info.episode_length,
+                              seed=cfg.seed, device=device)
+    plot_r2_matrix(run_dir / "r2_matrix.png", report["r2_rows"], info.mist_factors or ())
+    return report
 
 
 def log(logger, scalars: dict, step: int) -> None:
