@@ -2,9 +2,10 @@
 
 For each env (``--envs``: the built-in factored POMDP and DMControl cheetah-run states by default; also
 ``metaworld``, ``robosuite``, ``kitchen`` at their env group's default task) and
-each worker count (``--workers``), the collector ``mist_dreamer.py`` builds (``build_collector``) at the
-recipe's default sizes (``collector.num_envs=8``, ``frames_per_batch=400``) runs the recipe's DreamerV3
-policy (MIST on, random exploration, CPU) with
+each worker count (``--workers``), the collector ``mist_dreamer.py`` builds (``make_collector`` as the recipe
+calls it: ``build_collector`` in ``benchmarks/_common.py``) at the recipe's default sizes
+(``collector.num_envs=8``, ``frames_per_batch=400``) runs the recipe's DreamerV3 policy (MIST on, random
+exploration, CPU) with
 
 * ``local``: one TorchRL ``Collector`` in this process for 1 worker (the recipe's default), a
   ``MultiSyncCollector`` of N processes for N > 1;
@@ -30,18 +31,27 @@ import time
 from pathlib import Path
 
 import torch
+from _common import DREAMER_PRESETS, build_agent, build_collector, build_env, settings
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
 
-from config_checks import CONFIG_DIR
-from dreamer_builders import build_agent, build_collector, build_env
-from dreamer_config import validate_config
-from hydra import compose, initialize_config_dir
-
-# Each suite at its env group's default task (recipes/config/env/*.yaml), states.
+# Each suite at its env group's default task (recipes/config/env/*.yaml, _common.ENV_GROUPS), states; the rest at
+# mist_dreamer.py's defaults (preset=default: _common.DREAMER).
 ENVS = {"factored": ["env=factored"], "dmc": ["env=dmc", "env.task=cheetah-run"], "metaworld": ["env=metaworld"],
         "robosuite": ["env=robosuite"], "kitchen": ["env=kitchen"]}
+
+
+def check(cfg) -> None:
+    """What ``mist_dreamer.py``'s config checks refuse of the collector settings measured here (one line)."""
+    c = cfg.collector
+    if c.frames_per_batch % c.num_envs:
+        raise SystemExit(f"collector.frames_per_batch={c.frames_per_batch} must be a multiple of collector.num_envs="
+                         f"{c.num_envs}")
+    if c.num_envs % c.workers:
+        raise SystemExit(f"collector.workers={c.workers} must divide collector.num_envs={c.num_envs}")
+    if (c.workers > 1 or c.backend == "ray") and cfg.env.get("parallel", False):
+        raise SystemExit("env.parallel=true with collector.workers > 1 or collector.backend=ray: the workers "
+                         "already run in processes of their own; use one or the other")
 
 
 def measure(cfg, batches: int) -> dict:
@@ -53,7 +63,7 @@ def measure(cfg, batches: int) -> dict:
     local = cfg.collector.workers == 1 and cfg.collector.backend == "local"
     env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=cfg.seed, parts=parts) if local else None
     start = time.perf_counter()
-    collector = build_collector(cfg, env, parts.policy, device, frames_done=0, parts=parts)
+    collector = build_collector(cfg, env, parts, device)
     frames, shape = 0, None
     try:
         it = iter(collector)
@@ -82,6 +92,10 @@ def main() -> None:
                              "instead of the recipe's fixed num_envs split across the workers")
     parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. collector.num_envs=16")
     args = parser.parse_args()
+    try:  # a bad key or value fails here, before any measurement
+        settings(args.overrides, presets=DREAMER_PRESETS)
+    except ValueError as err:
+        parser.error(str(err))
     backends = args.backends.split(",")
     if "ray" in backends:
         import ray
@@ -97,12 +111,10 @@ def main() -> None:
                 if args.envs_per_worker:
                     n = args.envs_per_worker * workers
                     sizes = [f"collector.num_envs={n}", f"collector.frames_per_batch={50 * n}"]
-                with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-                    cfg = compose("config", overrides=[*ENVS[name], *args.overrides, *sizes,
-                                                       f"collector.workers={workers}",
-                                                       f"collector.backend={backend}",
-                                                       "collector.init_random_frames=0", "device=cpu"])
-                validate_config(cfg)
+                cfg = settings([*ENVS[name], *args.overrides, *sizes, f"collector.workers={workers}",
+                                f"collector.backend={backend}", "collector.init_random_frames=0"],
+                               presets=DREAMER_PRESETS)
+                check(cfg)
                 row = {"env": name, "task": cfg.env.task, "backend": backend, "workers": workers,
                        "num_envs": cfg.collector.num_envs, "frames_per_batch": cfg.collector.frames_per_batch,
                        **measure(cfg, args.batches)}

@@ -21,18 +21,10 @@ schedule gives it) and ``net_s``, what compiling saves on such a run (negative: 
 import argparse
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-
-from config_checks import CONFIG_DIR
-from dreamer_builders import build_agent, build_env, build_optimizer
-from dreamer_config import warmup_frames
-from hydra import compose, initialize_config_dir
+from _common import DREAMER_PRESETS, build_agent, build_env, build_optimizer, settings, warmup_frames
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3UpdateRatio
 
 from mist_torchrl.training import REGIONAL_COMPILE, CheckedOptimizationStepper, compile_regions, compile_workarounds
@@ -71,8 +63,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[*args.overrides, "optim.compile=false"])
+    try:  # mist_dreamer.py's defaults (preset=default, env=factored: benchmarks/_common.py) with the overrides
+        cfg = settings([*args.overrides, "optim.compile=false"], presets=DREAMER_PRESETS)
+    except ValueError as err:
+        parser.error(str(err))
     B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
     env = build_env(cfg, num_envs=B, seed=0)
     batch = env.rollout(T)

@@ -4,7 +4,8 @@ Prints one JSON line with the median env steps/s of a ``Collector`` over the sam
 with a random policy, without the transform (``plain_steps_per_s``), with ``MistStateTransform``
 in ``features="mist"`` mode (``mist_steps_per_s``) and their ratio, the three interleaved in one
 process (so machine load hits them alike). The world model has the default recipe's sizes
-(``recipes/config``), untrained: the cost does not depend on the weights.
+(``recipes/config``, ``--preset``'s values, copied in ``benchmarks/_common.py``), untrained: the cost does not
+depend on the weights.
 
     python benchmarks/mist_state_cost.py [--num-envs 8] [--frames 4000] [--repeats 5] [--preset default]
 """
@@ -12,17 +13,10 @@ process (so machine load hits them alike). The world model has the default recip
 import argparse
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-
-from config_checks import CONFIG_DIR
-from dreamer_builders import build_agent, build_env
-from hydra import compose, initialize_config_dir
+from _common import DREAMER_PRESETS, build_agent, build_env, settings
 from torchrl.collectors import Collector
 
 from mist_torchrl.policies.mist_state import MistStateTransform
@@ -42,11 +36,11 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=8)
     parser.add_argument("--frames", type=int, default=4000)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--preset", default="default")
-    parser.add_argument("--task", default="default")
+    parser.add_argument("--preset", default="default", choices=tuple(DREAMER_PRESETS),
+                        help="mist_dreamer.py's preset (recipes/config/preset) of the world model's sizes")
+    parser.add_argument("--task", default="default", help="factored task")
     args = parser.parse_args()
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[f"preset={args.preset}", f"env.task={args.task}"])
+    cfg = settings([f"preset={args.preset}", f"env.task={args.task}"], presets=DREAMER_PRESETS)
     torch.manual_seed(0)
     parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
     plain = build_env(cfg, num_envs=args.num_envs, seed=0)

@@ -2,7 +2,7 @@
 collection, the time of one skill / SAC update and of one plain DreamerV3 world-model update.
 
 One process, the probing table's default sizes (``recipes/config/probing``, factored ``probe_mass`` unless
-overridden), every part through the code the probing table runs:
+overridden; copied in ``benchmarks/_common.py`` as ``PROBING``), every part through the code the probing table runs:
 
 - ``random``: uniform random actions through :func:`mist_torchrl.exploration.collect` (the same
   TorchRL ``Collector`` path every method uses; also Curious Replay's collection);
@@ -33,20 +33,13 @@ import argparse
 import json
 import os
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-
-from config_checks import CONFIG_DIR
-from dreamer_builders import build_agent, build_env, explorer_latent
-from hydra import compose, initialize_config_dir
-from probing_table import world_model_config
+from _common import PROBING, build_agent, build_env, settings
 
 from mist_torchrl import exploration, keys
+from mist_torchrl.exploration.latent import LatentWorldModel
 from mist_torchrl.policies.adaptation import WorldModelAdapter
 from mist_torchrl.training.replay import replay_keys
 
@@ -98,15 +91,17 @@ def main() -> None:
     args = parser.parse_args()
     if args.quick:
         args.repeats, args.batches, args.wm_updates = 1, 1, 2
-    with initialize_config_dir(config_dir=str(CONFIG_DIR / "probing"), version_base="1.3"):
-        cfg = compose("config", overrides=[*(QUICK if args.quick else []), *args.overrides, "device=cpu"])
+    try:  # probing_table.py's defaults (benchmarks/_common.py: PROBING) with the overrides
+        cfg = settings([*(QUICK if args.quick else []), *args.overrides], defaults=PROBING, env=None)
+    except ValueError as err:
+        parser.error(str(err))
     torch.manual_seed(0)
     b, s, m, w = cfg.budget, cfg.skills, cfg.mist, cfg.world_model
     env = build_env(cfg, num_envs=b.num_envs, seed=0)
     spec = env.base_env.spec_
     obs_dim = int(env.observation_spec[keys.OBSERVATION].shape[-1])
-    wm_cfg = world_model_config(cfg)
-    keep = replay_keys(build_agent(wm_cfg, env, "cpu").loss)
+    # The probing table's world model: plain DreamerV3 (MIST off) of networks.* / loss.*.
+    keep = replay_keys(build_agent(cfg, env, "cpu", mist=False).loss)
     factors = exploration.choose_factors(m.factors, spec)
     lengths = exploration.resolve_mist_lengths(env, factors=factors, segment_length=m.segment_length,
                                                rollout_length=m.rollout_length, segment_window=m.segment_window)
@@ -123,8 +118,10 @@ def main() -> None:
     p = cfg.plan2explore
     libraries = {name: exploration.SkillLibrary(name, obs_dim, env.action_spec, skill_dim=s.dim, every=s.every, **sac)
                  for name in exploration.SKILL_LIBRARIES}
-    latent = explorer_latent(cfg, env, torch.device("cpu"), updates_per_frame=s.latent_updates_per_frame,
-                             batch_size=w.batch_size, seq_len=w.seq_len, model_lr=w.model_lr, size=b.frames + 1)
+    # skills.input=latent: the explorer's own plain DreamerV3 world model (from the global RNG), as the recipe builds it
+    latent = LatentWorldModel(build_agent(cfg, env, "cpu", mist=False), updates_per_frame=s.latent_updates_per_frame,
+                              batch_size=w.batch_size, seq_len=w.seq_len, model_lr=w.model_lr, size=b.frames + 1,
+                              device=torch.device("cpu"))
     libraries["metra_latent"] = exploration.SkillLibrary("metra", obs_dim, env.action_spec, skill_dim=s.dim,
                                                          every=s.every, latent=latent, **sac)
     libraries["plan2explore"] = exploration.DisagreementExplorer(obs_dim, env.action_spec, members=p.members,
@@ -164,7 +161,7 @@ def main() -> None:
     for name in methods:  # warm-up: one batch each (mist: its whole phase), untimed; the libraries start training
         collect(name, b.frames_per_batch)
     torch.manual_seed(0)
-    adapter = WorldModelAdapter(build_agent(wm_cfg, env, "cpu"), batch_size=w.batch_size, seq_len=w.seq_len,
+    adapter = WorldModelAdapter(build_agent(cfg, env, "cpu", mist=False), batch_size=w.batch_size, seq_len=w.seq_len,
                                 size=(args.repeats + 1) * frames + b.frames_per_batch + 1, model_lr=w.model_lr,
                                 device="cpu")
     runs = {name: [] for name in methods}

@@ -16,13 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bytes(folder: Path, pattern: str = "*") -> int:
@@ -35,18 +32,14 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=20_000, help="replay_buffer.size")
     parser.add_argument("--frames", type=int, default=6_000, help="env steps stored")
     args = parser.parse_args()
-    sys.path.insert(0, str(ROOT / "recipes"))
-    from config_checks import CONFIG_DIR
-    from dreamer_builders import build_agent, build_env, build_replay_buffer
-    from hydra import compose, initialize_config_dir
+    from _common import build_agent, build_env, build_replay_buffer, settings
     from torchrl.collectors import Collector
 
     from mist_torchrl import keys
     from mist_torchrl.training.replay import replay_keys
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[f"env.task={args.task}", "device=cpu", f"replay_buffer.size={args.size}",
-                                           "replay_buffer.memmap=true"])
+    # mist_dreamer.py's defaults (preset=default, env=factored: benchmarks/_common.py), memmap buffers
+    cfg = settings([f"env.task={args.task}", f"replay_buffer.size={args.size}", "replay_buffer.memmap=true"])
     parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
     env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts)
     info = env.suite_info
@@ -56,10 +49,10 @@ def main() -> None:
               "stored_keys": [k if isinstance(k, str) else "/".join(k) for k in stored], "buffers": {}}
     with tempfile.TemporaryDirectory() as tmp:
         buffers = {}
-        for name, once in (("twice", False), ("once", True)):
-            cfg.replay_buffer.pixels_once = once
+        for name, once in (("twice", False), ("once", True)):  # the recipe's files: <run dir>/replay_memmap
+            folder = Path(tmp) / name / "replay_memmap"
             buffers[name] = (build_replay_buffer(cfg, obs_key=info.obs_key, episode_length=info.episode_length,
-                                                 run_dir=Path(tmp) / name), Path(tmp) / name / "replay_memmap")
+                                                 memmap_dir=folder, pixels_once=once), folder)
         collector = Collector(env, None, frames_per_batch=cfg.collector.frames_per_batch, total_frames=args.frames)
         for data in collector:
             data = data.select(*stored)

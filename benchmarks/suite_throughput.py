@@ -29,7 +29,8 @@ variant of the env (DMControl and Meta-World: ``serial``, the ``SerialEnv`` path
         --compile-policy collector.num_envs=32   # the collector at another env count
 
 Recipe overrides (``collector.num_envs=32``) apply to the collector measurements and profiles; the
-JSON names them. ``--env-paths`` picks the env variants measured (default: both).
+JSON names them. The recipe's default settings they override are copied in ``benchmarks/_common.py``.
+``--env-paths`` picks the env variants measured (default: both).
 
 ``--profile-collector`` adds ``collector_profile``: cProfile of the recipe's collector with its policy
 (policy / env step / collector shares, own time by package, top functions), per env variant.
@@ -47,17 +48,22 @@ import json
 import os
 import pstats
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+from _common import DREAMER_PRESETS, build_agent, build_env, settings
 
 from mist_torchrl.envs import make_env
 
 TASKS = {"dmc": "cheetah-run", "metaworld": "door-open", "kitchen": "microwave", "robosuite": "lift"}
-ROOT = Path(__file__).resolve().parents[1]
+
+
+def recipe_settings(suite: str, overrides):
+    """``mist_dreamer.py``'s defaults for ``env=<suite>`` at ``TASKS[suite]`` (``benchmarks/_common.py``), with the
+    recipe overrides."""
+    return settings([f"env={suite}", f"env.task={TASKS[suite]}", *overrides], presets=DREAMER_PRESETS)
 
 
 def _rate(step, seconds: float, min_steps: int = 20) -> float:
@@ -226,10 +232,6 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
     median over rounds of (simulator steps/s through the collector) / (the raw steps/s measured just before),
     so a shared machine's load, which moves within a round, touches both alike.
     """
-    sys.path.insert(0, str(ROOT / "recipes"))
-    from dreamer_builders import build_agent, build_env
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
 
@@ -238,13 +240,7 @@ def measure_collector(suite: str, batches: int, seconds: float, repeats: int = 3
     variants = VARIANTS.get(suite, {"default": []})
     if env_paths is not None and suite in VARIANTS:
         variants = {name: variants[name] for name in env_paths}
-    cfgs = {}
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        for name, extra in variants.items():
-            cfgs[name] = compose("config", overrides=[f"env={suite}", f"env.task={TASKS[suite]}", "device=cpu",
-                                                      *extra, *overrides])
-    GlobalHydra.instance().clear()
+    cfgs = {name: recipe_settings(suite, [*extra, *overrides]) for name, extra in variants.items()}
     device = torch.device("cpu")
     first = next(iter(cfgs.values()))
     torch.manual_seed(0)
@@ -375,19 +371,12 @@ def profile_collector(suite: str, overrides: list[str], batches: int = 4) -> dic
     """
     import inspect
 
-    sys.path.insert(0, str(ROOT / "recipes"))
-    from dreamer_builders import build_agent, build_env
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
     from torchrl.collectors import Collector
     from torchrl.envs.utils import ExplorationType
 
     from mist_torchrl.world_model.dreamer import DreamerCollectionPolicy
 
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose("config", overrides=[f"env={suite}", f"env.task={TASKS[suite]}", "device=cpu", *overrides])
-    GlobalHydra.instance().clear()
+    cfg = recipe_settings(suite, overrides)
     device = torch.device("cpu")
     torch.manual_seed(0)
     parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), device)
@@ -454,12 +443,9 @@ def main() -> None:
         if bad or not env_paths:
             parser.error(f"--env-paths {args.env_paths!r}: valid names are serial, batched")
     if args.overrides:  # before any measurement: a bad key or value fails here, in one line
-        sys.path.insert(0, str(ROOT / "recipes"))
-        from config_checks import ConfigError, check_overrides
-
         try:
-            check_overrides(args.overrides)
-        except ConfigError as err:
+            settings(args.overrides, presets=DREAMER_PRESETS)
+        except ValueError as err:
             parser.error(str(err))
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     report = {

@@ -27,17 +27,10 @@ update with TorchRL's optimizer. ``optim.compile=true`` (the whole step) is meas
 import argparse
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-
-from config_checks import CONFIG_DIR
-from dreamer_builders import build_agent, build_env, build_optimizer
-from hydra import compose, initialize_config_dir
+from _common import DREAMER_PRESETS, build_agent, build_env, build_optimizer, settings
 from torchrl.trainers.algorithms.dreamer_v3 import DreamerV3OptimizationStepper, DreamerV3Optimizer
 
 from mist_torchrl.training import REGIONAL_COMPILE, compile_regions
@@ -69,9 +62,11 @@ def main() -> None:
                              "one learner less to compile")
     parser.add_argument("overrides", nargs="*", help="recipe overrides, e.g. networks.hidden_dim=128")
     args = parser.parse_args()
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        base = compose("config", overrides=[*args.overrides, "mist.enabled=false"])
-        mist = compose("config", overrides=[*args.overrides, "mist.enabled=true"])
+    try:  # mist_dreamer.py's defaults (preset=default, env=factored: benchmarks/_common.py) with the overrides
+        base = settings([*args.overrides, "mist.enabled=false"], presets=DREAMER_PRESETS)
+        mist = settings([*args.overrides, "mist.enabled=true"], presets=DREAMER_PRESETS)
+    except ValueError as err:
+        parser.error(str(err))
     if mist.optim.compile is True:
         parser.error("optim.compile=true (the whole learner step) is measured by benchmarks/compile_cost.py; "
                      f"valid here: false, {', '.join(REGIONAL_COMPILE)}")
