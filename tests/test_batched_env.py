@@ -5,10 +5,12 @@ the same specs and, for the same seeds and actions, the same values of every key
 ``rollout``, partial resets, simulator errors and the recipe's collector with its policy.
 """
 
+import agents
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from test_recipe import run_recipe
 from torchrl.envs.utils import check_env_specs
 
 from mist_torchrl import keys
@@ -103,20 +105,15 @@ def test_physics_error_ends_only_that_episode(monkeypatch):
 @pytest.mark.parametrize("suite", ["dmc", pytest.param("metaworld", marks=pytest.mark.metaworld)])
 def test_recipe_collector_with_its_policy_matches(suite):
     """The recipe's env (primer included) and DreamerV3 policy through TorchRL's Collector."""
-    from config_checks import CONFIG_DIR
-    from dreamer_builders import build_agent, build_collector, build_env
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        base = [f"env={suite}", "device=cpu", "collector.num_envs=2", "collector.frames_per_batch=40",
-                "collector.init_random_frames=40", "collector.total_frames=80", "env.max_episode_steps=15"]
-        cfgs = {b: compose("config", overrides=[*base, f"env.batched={str(b).lower()}"]) for b in (False, True)}
+    # env=<suite> env.max_episode_steps=15 env.batched=false|true, the default sizes, MIST on; collector.num_envs=2,
+    # frames_per_batch=40, init_random_frames=40, total_frames=80
     batches = []
-    for cfg in cfgs.values():
+    for batched in (False, True):
+        factory = agents.env_factory(suite, max_episode_steps=15, batched=batched)
         torch.manual_seed(0)
-        parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
-        env = build_env(cfg, num_envs=2, seed=0, parts=parts)
-        collector = build_collector(cfg, env, parts.policy, torch.device("cpu"), frames_done=0)
+        parts = agents.agent(factory(num_envs=1, seed=0))
+        env = factory(num_envs=2, seed=0, state_dim=parts.state_dim, belief_dim=parts.belief_dim)
+        collector = agents.collector(env, parts.policy, frames_per_batch=40, total_frames=80, init_random_frames=40)
         batches.append(torch.cat(list(collector), dim=1))  # random frames, then the policy
         collector.shutdown()
     _assert_same(*batches)
@@ -136,39 +133,33 @@ def test_refusals():
         ("env.batched=maybe", "env.batched='maybe' is out of range: valid choices: true, false"),
     ],
 )
-def test_bad_switch_named_before_compute(override, expected):
-    from config_checks import CONFIG_DIR, ConfigError
-    from dreamer_config import validate_config
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=["env=dmc", *override.split()])
-    with pytest.raises(ConfigError) as err:
-        validate_config(cfg)
-    assert expected in str(err.value)
+def test_bad_switch_named_before_compute(tmp_path, override, expected):
+    proc = run_recipe(tmp_path, "env=dmc", *override.split(), timeout=120, forked=True)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and expected in lines[0], lines[0]
+    assert not (tmp_path / "run").exists()  # nothing ran
 
 
-@pytest.mark.parametrize("overrides", [["env=dmc"], ["env=dmc", "mist.enabled=false"], ["env=factored"],
-                                       ["env=factored", "env.task=pixels"]], ids=["dmc-mist", "dmc-plain",
-                                                                                  "factored", "factored-pixels"])
+@pytest.mark.parametrize("overrides", [("dmc", None, True), ("dmc", None, False), ("factored", None, True),
+                                       ("factored", "pixels", True)], ids=["dmc-mist", "dmc-plain",
+                                                                           "factored", "factored-pixels"])
 def test_collection_policy_equals_the_module_sequence(overrides):
     """DreamerCollectionPolicy (one module) against TorchRL's TensorDictSequential of the same networks."""
-    from config_checks import CONFIG_DIR
-    from dreamer_builders import build_agent, build_env
-    from hydra import compose, initialize_config_dir
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from mist_torchrl.world_model.dreamer import policy_sequence
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[*overrides, "device=cpu"])
-    parts = build_agent(cfg, build_env(cfg, num_envs=1, seed=0), torch.device("cpu"))
+    suite, task, mist = overrides  # env=<suite> env.task=<task> mist.enabled=<mist>, the default sizes
+    factory = agents.env_factory(suite, task)
+    parts = agents.agent(factory(num_envs=1, seed=0), mist=mist)
     reference = policy_sequence(encoder=parts.encoder, posterior=parts.posterior_net, actor=parts.actor,
                                 prior=parts.prior_net, obs_key=parts.obs_key)
     # The same keys less "action_log_prob" (the collection policy does not compute it; nothing reads it).
     assert set(map(str, parts.policy.out_keys)) == set(map(str, reference.out_keys)) - {"_", "action_log_prob"}
     assert set(parts.policy.in_keys) <= set(reference.in_keys)
-    env = build_env(cfg, num_envs=3, seed=0, parts=parts)
+    env = factory(num_envs=3, seed=0, state_dim=parts.state_dim, belief_dim=parts.belief_dim)
     td = env.reset()
     for mode in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
         for step in range(3):

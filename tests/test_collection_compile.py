@@ -5,28 +5,28 @@ in one graph, after a compile four times as long), act as the eager policy does,
 mask's frozen coefficients are cached in eager, and a compiled graph must not keep a stale copy of them.
 """
 
+import agents
 import pytest
 import torch
-from test_scale import _cfg, _mask_reaches_workers
+from test_scale import _mask_reaches_workers
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 
-def _policy_and_input(*overrides):
-    from dreamer_builders import build_agent, build_env
-
-    cfg = _cfg(*overrides)
-    probe = build_env(cfg, num_envs=1, seed=0)
-    parts = build_agent(cfg, probe, torch.device("cpu"))
+def _policy_and_input(*, mist):
+    """The recipe's collection policy on preset=debug (``mist``: mist.enabled) and a reset of its 4 training envs."""
+    factory = agents.env_factory()
+    probe = factory(num_envs=1, seed=0)
+    parts = agents.agent(probe, dreamer=agents.DEBUG_DREAMER, mist=mist)
     probe.close()
-    env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts)
+    env = factory(num_envs=4, seed=0, state_dim=parts.state_dim, belief_dim=parts.belief_dim)
     td = env.reset()
     env.close()
     return parts, td
 
 
-@pytest.mark.parametrize("overrides", [(), ("mist.enabled=false",)], ids=["mist", "plain"])
-def test_collection_policy_compiles_as_one_graph_and_acts_as_eager(overrides):
-    parts, td = _policy_and_input(*overrides)
+@pytest.mark.parametrize("mist", [True, False], ids=["mist", "plain"])
+def test_collection_policy_compiles_as_one_graph_and_acts_as_eager(mist):
+    parts, td = _policy_and_input(mist=mist)
     policy = parts.policy
     torch._dynamo.reset()
     compiled = torch.compile(policy, fullgraph=True)  # raises on any graph break
@@ -50,7 +50,7 @@ def test_collection_policy_compiles_as_one_graph_and_acts_as_eager(overrides):
 def test_compiled_collection_policy_sees_a_mask_update():
     # One Collector in this process with compile_policy: closing every gate on the learner's mask must close them
     # in the compiled policy from the next batch on (no coefficients frozen into the graph).
-    _mask_reaches_workers("collector.compile_policy=true")
+    _mask_reaches_workers(compile_policy=True)
 
 
 @pytest.mark.slow  # 20-30 s each on 2 cores: every worker compiles its own policy
@@ -58,4 +58,4 @@ def test_compiled_collection_policy_sees_a_mask_update():
 def test_compiled_worker_policies_see_a_mask_update(backend):
     if backend == "ray":
         pytest.importorskip("ray", reason='needs the scale extra: pip install -e ".[scale]"')
-    _mask_reaches_workers("collector.workers=2", f"collector.backend={backend}", "collector.compile_policy=true")
+    _mask_reaches_workers(workers=2, backend=backend, compile_policy=True)

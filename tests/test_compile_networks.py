@@ -6,6 +6,7 @@ inductor's minute. Inductor itself is checked by the slow
 ``tests/test_recipe.py::test_compiled_learner_step_matches_the_eager_one_on_the_same_batches[networks]``.
 """
 
+import agents
 import pytest
 import torch
 
@@ -14,33 +15,27 @@ from mist_torchrl.training import CheckedOptimizationStepper, compile_networks
 
 @pytest.fixture(scope="module")
 def setup():
-    from config_checks import CONFIG_DIR
-    from dreamer_builders import build_env
-    from hydra import compose, initialize_config_dir
-
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=["preset=debug", "device=cpu"])
-    B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
-    env = build_env(cfg, num_envs=B, seed=0)
+    """The factored env of preset=debug with replay_buffer.batch_size envs, and two rollouts of seq_len steps."""
+    B, T = 4, 16  # preset=debug: replay_buffer.batch_size, seq_len
+    env = agents.env_factory()(num_envs=B, seed=0)
     torch.manual_seed(0)
     batches = [env.rollout(T) for _ in range(2)]
-    yield cfg, env, batches
+    yield env, batches
     env.close()
 
 
-def _agent(cfg, env):
-    from dreamer_builders import build_agent, build_optimizer
-
+def _agent(env):
+    """The recipe's learner on preset=debug (MIST on): its agent and its optimizer's stepper, from seed 0."""
     torch.manual_seed(0)
-    parts = build_agent(cfg, env, torch.device("cpu"))
-    stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
+    parts = agents.agent(env, dreamer=agents.DEBUG_DREAMER)
+    stepper = CheckedOptimizationStepper(parts.loss, agents.optimizer(parts, warmup_steps=10), parts.target_updater,
                                          compile_train_step=False, cudagraph=False)
     return parts, stepper
 
 
 def test_each_network_compiles_once_and_the_state_dict_keeps_its_names(setup):
-    cfg, env, _ = setup
-    parts, _ = _agent(cfg, env)
+    env, _ = setup
+    parts, _ = _agent(env)
     before = list(parts.loss.state_dict())
     names = compile_networks(parts.loss)
     assert list(parts.loss.state_dict()) == before
@@ -58,12 +53,12 @@ def test_each_network_compiles_once_and_the_state_dict_keeps_its_names(setup):
             module = getattr(module, attr)
         assert module._compiled_call_impl is not None, name
 
-    parts, _ = _agent(cfg, env)
+    parts, _ = _agent(env)
     names = compile_networks(parts.loss, world_model=True)
     assert "model_loss.world_model" in names
     assert not [n for n in names if n.startswith("model_loss.world_model.")], names
 
-    parts, _ = _agent(cfg, env)  # losses: the world model's graph, and the imagination and value losses on top
+    parts, _ = _agent(env)  # losses: the world model's graph, and the imagination and value losses on top
     names = compile_networks(parts.loss, losses=True)
     assert {"model_loss.world_model", "actor_loss", "value_loss"} <= set(names), names
     assert "actor_loss.value_model.module.1" in names  # still compiled for the calls from outside the losses
@@ -77,11 +72,11 @@ def test_an_update_through_the_compiled_networks_is_the_eager_update(setup, mode
     seed on the same batches: the same losses, gradients and weights, with graphs really built and none broken."""
     import torch._dynamo
 
-    cfg, env, batches = setup
+    env, batches = setup
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
-    eager, eager_stepper = _agent(cfg, env)
-    compiled, compiled_stepper = _agent(cfg, env)
+    eager, eager_stepper = _agent(env)
+    compiled, compiled_stepper = _agent(env)
     compile_networks(compiled.loss, world_model=mode == "world_model", losses=mode == "losses", backend="aot_eager")
     for i, batch in enumerate(batches):
         runs = []
@@ -113,10 +108,10 @@ def test_the_compiled_losses_are_not_compiled_again_after_their_first_update(set
     import torch._dynamo
     from tensordict import is_tensorclass
 
-    cfg, env, batches = setup
+    env, batches = setup
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
-    parts, stepper = _agent(cfg, env)
+    parts, stepper = _agent(env)
     compile_networks(parts.loss, losses=True, backend="eager")
     graphs = []
     for i in range(3):
@@ -136,18 +131,17 @@ def test_the_world_model_graph_under_inductor_gives_the_eager_rollout(setup):
     lowering); about 30 s of compilation."""
     import torch._dynamo
     import torch._inductor.config as inductor_config
-    from dreamer_builders import build_agent
 
     from mist_torchrl.training import compile_workarounds
 
-    cfg, env, batches = setup
+    env, batches = setup
     compile_workarounds()
     torch._dynamo.reset()
     outs = []
     with inductor_config.patch(fallback_random=True):  # inductor draws eager's random numbers
         for compiled in (False, True):
             torch.manual_seed(0)
-            parts = build_agent(cfg, env, torch.device("cpu"))
+            parts = agents.agent(env, dreamer=agents.DEBUG_DREAMER)
             world_model = parts.loss.model_loss.world_model
             if compiled:
                 world_model.compile(dynamic=False)

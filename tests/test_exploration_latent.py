@@ -4,11 +4,9 @@ losses never reach the world model, and the world model trains on the explorer's
 
 import copy
 
+import agents
 import pytest
 import torch
-from config_checks import CONFIG_DIR
-from dreamer_builders import build_env, explorer_latent
-from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
@@ -20,11 +18,12 @@ from mist_torchrl.training.replay import replay_keys
 
 
 def _setup(num_envs=4, updates_per_frame=0.05):
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=["preset=debug", "device=cpu", "env.task=probe_mass"])
-    env = build_env(cfg, num_envs=num_envs, seed=3)
-    latent = explorer_latent(cfg, env, torch.device("cpu"), updates_per_frame=updates_per_frame, batch_size=4,
-                             seq_len=8, model_lr=3e-3, size=10_000)
+    """probe_mass and the world model an explorer reads with ``skills.input=latent``, as the recipe builds it on
+    preset=debug: a plain DreamerV3 of the debug sizes (from the global RNG), trained on the explorer's batches."""
+    env = agents.env_factory("factored", "probe_mass")(num_envs=num_envs, seed=3)
+    parts = agents.agent(env, dreamer=agents.DEBUG_DREAMER, mist=False)
+    latent = LatentWorldModel(parts, updates_per_frame=updates_per_frame, batch_size=4, seq_len=8, model_lr=3e-3,
+                              size=10_000, device=torch.device("cpu"))
     return env, latent
 
 

@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import agents
 import pytest
 import torch
 from conftest import ROOT
@@ -285,17 +286,12 @@ def test_robosuite_bad_override_fails_in_one_line_before_compute(tmp_path, overr
 def test_reseeded_probe_sees_the_same_episodes_whatever_ran_before():
     """The table probes every method on the same episodes: ``probe_world_model(env_seed=...)`` re-seeds the probe
     env, so the same world model scores the same R^2 after the env's stream has moved on (without it, not)."""
-    from config_checks import CONFIG_DIR
-    from dreamer_builders import build_agent, build_env
-    from hydra import compose, initialize_config_dir
-
     from mist_torchrl import exploration
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=["preset=debug", "device=cpu", "env.task=probe_mass"])
-    env = build_env(cfg, num_envs=6, seed=3)
+    # mist_dreamer.py's env and agent on preset=debug env.task=probe_mass (MIST on)
+    env = agents.env_factory("factored", "probe_mass")(num_envs=6, seed=3)
     torch.manual_seed(0)
-    parts = build_agent(cfg, env, torch.device("cpu"))
+    parts = agents.agent(env, dreamer=agents.DEBUG_DREAMER)
     kwargs = {"steps": 20, "seed": 0, "probe_steps": 20, "init": "uniform"}
     first = exploration.probe_world_model(parts, env, env_seed=11, **kwargs)
     exploration.rollout_policy(env, None, 7)  # another method's use of the env in between

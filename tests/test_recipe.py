@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import agents
 import pytest
 import torch
 from conftest import ROOT
@@ -166,14 +167,9 @@ def test_killed_run_resumes_from_a_complete_checkpoint(tmp_path, debug_run):
     for key, value in expected["loss"].items():
         assert torch.equal(value, final["loss"][key]), key
 
-    from dreamer_builders import build_replay_buffer
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
+    from mist_torchrl.training import sequence_replay_buffer
 
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        rb = build_replay_buffer(compose("config", overrides=["preset=debug"]))
-    GlobalHydra.instance().clear()
+    rb = sequence_replay_buffer(size=5000, batch_size=4, seq_len=16)  # preset=debug's replay_buffer.*
     rb.loads(killed / "frames_000001200" / "replay")
     rows = rb.storage.get(slice(None))  # [time, env]
     ids, init = rows["collector", "traj_ids"], rows["is_init"].squeeze(-1)
@@ -261,16 +257,12 @@ def test_sequences_longer_than_a_collector_batch(tmp_path):
 
 
 def test_replay_rows_are_env_trajectories_across_batches():
-    from dreamer_builders import build_replay_buffer
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
     from tensordict import TensorDict
 
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose("config", overrides=["preset=debug", "replay_buffer.seq_len=30", "replay_buffer.batch_size=64"])
-    GlobalHydra.instance().clear()
-    rb = build_replay_buffer(cfg)
+    from mist_torchrl.training import sequence_replay_buffer
+
+    # The recipe's buffer on preset=debug replay_buffer.seq_len=30 replay_buffer.batch_size=64
+    rb = sequence_replay_buffer(size=5000, batch_size=64, seq_len=30)
     for start in (0, 20):  # two collector batches of [4 envs, 20 steps]; env e runs trajectory e throughout
         t = torch.arange(start, start + 20).expand(4, 20)
         rb.extend(TensorDict({"t": t, "env": torch.arange(4)[:, None].expand(4, 20),
@@ -330,24 +322,20 @@ def test_compiled_learner_step_matches_the_eager_one_on_the_same_batches(mode):
     (before inplace_buffers=False, the encoder's and the posterior's MLP biases shared one gradient buffer and the
     posterior's gradients were off by 100-250%)."""
     import torch._inductor.config as inductor_config
-    from config_checks import CONFIG_DIR
-    from dreamer_builders import build_agent, build_env, build_optimizer
-    from hydra import compose, initialize_config_dir
 
     from mist_torchrl.training import CheckedOptimizationStepper, compile_regions, compile_workarounds
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=["preset=debug", "device=cpu"])
-    B, T = cfg.replay_buffer.batch_size, cfg.replay_buffer.seq_len
-    env = build_env(cfg, num_envs=B, seed=0)
+    B, T = 4, 16  # preset=debug: replay_buffer.batch_size, seq_len
+    env = agents.env_factory()(num_envs=B, seed=0)
     batches = [env.rollout(T) for _ in range(3)]
     cpu = torch.device("cpu")
 
-    def agent(compiled):
+    def agent(compiled):  # the recipe's learner on preset=debug (MIST on)
         torch.manual_seed(0)
-        parts = build_agent(cfg, env, cpu)
-        stepper = CheckedOptimizationStepper(parts.loss, build_optimizer(cfg, parts), parts.target_updater,
-                                             compile_train_step=compiled and mode == "true", cudagraph=False)
+        parts = agents.agent(env, dreamer=agents.DEBUG_DREAMER, device=cpu)
+        stepper = CheckedOptimizationStepper(parts.loss, agents.optimizer(parts, warmup_steps=10),
+                                             parts.target_updater, compile_train_step=compiled and mode == "true",
+                                             cudagraph=False)
         if compiled:
             assert compile_regions(mode, parts.loss) or mode == "true"
         return parts, stepper

@@ -5,6 +5,7 @@ skip without the ``scale`` extra."""
 import json
 import math
 
+import agents
 import pytest
 import torch
 from conftest import ROOT
@@ -15,45 +16,36 @@ SCALE = 'needs the scale extra: pip install -e ".[scale]"'
 TINY = ("preset=debug", "collector.total_frames=800", "eval.probe_episodes=0", "logger.backend=none")
 
 
-def _cfg(*overrides):
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose("config", overrides=["preset=debug", "device=cpu", *overrides])
-    GlobalHydra.instance().clear()
-    return cfg
-
-
 def _gate_key(policy):
     (key,) = [k for k in TensorDict.from_module(policy).keys(True, True) if k[-2:] == ("mask", "b_gate")]
     return key
 
 
-def _mask_reaches_workers(*overrides):
+def _mask_reaches_workers(*, workers=1, backend="local", compile_policy=False):
     """Collect with the learner's mask open, close every gate on the learner only, and collect again: the
     workers' policies (or the one collector's, with workers=1) must write an all-zero masked latent from the next
-    batch on."""
-    from dreamer_builders import build_agent, build_collector, build_env, distributed_collection
-    from dreamer_config import validate_config
-
-    cfg = _cfg("collector.init_random_frames=0", *overrides)
-    validate_config(cfg)
-    probe = build_env(cfg, num_envs=1, seed=0)
-    parts = build_agent(cfg, probe, torch.device("cpu"))
+    batch on. The recipe's collector on preset=debug (MIST on) with collector.init_random_frames=0 and
+    collector.workers / backend / compile_policy."""
+    num_envs, frames_per_batch, total_frames = 4, 200, 1200  # preset=debug's collector.*
+    factory = agents.env_factory()
+    probe = factory(num_envs=1, seed=0)
+    parts = agents.agent(probe, dreamer=agents.DEBUG_DREAMER)
     probe.close()
     # The mask is a registered part of the collection policy: that is what a weight sync carries.
     assert _gate_key(parts.policy)
-    env = None if distributed_collection(cfg) else build_env(cfg, num_envs=cfg.collector.num_envs, seed=0, parts=parts)
-    collector = build_collector(cfg, env, parts.policy, torch.device("cpu"), frames_done=0, parts=parts)
+    distributed = workers > 1 or backend == "ray"  # worker processes build their own envs
+    env = None if distributed else factory(num_envs=num_envs, seed=0, state_dim=parts.state_dim,
+                                           belief_dim=parts.belief_dim)
+    collector = agents.collector(env, parts.policy, frames_per_batch=frames_per_batch, total_frames=total_frames,
+                                 init_random_frames=0, compile_policy=compile_policy, factory=factory,
+                                 num_envs=num_envs, workers=workers, backend=backend, parts=parts)
     masked = []
     try:
         for i, data in enumerate(collector):
-            assert list(data.shape) == [cfg.collector.num_envs, cfg.collector.frames_per_batch // cfg.collector.num_envs]
+            assert list(data.shape) == [num_envs, frames_per_batch // num_envs]
             masked.append(float(data["mist_state"].abs().sum() + data["mist_belief"].abs().sum()))
             traj = data["collector", "traj_ids"]
-            assert len({int(row[0]) for row in traj}) == cfg.collector.num_envs  # one trajectory per env row
+            assert len({int(row[0]) for row in traj}) == num_envs  # one trajectory per env row
             if i == 0:
                 with torch.no_grad():
                     parts.structure.mask.b_gate.fill_(-10.0)  # paper gate 1(|s| + b > 0): every gate closed
@@ -66,7 +58,7 @@ def _mask_reaches_workers(*overrides):
 
 
 def test_multisync_workers_see_a_mask_update():
-    _mask_reaches_workers("collector.workers=2")
+    _mask_reaches_workers(workers=2)
 
 
 def test_debug_run_with_two_workers_trains_and_writes_its_result(tmp_path):
@@ -131,7 +123,7 @@ def test_ray_batches_are_env_rows_with_unique_trajectories():
 
 def test_ray_workers_see_a_mask_update():
     pytest.importorskip("ray", reason=SCALE)
-    _mask_reaches_workers("collector.workers=2", "collector.backend=ray")
+    _mask_reaches_workers(workers=2, backend="ray")
 
 
 @pytest.mark.slow  # 40-140 s on 2 shared cores (a local Ray cluster starts and stops)
@@ -157,17 +149,19 @@ def test_joblib_multirun_makes_one_folder_per_job(tmp_path):
     assert folders == ["0", "1"], sorted(p.name for p in sweep.iterdir())
 
 
-def test_submitit_slurm_launcher_dry_run():
+def test_submitit_slurm_launcher_dry_run(tmp_path):
     """``hydra/launcher=slurm`` (recipes/config/hydra/launcher/slurm.yaml) composes to hydra's submitit SLURM
     launcher with the recipe's sizes; nothing is submitted. The recipe's override check lets it through."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason=SCALE)
-    from config_checks import check_overrides
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     argv = ["hydra/launcher=slurm", "hydra.launcher.partition=gpu", "hydra.launcher.timeout_min=600", "seed=3"]
-    (checked,) = check_overrides(argv)
-    assert checked.seed == 3
+    # The recipe's command line with hydra's --cfg=job: its checks pass, it prints the job's config and runs nothing.
+    proc = run_recipe(tmp_path, "--cfg=job", *argv, timeout=120, forked=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "seed: 3" in proc.stdout.splitlines(), proc.stdout[-3000:]
+    assert not (tmp_path / "run").exists()
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         cfg = compose("config", overrides=argv, return_hydra_config=True)
