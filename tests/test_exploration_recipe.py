@@ -126,65 +126,100 @@ def test_bad_exploration_input_one_line_before_compute(tmp_path, override, expec
     assert not (tmp_path / "run").exists()
 
 
-def _compose(*overrides):
-    from config_checks import CONFIG_DIR
-    from hydra import compose, initialize_config_dir
+# ``python recipes/mist_dreamer.py ...`` in a fresh interpreter, with two spies set before the recipe imports the
+# library: ``exploration.explore`` records what the probing phase hands it (and collects nothing), and
+# ``training.make_collector`` (the run's collection after the phase) writes that record, with the stats the phase
+# returned, to ``out`` and ends the run: nothing trains.
+_EXPLORE_SPY = """
+import json, os, runpy, sys
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        return compose("config", overrides=["device=cpu", *overrides])  # the default sizes (debug fixes the lengths)
+from mist_torchrl import exploration, training
+
+out, recipe, *args = sys.argv[1:]
+seen, stats = {}, {}
+
+
+def explore(method, env, frames, **kwargs):
+    library = kwargs["library"]
+    reward = getattr(library, "separability_reward", None)
+    seen.update(method=method, frames=frames, mist=kwargs["mist"], separability_weight=library.separability_weight,
+                separability=None if reward is None else [reward.segment_length, reward.window])
+    return exploration.ExplorationData(), stats
+
+
+def make_collector(*args, **kwargs):
+    with open(out, "w") as f:
+        json.dump({**seen, "stats": stats}, f)
+    raise SystemExit(0)
+
+
+exploration.explore, training.make_collector = explore, make_collector
+sys.argv = [recipe, *args]
+sys.path.insert(0, os.path.dirname(recipe))
+runpy.run_path(recipe, run_name="__main__")
+"""
 
 
 @pytest.mark.parametrize(("weight", "encoder", "given", "split"), [(0.0, "fresh", "auto", "heldout"),
                                                                   (1.0, "library", "in_sample", "in_sample")])
-def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(monkeypatch, weight, encoder, given, split):
+def test_mist_phase_passes_the_lengths_from_the_reveal_horizon(tmp_path, weight, encoder, given, split):
     """exploration.method=mist with the default keys (rollout_length / segment_window auto, scoring joint,
-    scoring_encoder auto) on probe_mass: explore_phase hands exploration.explore the lengths derived from the reveal
-    horizon (h = 42, k = 8: rollout 2h + k = 92, window the segments after h = 48), as the probing table does."""
-    from dreamer_builders import build_env
-    from dreamer_config import validate_config
-    from exploration_config import explore_phase
+    scoring_encoder auto) on probe_mass: the recipe's probing phase hands exploration.explore the lengths derived
+    from the reveal horizon (h = 42, k = 8: rollout 2h + k = 92, window the segments after h = 48), as the probing
+    table does. The default sizes (debug fixes the lengths); the recipe run, its config checked, up to its phase."""
+    import os
+    import subprocess
+    import sys
 
-    from mist_torchrl import exploration
+    from conftest import ROOT
 
-    cfg = _compose("env.task=probe_mass", "exploration.method=mist", "exploration.fraction=0.3",
-                   f"exploration.mist.separability_weight={weight}", f"exploration.mist.scoring_split={given}")
-    validate_config(cfg)  # the joint scoring rollouts (3 x 8 envs x 92 steps) fit mist's share of the phase
-    seen = {}
-
-    def explore(method, env, frames, **kwargs):
-        seen.update(kwargs, method=method, frames=frames)
-        return exploration.ExplorationData(), {}
-
-    monkeypatch.setattr(exploration, "explore", explore)
-    env = build_env(cfg, num_envs=cfg.collector.num_envs, seed=0)
-    try:
-        _, stats = explore_phase(cfg, env, 12000, keep=None, device="cpu")
-    finally:
-        env.close()
-    mist = seen["mist"]
-    assert seen["method"] == "mist" and mist["factors"] == ["agent_x", "lift", "mass_a", "mass_b"]
+    out = tmp_path / "seen.json"
+    # The recipe's checks pass: the joint scoring rollouts (3 x 8 envs x 92 steps) fit mist's share of the phase.
+    args = ["device=cpu", "env.task=probe_mass", "exploration.method=mist", "exploration.fraction=0.3",
+            f"exploration.mist.separability_weight={weight}", f"exploration.mist.scoring_split={given}",
+            "logger.backend=none", "logger.progress=false", f"hydra.run.dir={tmp_path / 'run'}"]
+    proc = subprocess.run([sys.executable, "-c", _EXPLORE_SPY, str(out), str(ROOT / "recipes" / "mist_dreamer.py"),
+                           *args], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                          env=dict(os.environ, WANDB_MODE="offline"), check=False)
+    assert proc.returncode == 0 and out.is_file(), proc.stderr[-3000:]
+    seen = json.loads(out.read_text())
+    mist, stats = seen["mist"], seen["stats"]
+    assert seen["method"] == "mist" and seen["frames"] == 12000  # 0.3 of collector.total_frames=40000
+    assert mist["factors"] == ["agent_x", "lift", "mass_a", "mass_b"]
     assert (mist["rollout_length"], mist["segment_window"], mist["segment_length"]) == (92, 48, 8)
     assert mist["scoring"] == "joint" and mist["scoring_encoder"] == encoder and mist["scoring_split"] == split
     assert stats["resolved"] == {"rollout_length": 92, "segment_window": 48, "reveal_horizon": 42,
                                  "scoring": "joint", "scoring_encoder": encoder, "scoring_split": split}
-    library = seen["library"]
-    assert library.separability_weight == weight
+    assert seen["separability_weight"] == weight
     if weight > 0:  # the library's separability rounds cut the same window (mist_probing refuses a mismatch)
-        assert (library.separability_reward.segment_length, library.separability_reward.window) == (8, 48)
+        assert seen["separability"] == [8, 48]
 
 
-def test_mist_lengths_explicit_values_and_other_methods_off_factored():
+def test_mist_lengths_explicit_values_and_other_methods_off_factored(tmp_path):
     """An explicit exploration.mist.rollout_length keeps segment_window=auto at the segments after h; null is the
-    whole rollout; a non-mist method on a non-factored env never resolves the mist keys (validation passes)."""
-    from exploration_config import mist_lengths, validate_exploration
+    whole rollout; a non-mist method on a non-factored env never resolves the mist keys (validation passes).
+
+    The lengths as the recipe resolves them (the default exploration.mist.factors=all, segment_length=8)."""
+    import importlib.util
 
     from mist_torchrl.envs import FactoredPOMDPEnv, load_spec
+    from mist_torchrl.exploration import choose_factors, resolve_mist_lengths
 
     env = FactoredPOMDPEnv(load_spec("probe_mass"), num_envs=1)
-    cfg = _compose("env.task=probe_mass", "exploration.mist.rollout_length=60")
-    assert mist_lengths(cfg, env) == {"rollout_length": 60, "segment_window": 16, "reveal_horizon": 42}
-    cfg = _compose("env.task=probe_mass", "exploration.mist.rollout_length=60", "exploration.mist.segment_window=null")
-    assert mist_lengths(cfg, env)["segment_window"] is None
-    cfg = _compose("env.task=probe_mass", "exploration.mist.factors=[agent_x]")  # nothing hidden: h = 0
-    assert mist_lengths(cfg, env) == {"rollout_length": 8, "segment_window": 8, "reveal_horizon": 0}
-    validate_exploration(_compose("env=dmc", "exploration.method=metra", "exploration.fraction=0.5"))
+
+    def lengths(factors="all", **kwargs):
+        return resolve_mist_lengths(env, factors=choose_factors(factors, env.spec_), segment_length=8, **kwargs)
+
+    assert lengths(rollout_length=60) == {"rollout_length": 60, "segment_window": 16, "reveal_horizon": 42}
+    assert lengths(rollout_length=60, segment_window=None)["segment_window"] is None
+    # nothing hidden: h = 0
+    assert lengths(["agent_x"]) == {"rollout_length": 8, "segment_window": 8, "reveal_horizon": 0}
+    # The recipe's checks on env=dmc exploration.method=metra: they pass (hydra's --cfg=job: the config printed, and
+    # nothing run). Without dm_control, the one error is the missing simulator's, never an exploration key.
+    proc = run_recipe(tmp_path, "--cfg=job", "env=dmc", "exploration.method=metra", "exploration.fraction=0.5",
+                      timeout=120, forked=True)
+    if importlib.util.find_spec("dm_control") is None:
+        assert proc.returncode == 2 and "mist-torchrl[dmc]" in proc.stderr and "exploration" not in proc.stderr
+    else:
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not (tmp_path / "run").exists()

@@ -136,13 +136,12 @@ def test_recipe_pixel_run_is_unchanged_and_writes_memmap_files_in_its_folder(tmp
 
 
 @pytest.mark.parametrize("key", ["replay_buffer.memmap", "replay_buffer.pixels_once"])
-def test_bad_switch_named_before_compute(key):
-    from config_checks import CONFIG_DIR, ConfigError
-    from dreamer_config import validate_config
-    from hydra import compose, initialize_config_dir
+def test_bad_switch_named_before_compute(tmp_path, key):
+    from test_recipe import run_recipe
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("config", overrides=[f"{key}=maybe"])
-    with pytest.raises(ConfigError) as err:
-        validate_config(cfg)
-    assert f"{key}='maybe' is out of range: valid choices: true, false" in str(err.value)
+    proc = run_recipe(tmp_path, f"{key}=maybe", timeout=60, forked=True)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: ") and f"{key}='maybe' is out of range: valid choices: true, false" in lines[0]
+    assert not (tmp_path / "run").exists()  # nothing ran

@@ -254,10 +254,9 @@ def test_parallel_workers_same_layout():
 
 
 @pytest.mark.robosuite
-def test_robosuite_accepts_its_own_task_names():
+def test_robosuite_accepts_its_own_task_names(tmp_path):
     """``env.task=PickPlaceCan`` (robosuite's name) builds the same task as ``pickplace``, in any case."""
-    from config_checks import ConfigError
-    from dreamer_config import validate_config
+    from test_recipe import run_recipe
 
     from mist_torchrl.envs import canonical_task
 
@@ -269,18 +268,14 @@ def test_robosuite_accepts_its_own_task_names():
     env.close()
     with pytest.raises(UnknownTaskError, match="valid tasks: lift, pickplace, stack, probe"):
         make_env("robosuite", task="PickPlaceBread", num_envs=1, seed=0)
-    from conftest import ROOT
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        ok = compose("config", overrides=["env=robosuite", "env.task=Lift"])
-        bad = compose("config", overrides=["env=robosuite", "env.task=Lifts"])
-    GlobalHydra.instance().clear()
-    validate_config(ok)
-    with pytest.raises(ConfigError, match="env.task='Lifts' is out of range: valid robosuite tasks: lift"):
-        validate_config(bad)
+    # The recipe's checks: Lift passes (hydra's --cfg=job: the config printed, nothing run), Lifts is named.
+    ok = run_recipe(tmp_path, "--cfg=job", "env=robosuite", "env.task=Lift", timeout=120, forked=True)
+    assert ok.returncode == 0, ok.stderr[-3000:]
+    bad = run_recipe(tmp_path, "env=robosuite", "env.task=Lifts", timeout=120, forked=True)
+    assert bad.returncode == 2
+    lines = bad.stderr.strip().splitlines()
+    assert len(lines) == 1 and "env.task='Lifts' is out of range: valid robosuite tasks: lift" in lines[0], bad.stderr
+    assert not (tmp_path / "run").exists()  # nothing ran
 
 
 @pytest.mark.dmc
