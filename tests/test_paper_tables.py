@@ -4,15 +4,36 @@ bad input before compute, and the paper budget's grid is the paper's (dry run); 
 import csv
 import json
 import math
+import os
+import re
 import statistics
+import subprocess
+import sys
 
 import pytest
-from config_checks import ConfigError
-from paper_tables import build_grid, load_config, main
+from conftest import ROOT
+from recipe_runner import run_forked
 
 from mist_torchrl.evaluation.tables import markdown_table, mean_curve, mean_se
 
+RECIPE = ROOT / "recipes" / "paper_tables.py"
 SMALL = ["budget.seeds=[0]", "budget.methods=[mist_wm,policy_mist,policy_observation]", "progress=false"]
+
+
+def run(tmp_path, *overrides, timeout=1800, forked=False):
+    """``python recipes/paper_tables.py`` with ``overrides`` in ``tmp_path``; ``forked=True`` (for a command that
+    stops before compute) forks it from a process that imported the recipe already (tests/recipe_runner.py)."""
+    env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
+    if forked:
+        return run_forked(RECIPE, *overrides, cwd=tmp_path, env=env, timeout=timeout)
+    return subprocess.run([sys.executable, str(RECIPE), *overrides], capture_output=True, text=True, timeout=timeout,
+                          cwd=tmp_path, env=env, check=False)
+
+
+def refused(proc, message):
+    """The command refused its input: exit status 2 and one ``error:`` line matching ``message``."""
+    lines = proc.stderr.strip().splitlines()
+    return proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and re.search(message, lines[0])
 
 
 def test_mean_se_is_the_standard_error_of_the_mean():
@@ -39,9 +60,10 @@ def test_markdown_table_layout():
     assert lines[2] == "| t1 | 2.0 ± 1.0 | - |" and lines[3] == "| t2 | - | 2.0 |"
 
 
-def test_grid_runs_writes_tables_and_reuses_finished_runs(tmp_path, capsys):
+def test_grid_runs_writes_tables_and_reuses_finished_runs(tmp_path):
     out = tmp_path / "grid"
-    assert main([f"out={out}", *SMALL]) == 0
+    proc = run(tmp_path, f"out={out}", *SMALL)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     with open(out / "runs.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"mist_wm", "policy_mist", "policy_observation"}
@@ -57,29 +79,38 @@ def test_grid_runs_writes_tables_and_reuses_finished_runs(tmp_path, capsys):
     assert (out / "curves" / "factored_default_main.png").stat().st_size > 0
     logs = {p: p.read_text() for p in out.glob("runs/**/log.txt")}
 
-    capsys.readouterr()
-    assert main([f"out={out}", *SMALL]) == 0  # everything reused: nothing runs again
-    assert "3 runs" in capsys.readouterr().out
+    proc = run(tmp_path, f"out={out}", *SMALL)  # everything reused: nothing runs again
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "3 runs" in proc.stdout
     assert {p: p.read_text() for p in out.glob("runs/**/log.txt")} == logs
     with open(out / "runs.csv") as f:
         assert {r["status"] for r in csv.DictReader(f)} == {"done"}
 
     # The same folder with other overrides is refused, naming the run and the difference.
-    with pytest.raises(ConfigError, match=r"mist_wm/seed0 .*other overrides.*optim.lr=0.002"):
-        changed = "budget.suites.factored.world_model=['preset=debug','optim.lr=0.002']"
-        build_grid(load_config([f"out={out}", *SMALL, changed]))
+    changed = "budget.suites.factored.world_model=['preset=debug','optim.lr=0.002']"
+    proc = run(tmp_path, f"out={out}", *SMALL, changed, forked=True)
+    assert refused(proc, r"mist_wm/seed0 .*other overrides.*optim.lr=0.002"), proc.stderr
 
 
 def test_an_unfinished_world_model_resumes_from_its_checkpoint(tmp_path):
+    """A world model's folder with a checkpoint and no result: the grid resumes it (``resume=`` its checkpoints) and
+    the policy that reads it waits for it. Here the checkpoint named by ``latest`` is not there, so the resumed run
+    fails at once; the policy reading it is skipped, the one that reads no world model runs."""
     out = tmp_path / "grid"
-    cfg = load_config([f"out={out}", *SMALL])
-    wm = build_grid(cfg)[0]
-    (wm.folder / "checkpoints").mkdir(parents=True)
-    (wm.folder / "checkpoints" / "latest").write_text("frames_000000600\n")
-    (wm.folder / "command.json").write_text(json.dumps({"recipe": wm.recipe, "argv": wm.argv}))
-    runs = build_grid(cfg)
-    assert [r.status for r in runs] == ["resume", "pending", "pending"]
-    assert runs[1].reads is runs[0]  # the policy waits for it
+    wm = out / "runs/factored/default/mist_wm/seed0"
+    (wm / "checkpoints").mkdir(parents=True)
+    (wm / "checkpoints" / "latest").write_text("frames_000000600\n")
+    proc = run(tmp_path, f"out={out}", *SMALL)
+    assert proc.returncode == 1, proc.stderr[-3000:]  # a failed run
+    with open(out / "runs.csv") as f:
+        assert [(r["method"], r["status"]) for r in csv.DictReader(f)] == [
+            ("mist_wm", "failed"), ("policy_mist", "skipped"), ("policy_observation", "ran")]
+    assert (wm / "log.txt").read_text().splitlines()[0].endswith(f" resume={wm / 'checkpoints'}")  # resumed
+    assert ("skipped: factored/default/policy_mist/seed0 (its world model factored/default/mist_wm/seed0 failed)"
+            in proc.stderr)  # the policy waited for it
+    # The folder the grid launched it in is its own: the same command again is not refused.
+    proc = run(tmp_path, f"out={out}", *SMALL, "dry_run=true", forked=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
 
 
 @pytest.mark.parametrize("override, message", [
@@ -94,8 +125,8 @@ def test_an_unfinished_world_model_resumes_from_its_checkpoint(tmp_path):
     ("suites=[dmc]", r"suites='dmc'.*the budget's suites: factored"),
 ])
 def test_bad_input_is_named_before_any_run(tmp_path, override, message):
-    with pytest.raises(ConfigError, match=message):
-        build_grid(load_config([f"out={tmp_path}", override]))
+    proc = run(tmp_path, f"out={tmp_path}", override, timeout=120, forked=True)
+    assert refused(proc, message), proc.stderr
     assert not (tmp_path / "runs").exists()
 
 
@@ -103,14 +134,14 @@ def test_bad_input_is_named_before_any_run(tmp_path, override, message):
 @pytest.mark.metaworld
 @pytest.mark.robosuite
 @pytest.mark.kitchen
-def test_paper_budget_dry_run_is_the_papers_grid(tmp_path, capsys):
-    assert main([f"out={tmp_path}", "budget=paper", "dry_run=true"]) == 0
-    printed = capsys.readouterr().out
-    runs = build_grid(load_config([f"out={tmp_path}", "budget=paper"]))
+def test_paper_budget_dry_run_is_the_papers_grid(tmp_path):
+    proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", timeout=300, forked=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    printed = proc.stdout
     # Appendix "Single Task Learning": 3 DMC tasks at 1e6 steps, 8 Meta-World and 2 RoboSuite tasks at 5e6,
     # 5 Kitchen tasks at 5e4; 5 seeds; 8 methods each.
     per_method_seed = 3 * 10**6 + 8 * 5 * 10**6 + 2 * 5 * 10**6 + 5 * 5 * 10**4
-    assert len(runs) == 18 * 8 * 5
-    assert sum(r.frames for r in runs) == per_method_seed * 8 * 5
-    assert f"total env steps: {per_method_seed * 40:,}" in printed
+    assert f"paper_tables budget=paper: {18 * 8 * 5} runs in {tmp_path}" in printed
+    # every run's env steps: world models and policies
+    assert f"total env steps: {per_method_seed * 8 * 5:,} (world models" in printed
     assert not (tmp_path / "runs").exists()  # nothing ran
