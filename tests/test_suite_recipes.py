@@ -73,36 +73,76 @@ def _children() -> set[int]:
     return pids
 
 
-@pytest.mark.dmc
-def test_parallel_env_workers_do_not_outlive_a_run(tmp_path, monkeypatch):
-    """``train`` in this process (as a hydra sweep runs its jobs) with ``env.parallel=true``: every worker
-    process it started has exited when it returns, and when it fails (a failed run's traceback keeps its
-    frames, and so its envs, alive)."""
-    import mist_dreamer
-    from conftest import ROOT
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
+# Two runs of ``python recipes/mist_dreamer.py ...`` in one fresh interpreter, each as the script runs (as
+# ``__main__``, hydra's entry point, the recipe's checks), as a hydra sweep runs its jobs in one process: one that
+# trains, then one whose learner's step fails (``CheckedOptimizationStepper.step`` raising ``NonFiniteLossError``,
+# which the recipe turns into exit status 1). After each, the interpreter's live child processes (``_children``)
+# against those before the first; the failed run's exception is kept, so its traceback holds its frames (and so
+# its envs). What it saw is printed as one JSON line.
+_TWO_RUNS = """
+import json, os, runpy, sys
 
-    from mist_torchrl.training import CheckedOptimizationStepper, NonFiniteLossError
+from mist_torchrl.training import CheckedOptimizationStepper, NonFiniteLossError
+
+recipe, out, *common = sys.argv[1:]
+sys.path.insert(0, os.path.dirname(recipe))
+
+
+def run(*args):
+    sys.argv = [recipe, *common, *args]
+    try:
+        runpy.run_path(recipe, run_name="__main__")
+    except SystemExit as exit_:
+        return exit_
+    return None
+
+
+before = _children()
+ok = run(f"hydra.run.dir={out}/ok", f"eval.out={out}/ok.json")
+report = {"ok_exit": None if ok is None else ok.code, "ok_left": sorted(_children() - before)}
+
+
+def fail(self, trainer, batch):
+    raise NonFiniteLossError("injected")
+
+
+CheckedOptimizationStepper.step = fail  # the learner's step (training/learner.py)
+failed = run(f"hydra.run.dir={out}/failed")
+cause = None if failed is None else failed.__context__
+report.update(failed_exit=None if failed is None else failed.code, cause=type(cause).__name__,
+              frames_kept=cause is not None and cause.__traceback__ is not None,
+              failed_left=sorted(_children() - before))
+print(json.dumps(report), flush=True)
+for pid in {*report["ok_left"], *report["failed_left"]}:  # workers left behind: end them, or this exit waits on them
+    os.kill(pid, 9)
+"""
+
+
+@pytest.mark.dmc
+def test_parallel_env_workers_do_not_outlive_a_run(tmp_path):
+    """Two runs in one process (as a hydra sweep runs its jobs) with ``env.parallel=true``: every worker process a
+    run started has exited when it returns, and when it fails (a failed run's traceback keeps its frames, and so its
+    envs, alive)."""
+    import inspect
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
 
     overrides = ["env=dmc", "env.task=cartpole-swingup", "env.parallel=true", *SHORT, "collector.total_frames=600",
                  "eval.probe_episodes=2", "eval.every=0", "collector.init_random_frames=200"]
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
-    GlobalHydra.instance().clear()
-    before = _children()
-    assert mist_dreamer.train(cfg, run_dir=tmp_path / "ok")["frames"] == 600
-    assert _children() - before == set()
-
-    def fail(self, trainer, batch):
-        raise NonFiniteLossError("injected")
-
-    monkeypatch.setattr(CheckedOptimizationStepper, "step", fail)  # the learner's step (training/learner.py)
-    with pytest.raises(NonFiniteLossError) as failed:
-        mist_dreamer.train(cfg, run_dir=tmp_path / "failed")
-    assert failed.traceback  # the frames are still referenced here
-    assert _children() - before == set()
+    code = inspect.getsource(_children) + _TWO_RUNS
+    proc = subprocess.run([sys.executable, "-c", code, str(ROOT / "recipes" / "mist_dreamer.py"), str(tmp_path),
+                           *overrides], capture_output=True, text=True, timeout=900, cwd=tmp_path,
+                          env=dict(os.environ, WANDB_MODE="offline"), check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert report["ok_exit"] in (None, 0) and json.loads((tmp_path / "ok.json").read_text())["frames"] == 600
+    assert report["ok_left"] == []
+    assert report["failed_exit"] == 1 and report["cause"] == "NonFiniteLossError"  # the injected failure
+    assert report["frames_kept"]  # the frames are still referenced there
+    assert report["failed_left"] == []
 
 
 @pytest.mark.dmc
