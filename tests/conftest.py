@@ -1,14 +1,12 @@
 import importlib.util
 import os
 import random
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "recipes"))
 
 # One intra-op thread, here and in every recipe the tests start (they inherit the environment), unless the caller
 # set OMP_NUM_THREADS. The tests' models are tiny, so a second thread buys next to nothing, and when the cores are

@@ -153,3 +153,37 @@ def test_run_record_renumbers_fresh_episodes_past_the_stored_ones():
     record.record_eval({"return": -5.0, "success_rate": None, "subtask_success": None})
     assert record.history["frames"] == [12] and record.history["eval_return"] == [-5.0]
     assert record.state_dict()["counters"]["traj_next"] == 5
+
+
+def _recipe_imports(path, recipes):
+    """``(line, module)`` of each import of a module in ``recipes`` in the Python file ``path``: ``import m``,
+    ``from m import ...`` (also of a submodule) and ``importlib.import_module("m")`` / ``__import__("m")``."""
+    import ast
+
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names = [node.module]
+        elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) \
+                and isinstance(node.args[0].value, str):
+            func = node.func
+            name = func.attr if isinstance(func, ast.Attribute) else func.id if isinstance(func, ast.Name) else None
+            if name in ("import_module", "__import__"):
+                names = [node.args[0].value]
+        found += [(node.lineno, n) for n in names if n.split(".")[0] in recipes]
+    return found
+
+
+def test_no_test_or_library_module_imports_a_recipe():
+    """The recipes read a config and call the library; the tests and the library never import them (a test runs a
+    recipe as a command). Every .py under tests/ and src/ is parsed; a recipe module is one of recipes/*.py."""
+    recipes = {p.stem for p in (ROOT / "recipes").glob("*.py")}
+    assert {"mist_dreamer", "dreamer_builders", "config_checks"} <= recipes
+    files = sorted(p for folder in ("tests", "src") for p in (ROOT / folder).rglob("*.py"))
+    assert ROOT / "tests" / "conftest.py" in files and ROOT / "src" / "mist_torchrl" / "agent.py" in files
+    bad = [f"{path.relative_to(ROOT)}:{line} imports the recipe module {module!r}"
+           for path in files for line, module in _recipe_imports(path, recipes)]
+    assert not bad, "\n".join(bad)
