@@ -124,6 +124,7 @@ def test_the_compiled_losses_are_not_compiled_again_after_their_first_update(set
     torch._dynamo.reset()
 
 
+@pytest.mark.slow
 def test_the_world_model_graph_under_inductor_gives_the_eager_rollout(setup):
     """The world model's slice as one inductor graph (``world_model=True``), with gradients on: the same beliefs,
     states and reconstructions as eager from the same random numbers. Before ``force_pointwise_cat`` in

@@ -232,6 +232,7 @@ ROBOSUITE_TINY = ("preset=debug", "env=robosuite", "env.task=probe", "env.horizo
                   "mist.factors=hidden", "mist.rollout_length=16", "mist.segment_window=8", "mist.probing_fraction=0.5")
 
 
+@pytest.mark.slow
 @pytest.mark.robosuite
 def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
     """``env=robosuite env.task=probe``: the table in the paper's columns, ``Size`` undefined (the cubes never
@@ -323,6 +324,7 @@ def test_debug_mist_scores_its_candidates_on_heldout_rollouts(tmp_path):
     assert mist["kept"] == [min(range(2), key=lambda i: mist["candidate_scores"][i])]
 
 
+@pytest.mark.slow
 def test_latent_skill_input_trains_each_explorers_world_model_and_leaves_random_alone(debug_table, tmp_path):
     """skills.input=latent: metra and plan2explore read the latent of a world model of their own, trained on their
     batches (0.05 updates per env step of the debug preset's 2,400); the random row, which reads nothing, is the

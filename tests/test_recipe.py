@@ -446,6 +446,7 @@ def test_mist_debug_fills_structure_keys_and_plots(debug_run):
         assert (tmp_path / "run" / plot).stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_independent_blocks_with_block_gate_and_multi_step_sufficiency(tmp_path):
     out = tmp_path / "result.json"
     proc = run_recipe(tmp_path, "preset=debug", "networks.independent_blocks=true",

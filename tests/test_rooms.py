@@ -177,13 +177,15 @@ def _recipe_imports(path, recipes):
     return found
 
 
-def test_no_test_or_library_module_imports_a_recipe():
-    """The recipes read a config and call the library; the tests and the library never import them (a test runs a
-    recipe as a command). Every .py under tests/ and src/ is parsed; a recipe module is one of recipes/*.py."""
+def test_no_test_benchmark_or_library_module_imports_a_recipe():
+    """The recipes read a config and call the library; the tests, the benchmarks and the library never import them
+    (a test runs a recipe as a command). Every .py under tests/, benchmarks/ and src/ is parsed; a recipe module is
+    one of recipes/*.py."""
     recipes = {p.stem for p in (ROOT / "recipes").glob("*.py")}
     assert {"mist_dreamer", "dreamer_builders", "config_checks"} <= recipes
-    files = sorted(p for folder in ("tests", "src") for p in (ROOT / folder).rglob("*.py"))
-    assert ROOT / "tests" / "conftest.py" in files and ROOT / "src" / "mist_torchrl" / "agent.py" in files
+    files = sorted(p for folder in ("tests", "benchmarks", "src") for p in (ROOT / folder).rglob("*.py"))
+    assert {ROOT / "tests" / "conftest.py", ROOT / "benchmarks" / "update_cost.py",
+            ROOT / "src" / "mist_torchrl" / "agent.py"} <= set(files)
     bad = [f"{path.relative_to(ROOT)}:{line} imports the recipe module {module!r}"
            for path in files for line, module in _recipe_imports(path, recipes)]
     assert not bad, "\n".join(bad)

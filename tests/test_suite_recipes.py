@@ -10,7 +10,8 @@ SHORT = ("preset=debug", "env.max_episode_steps=50", "collector.num_envs=2", "ev
          "eval.probe_episodes=4", "logger.backend=none", "logger.progress=false")
 
 RUNS = [
-    pytest.param("dmc", "cheetah-run", (), marks=pytest.mark.dmc, id="dmc"),
+    # dmc: slow here; the default run checks the same on a dmc run with distractors (test_dmc_with_distractors...)
+    pytest.param("dmc", "cheetah-run", (), marks=[pytest.mark.dmc, pytest.mark.slow], id="dmc"),
     pytest.param("metaworld", "drawer-open", (), marks=pytest.mark.metaworld, id="metaworld"),
     pytest.param("kitchen", "mt1", ("mist.enabled=true",), marks=pytest.mark.kitchen, id="kitchen-mt1-mist"),
     pytest.param("robosuite", "lift", (), marks=[pytest.mark.robosuite, pytest.mark.slow], id="robosuite"),
@@ -152,7 +153,9 @@ def test_dmc_with_distractors_and_descriptor(tmp_path):
                       "env.distractors.controllable=1", "env.distractors.mode=mix", "env.task_descriptor=minilm",
                       f"eval.out={out}", timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    r2 = json.loads(out.read_text())["factor_r2_full"]
+    result = json.loads(out.read_text())
+    _check(result, "dmc", "reacher-hard")  # what test_debug_run_per_suite[dmc] (slow) checks, on this run
+    r2 = result["factor_r2_full"]
     assert "distractor/walk0" in r2 and "distractor/ctrl0" in r2
 
 
