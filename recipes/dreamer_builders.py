@@ -15,7 +15,9 @@ from mist_torchrl.agent import make_agent
 from mist_torchrl.envs import (
     EnvFactory,
 )
+from mist_torchrl.envs.spec import statistic_names
 from mist_torchrl.evaluation import format_summary, normalized_return, r2_table
+from mist_torchrl.evaluation.report import STATISTIC_NOTE, statistic_table
 from mist_torchrl.training import (
     RunRecord,
     make_collector,
@@ -180,6 +182,10 @@ def dreamer_result(cfg: DictConfig, record: RunRecord, *, info, parts, report: d
         "kept_factors": report.get("kept_factors"), "mask_f1": report.get("mask_f1"),
         "factor_r2_masked": report.get("factor_r2_masked"), "factor_r2_full": report.get("factor_r2_full"),
         "mask_active_dims": report.get("mask_active_dims"),
+        "reward_statistic": (list(statistic_names(info.reward_statistic)) if info.reward_statistic is not None
+                             else None),
+        "statistic_r2": report.get("statistic_r2"), "statistic_r2_full": report.get("statistic_r2_full"),
+        "statistic_note": None if info.reward_statistic is not None else STATISTIC_NOTE,
         "mist": OmegaConf.to_container(cfg.mist) if cfg.mist.enabled else None,
         "latent_dims": parts.state_dim + parts.belief_dim,
         "independent_blocks": cfg.networks.independent_blocks,
@@ -205,5 +211,6 @@ def dreamer_summary(cfg: DictConfig, result: dict, *, info, run_dir: Path) -> st
              + f"  true MIST set  {', '.join(mist) if mist is not None else 'unknown'}\n"
              + r2_table(result["factor_r2_full"], result["factor_r2_masked"], mist, result["kept_factors"],
                         result["mask_f1"], result["mask_active_dims"], result["latent_dims"],
-                        episodes=cfg.eval.probe_episodes) + out)
+                        episodes=cfg.eval.probe_episodes)
+             + statistic_table(result["statistic_r2"], result["statistic_r2_full"]) + out)
     return format_summary(title, result, extra=extra)

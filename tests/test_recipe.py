@@ -440,18 +440,19 @@ def test_mist_debug_fills_structure_keys_and_plots(debug_run):
     tmp_path, result, stdout = debug_run  # mist.enabled=true: the default
     names = {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
     assert set(result["factor_r2_masked"]) == names and set(result["factor_r2_full"]) == names
-    # The report agrees with itself: kept = masked R^2 >= 0.5, F1 of kept against the true set, and with
-    # every gate open the masked latent is the full one.
+    # The report agrees with itself: kept = masked R^2 >= 0.5, F1 of kept against the true set.
     masked, full = result["factor_r2_masked"], result["factor_r2_full"]
     assert result["kept_factors"] == [f for f, v in masked.items() if v >= 0.5]
     kept, truth = set(result["kept_factors"]), set(result["mist_factors"])
     f1 = 2 * len(kept & truth) / (len(kept) + len(truth)) if kept & truth else 0.0
     assert result["mask_f1"] == pytest.approx(f1)
     assert result["r2_rows"]["masked latent"] == masked
-    if result["mask_active_dims"] == result["latent_dims"]:
-        assert masked == pytest.approx(full, abs=1e-6)
-    else:
-        assert masked != full
+    # The masked probe reads what the actor reads (the z it drew), the full one the posterior probabilities: even
+    # with every gate open they are two fits on two feature sets.
+    assert masked != full
+    assert result["reward_statistic"] == ["agent_x-goal_x", "agent_y-goal_y"] and result["statistic_note"] is None
+    assert list(result["statistic_r2"]) == list(result["statistic_r2_full"]) == result["reward_statistic"]
+    assert "reward statistic R^2" in stdout
     assert result["mist"]["enabled"] is True
     assert "mask F1" in stdout
     for plot in ("r2_matrix.png", "active_gates.png", "eval_return.png"):

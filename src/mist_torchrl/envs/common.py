@@ -101,6 +101,9 @@ class SuiteInfo:
         episode_length: agent steps per episode (after action repeat).
         instruction: the task instruction text (encoded into a descriptor by :mod:`mist_torchrl.text`).
         mist_factors: the true MIST set when known (the factored POMDP), else ``None``.
+        reward_statistic: what the task needs a latent to hold, when known (the factored POMDP), else ``None``:
+            terms ``(a, b)`` (the difference ``a - b`` of two factors) or ``(a, None)`` (factor ``a``), over
+            ``factor_names`` (:func:`~mist_torchrl.envs.spec.reward_statistic`).
         success_keys: keys holding success flags (``"success"``, ``"subtask_success"``).
         subtasks: names of the subtasks, in order, for ``"subtask_success"``.
     """
@@ -112,6 +115,7 @@ class SuiteInfo:
     episode_length: int
     instruction: str
     mist_factors: tuple[str, ...] | None = None
+    reward_statistic: tuple[tuple[str, str | None], ...] | None = None
     success_keys: tuple[str, ...] = ()
     subtasks: tuple[str, ...] = field(default_factory=tuple)
 

@@ -183,6 +183,7 @@ def _make_factored(task: str | None, spec: str | Path | dict | None, *, num_envs
         episode_length=base.spec_.episode_length,
         instruction="",
         mist_factors=tuple(base.mist_factors),
+        reward_statistic=base.spec_.reward_statistic,
     )
     return TransformedEnv(base), info
 

@@ -16,6 +16,7 @@ raises :class:`SpecError` with one message naming the field::
       noise:   {parents: [noise], noise_std: 0.1}
     reward_parents: [agent_x, goal_x]
     reward: {kind: distance, pairs: [[agent_x, goal_x]]}   # or {kind: target}
+    reward_statistic: [[agent_x, goal_x]]  # optional; default: the reward's own statistic (below)
     seed: 0
 
 Optional per-factor fields: ``static`` (constant within an episode, redrawn at
@@ -34,7 +35,13 @@ never hold at reset)::
     wiring: {parents: [wiring], static: true, observed: false,
              reveal: {switch: [0.0, 1.0], "action:2": [0.5, 1.0]}}
 
-A hidden factor without ``reveal`` never shows. Both fields default to today's
+A hidden factor without ``reveal`` never shows.
+
+The *reward statistic* is what a sufficient latent must hold for the task, each coordinate separately
+(:attr:`FactoredSpec.reward_statistic`): for a ``distance`` reward the difference ``a - b`` of each pair
+(named ``"a-b"``), for a ``target`` reward the reward parents themselves (each driven to its target). A
+spec may state it as ``reward_statistic``, a list whose entries are a factor name (the factor itself) or
+a ``[a, b]`` pair (the difference ``a - b``). Both fields default to today's
 behaviour (observed, no gate), so specs without them are unchanged.
 """
 
@@ -53,14 +60,23 @@ __all__ = [
     "FactorSpec",
     "FactoredSpec",
     "SpecError",
+    "StatisticTerm",
     "builtin_specs",
     "load_spec",
     "mist_set",
+    "reward_statistic",
+    "statistic_names",
+    "statistic_values",
 ]
+
+#: One coordinate of a reward statistic: ``(a, b)`` is the difference ``a - b`` of two factors, ``(a, None)``
+#: the factor ``a`` itself.
+StatisticTerm = tuple[str, "str | None"]
 
 _OBS_KINDS = ("vector", "pixels")
 _REWARD_KINDS = ("distance", "target")
-_TOP_FIELDS = ("action_dim", "obs", "episode_length", "factors", "reward_parents", "reward", "seed", "name")
+_TOP_FIELDS = ("action_dim", "obs", "episode_length", "factors", "reward_parents", "reward", "reward_statistic",
+               "seed", "name")
 _FACTOR_FIELDS = ("parents", "static", "noise_std", "step", "init", "observed", "reveal")
 
 
@@ -102,6 +118,8 @@ class FactoredSpec:
     reward_pairs: tuple[tuple[str, str], ...]
     reward_targets: dict[str, float] = field(default_factory=dict)
     seed: int = 0
+    explicit_statistic: tuple[StatisticTerm, ...] | None = None
+    """The spec's own ``reward_statistic`` field; ``None``: the reward's default (:attr:`reward_statistic`)."""
 
     @property
     def factor_names(self) -> tuple[str, ...]:
@@ -127,6 +145,53 @@ class FactoredSpec:
     def mist_factors(self) -> tuple[str, ...]:
         """True MIST set (Definition 1), in factor order."""
         return mist_set(self)
+
+    @property
+    def reward_statistic(self) -> tuple[StatisticTerm, ...]:
+        """The reward statistic's terms (:func:`reward_statistic`)."""
+        return reward_statistic(self)
+
+
+def reward_statistic(spec: FactoredSpec) -> tuple[StatisticTerm, ...]:
+    """What the task needs a latent to hold, one term per coordinate.
+
+    The spec's ``reward_statistic`` field when it has one; else, for a ``distance`` reward, the pair
+    differences ``(a, b)`` (``a - b``) in pair order, and for a ``target`` reward the reward parents
+    ``(p, None)`` (each factor itself: the reward is its distance to a fixed target).
+
+    Examples:
+        >>> statistic_names(load_spec("default").reward_statistic)
+        ('agent_x-goal_x', 'agent_y-goal_y')
+        >>> statistic_names(load_spec("dial").reward_statistic)
+        ('dial',)
+    """
+    if spec.explicit_statistic is not None:
+        return tuple(spec.explicit_statistic)
+    if spec.reward_kind == "distance":
+        return tuple((a, b) for a, b in spec.reward_pairs)
+    return tuple((p, None) for p in spec.reward_parents)
+
+
+def statistic_names(terms) -> tuple[str, ...]:
+    """``"a-b"`` for a difference term ``(a, b)``, ``"a"`` for a factor term ``(a, None)``."""
+    return tuple(a if b is None else f"{a}-{b}" for a, b in terms)
+
+
+def statistic_values(terms, factor_names, factors):
+    """The statistic ``[..., len(terms)]`` of ground-truth ``factors`` ``[..., F]`` whose columns are ``factor_names``.
+
+    Raises:
+        ValueError: a term names a factor that is not among ``factor_names``.
+    """
+    import torch
+
+    names = list(factor_names)
+    missing = sorted({n for term in terms for n in term if n is not None and n not in names})
+    if missing:
+        raise ValueError(f"reward statistic names factor(s) {missing} that are not among {names}")
+    columns = [factors[..., names.index(a)] - (factors[..., names.index(b)] if b is not None else 0.0)
+               for a, b in terms]
+    return torch.stack(columns, -1) if columns else factors.new_zeros((*factors.shape[:-1], 0))
 
 
 def mist_set(spec: FactoredSpec) -> tuple[str, ...]:
@@ -379,6 +444,33 @@ def _reward(reward: Any, reward_parents: Any) -> tuple[str, list[tuple[str, str]
     return reward_kind, [], _reward_targets(reward, reward_parents)
 
 
+def _statistic(raw: Any, names: list[str]) -> tuple[StatisticTerm, ...] | None:
+    """The optional ``reward_statistic`` field: factor names and ``[a, b]`` differences (``None`` when absent)."""
+    if raw is None:
+        return None
+    expected = "a factor name or a [factor, factor] pair (their difference)"
+    if not isinstance(raw, (list, tuple)) or not raw:
+        _fail("reward_statistic", f"expected a non-empty list, each entry {expected}, got {raw!r}")
+    terms: list[StatisticTerm] = []
+    for i, entry in enumerate(raw):
+        where = f"reward_statistic[{i}]"
+        if isinstance(entry, str):
+            term = (entry, None)
+        elif isinstance(entry, (list, tuple)) and len(entry) == 2 and all(isinstance(n, str) for n in entry):
+            if entry[0] == entry[1]:
+                _fail(where, f"expected two different factor names, got {list(entry)!r}")
+            term = (entry[0], entry[1])
+        else:
+            _fail(where, f"expected {expected}, got {entry!r}")
+        for n in term:
+            if n is not None and n not in names:
+                _fail(where, f"unknown factor {n!r}; valid factors: {', '.join(names)}")
+        if term in terms:
+            _fail(where, f"duplicate entry {entry!r}")
+        terms.append(term)
+    return tuple(terms)
+
+
 def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
     """Parse and validate a spec given as a dict, a YAML path or a built-in name.
 
@@ -402,6 +494,7 @@ def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
     names = [f.name for f in factors]
     reward_parents = _reward_parents(data["reward_parents"], names)
     reward_kind, pairs, targets = _reward(data.get("reward", {"kind": "target"}), reward_parents)
+    statistic = _statistic(data.get("reward_statistic"), names)
     for p in reward_parents:
         if reward_kind == "target" and factors[names.index(p)].static:
             _fail(
@@ -423,4 +516,5 @@ def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
         reward_pairs=tuple(pairs),
         reward_targets=targets,
         seed=seed,
+        explicit_statistic=statistic,
     )

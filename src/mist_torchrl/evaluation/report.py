@@ -11,11 +11,38 @@ from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
+from tensordict.nn import ProbabilisticTensorDictModule
 
 from mist_torchrl import keys
+from mist_torchrl.envs.spec import statistic_names, statistic_values
 from mist_torchrl.evaluation.probes import collect_latents, f1_score, kept_factors, probe_r2
 
-__all__ = ["plot_active_fraction", "plot_curve", "plot_r2_matrix", "r2_table", "structure_report"]
+__all__ = ["actor_inputs", "plot_active_fraction", "plot_curve", "plot_r2_matrix", "r2_table", "statistic_probes",
+           "statistic_table", "structure_report"]
+
+#: The ``statistic_note`` of a suite whose reward statistic is unknown.
+STATISTIC_NOTE = "the reward statistic is known for the factored POMDP only; statistic_r2 is null"
+
+
+@torch.no_grad()
+def actor_inputs(parts, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
+    """The features ``[.., D]`` the actor network reads from ``state`` / ``belief``.
+
+    ``parts.actor``'s own modules in front of its network run on ``{state, belief}`` (with a structure: the
+    frozen mask, writing ``mist_state`` / ``mist_belief``), and the network's ``in_keys`` are concatenated in
+    order, as the network concatenates them. The value network reads the same keys through the same mask
+    (:func:`~mist_torchrl.world_model.dreamer.make_actor_value`). ``state`` is the sampled ``z`` the policy
+    drew, not its posterior probabilities.
+    """
+    modules = list(parts.actor.module)
+    head = next((i for i, m in enumerate(modules) if isinstance(m, ProbabilisticTensorDictModule)), None)
+    if head is None or head == 0:
+        raise ValueError("parts.actor has no network in front of its action distribution")
+    td = TensorDict({keys.STATE: state, keys.BELIEF: belief}, batch_size=state.shape[:-1])
+    for module in modules[: head - 1]:
+        td = module(td)
+    return torch.cat([td.get(k) for k in modules[head - 1].in_keys], -1)
 
 
 def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes: int, per_round: int, steps: int,
@@ -30,10 +57,14 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         steps: steps per episode. ``seed``: the probes' split and initialisation.
 
     Returns:
-        ``factor_r2_full`` and ``factor_r2_masked`` (factor -> R^2, masked ``None`` without a
-        structure), ``kept_factors``, ``mask_f1`` (``None`` where the true MIST set is unknown),
-        ``mask_active_dims`` (coordinates open on more than half the samples) and ``r2_rows``
-        (latent group -> factor -> R^2: full, masked, open / closed coordinates, z, h, blocks).
+        ``factor_r2_full`` (factor -> R^2 from the full latent ``[posterior probabilities of z, h]``) and
+        ``factor_r2_masked`` (from exactly what the actor and value read, :func:`actor_inputs`: the masked
+        ``[z, h]`` with ``z`` the sample the policy drew; ``None`` without a structure), ``kept_factors``,
+        ``mask_f1`` (``None`` where the true MIST set is unknown), ``mask_active_dims`` (coordinates open on
+        more than half the samples), ``statistic_r2`` / ``statistic_r2_full`` (reward statistic coordinate ->
+        R^2, from what the actor reads, on plain DreamerV3 too, and from the full latent; ``None`` where
+        the suite's reward statistic is unknown, with ``statistic_note`` saying so) and ``r2_rows`` (latent
+        group -> factor -> R^2: full, masked, open / closed coordinates, z, h, blocks).
     """
     probe_env = make_probe_env(per_round)
     try:
@@ -56,6 +87,10 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
     full = torch.cat([probs, belief], -1)
     names = list(info.factor_names)
 
+    # What the actor and the value read: the masked latent of the sampled z and h, as the policy saw them.
+    actor = torch.cat([actor_inputs(parts, chunk_state.to(device), chunk_belief.to(device)).cpu()
+                       for chunk_state, chunk_belief in zip(state.split(4096), belief.split(4096))])
+
     def probe(features):
         return probe_r2(features, factors, names=names, seed=seed, groups=episode)
 
@@ -67,7 +102,7 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
             _, gate = parts.structure.masked(state.to(device), belief.to(device))
         gate = gate.cpu()
         open_dims = gate.float().mean(0) > 0.5
-        masked = probe(gate * full)
+        masked = probe(actor)
         kept = kept_factors(masked)
         out.update(factor_r2_masked=masked, kept_factors=kept, mask_active_dims=int(open_dims.sum()),
                    mask_f1=f1_score(kept, info.mist_factors) if info.mist_factors is not None else None)
@@ -80,7 +115,38 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         for block in range(int(parts.latent_blocks.max()) + 1):
             rows[f"block {block}"] = probe(full[:, parts.latent_blocks == block])
     out["r2_rows"] = rows
+    out.update(statistic_probes(getattr(info, "reward_statistic", None), names, factors, actor=actor, full=full,
+                                groups=episode, seed=seed))
     return out
+
+
+def statistic_probes(terms, names, factors: torch.Tensor, *, actor: torch.Tensor, full: torch.Tensor,
+                     groups: torch.Tensor, seed: int = 0) -> dict:
+    """``statistic_r2`` (from ``actor``, the features the actor reads) and ``statistic_r2_full`` (from ``full``): the
+    reward statistic's ``terms`` (:func:`~mist_torchrl.envs.spec.reward_statistic`) computed from ``factors``
+    (columns ``names``), each coordinate scored by :func:`~mist_torchrl.evaluation.probes.probe_r2` split by
+    ``groups`` (episodes). ``terms`` ``None`` (unknown): both ``None`` and ``statistic_note`` says why."""
+    if terms is None:
+        return {"statistic_r2": None, "statistic_r2_full": None, "statistic_note": STATISTIC_NOTE}
+    statistic, stat_names = statistic_values(terms, names, factors), list(statistic_names(terms))
+
+    def probe(features):
+        return probe_r2(features, statistic, names=stat_names, seed=seed, groups=groups)
+
+    return {"statistic_r2": probe(actor), "statistic_r2_full": probe(full), "statistic_note": None}
+
+
+def statistic_table(actor: dict | None, full: dict | None) -> str:
+    """The reward statistic's R^2 from what the actor reads and from the full latent, one line per coordinate
+    (``""`` when unknown)."""
+    if not actor:
+        return ""
+    width = max(12, *(len(n) for n in actor))
+    lines = ["  reward statistic R^2 (what the task needs; actor: what the actor and value read):",
+             f"    {'statistic':<{width}} {'actor':>7} {'full':>7}"]
+    for name, r2 in actor.items():
+        lines.append(f"    {name:<{width}} {r2:7.3f} {(full or {}).get(name, math.nan):7.3f}")
+    return "\n".join(lines) + "\n"
 
 
 def plot_curve(path: Path, history: dict, references: dict, *, label: str = "DreamerV3 policy") -> None:
