@@ -1,14 +1,12 @@
 """The reward statistic (what the task needs a latent to hold) and the probes of what the actor reads."""
 
-from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
 import torch
 from tensordict import TensorDict
 
 from mist_torchrl import keys
-from mist_torchrl.envs import SuiteInfo, make_env
+from mist_torchrl.envs import make_env
 from mist_torchrl.envs.make import add_recurrent_primer
 from mist_torchrl.envs.spec import SpecError, load_spec, statistic_names, statistic_values
 from mist_torchrl.evaluation import report as report_module
@@ -188,40 +186,5 @@ def test_the_report_probes_what_the_actor_read_in_its_probe_episodes(monkeypatch
     assert torch.equal(stat_call[1], factors[:, [0, 1]] - factors[:, [2, 3]])
 
 
-def _result_and_summary(info, report):
-    from dreamer_builders import dreamer_result, dreamer_summary
-    from omegaconf import OmegaConf
-
-    cfg = OmegaConf.create({"env": {"name": info.suite, "task": info.task, "spec": None}, "seed": 0,
-                            "mist": {"enabled": True}, "networks": {"independent_blocks": False},
-                            "exploration": {"method": None}, "eval": {"out": None, "probe_episodes": 8}})
-    record = SimpleNamespace(counters={"frames": 10, "updates": 2, "wall_time_s": 1.0},
-                             history={"eval_return": [-5.0], "random_return": -9.0, "oracle_return": None,
-                                      "frames": [10]})
-    result = dreamer_result(cfg, record, info=info, parts=SimpleNamespace(state_dim=16, belief_dim=16), report=report,
-                            metrics=None, checkpoint=None, replay_frames=0)
-    return result, dreamer_summary(cfg, result, info=info, run_dir=Path("run"))
-
-
-def test_the_result_json_and_the_summary_carry_the_statistic(monkeypatch):
-    import dreamer_builders
-
-    monkeypatch.setattr(dreamer_builders, "task_descriptor_in_use", lambda cfg: False)  # no env descriptor section
-    factored = SuiteInfo(suite="factored", task="default", obs_key="observation", factor_names=NAMES,
-                         episode_length=10, instruction="", mist_factors=NAMES[:4],
-                         reward_statistic=(("agent_x", "goal_x"), ("agent_y", "goal_y")))
-    report = {"factor_r2_full": dict.fromkeys(NAMES, 0.5), "factor_r2_masked": dict.fromkeys(NAMES, 0.4),
-              "kept_factors": [], "mask_f1": 0.0, "mask_active_dims": 3,
-              "statistic_r2": {"agent_x-goal_x": 0.93, "agent_y-goal_y": 0.12},
-              "statistic_r2_full": {"agent_x-goal_x": 0.97, "agent_y-goal_y": 0.88}, "statistic_note": None}
-    result, summary = _result_and_summary(factored, report)
-    assert result["reward_statistic"] == ["agent_x-goal_x", "agent_y-goal_y"] and result["statistic_note"] is None
-    assert result["statistic_r2"] == report["statistic_r2"] and result["statistic_r2_full"] == report["statistic_r2_full"]
-    assert "agent_y-goal_y" in summary and "0.120   0.880" in summary
-    dmc = SuiteInfo(suite="dmc", task="cartpole-swingup", obs_key="observation", factor_names=("cart",),
-                    episode_length=10, instruction="")
-    result, summary = _result_and_summary(dmc, {**report, "statistic_r2": None, "statistic_r2_full": None,
-                                               "statistic_note": STATISTIC_NOTE})
-    assert result["statistic_r2"] is None and result["statistic_r2_full"] is None
-    assert result["reward_statistic"] is None and result["statistic_note"] == STATISTIC_NOTE
-    assert "reward statistic" not in summary
+# The recipe's result JSON and summary with the statistic: tests/test_recipe.py's MIST debug-run test (factored) and
+# tests/test_suite_recipes.py's _check (a simulator suite: null with the note). They run the recipe, not its modules.

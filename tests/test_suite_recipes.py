@@ -24,6 +24,8 @@ def _check(result, suite, task, names_prefix=None):
     assert result["oracle_return"] is None and "no oracle policy" in result["oracle_note"]
     assert result["mist_factors"] is None and result["mask_f1"] is None
     assert result["instruction"] and result["sim_errors"] == 0
+    # no known reward statistic on a simulator suite: null, with the note saying why
+    assert result["reward_statistic"] is None and result["statistic_r2"] is None and result["statistic_note"]
     r2 = result["factor_r2_full"]
     # nan: a factor constant on the held-out probe episodes (an object that 50 random steps never move)
     assert r2 and any(math.isfinite(v) for v in r2.values())

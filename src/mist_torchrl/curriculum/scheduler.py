@@ -83,4 +83,7 @@ def ensemble_disagreement(predictions: torch.Tensor) -> torch.Tensor:
     0 when the members agree."""
     if predictions.ndim < 2 or predictions.shape[0] < 2:
         raise ValueError(f"predictions must be [members >= 2, *batch, D], got {tuple(predictions.shape)}")
-    return predictions.var(0, unbiased=False).sum(-1).mean()
+    # (x - mean)^2 by hand: torch's var(0) on [5, 16, 15, 128] took about 5 ms on one CPU thread, this 0.17 ms
+    # (benchmarks/curriculum_cost.py's measurement); the same population variance.
+    centred = predictions - predictions.mean(0)
+    return centred.pow(2).mean(0).sum(-1).mean()
