@@ -25,6 +25,7 @@ Ground truth is written under ``"state_factors"`` (the agent never reads it);
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -41,6 +42,7 @@ __all__ = ["FactoredPOMDPEnv"]
 
 _HIDDEN = 64  # width of the random observation-mixing network
 _BLOB_SIGMA = 0.06  # blob radius, as a fraction of the image side
+_PER_NAME_REFERENCE_FACTORS = 8  # draws: per_name scales obs_w1 by 2 / sqrt(8) whatever the number of factors
 
 
 class FactoredPOMDPEnv(EnvBase):
@@ -119,26 +121,12 @@ class FactoredPOMDPEnv(EnvBase):
     # ------------------------------------------------------------------- maps
     def _build_maps(self) -> None:
         spec = self.spec_
-        g = torch.Generator().manual_seed(spec.seed)
-        F, A = spec.num_factors, spec.action_dim
-
-        def signed(*shape):
-            magnitude = torch.rand(*shape, generator=g) + 0.5
-            sign = torch.where(torch.rand(*shape, generator=g) < 0.5, -1.0, 1.0)
-            return magnitude * sign
-
-        weights = torch.zeros(F + A, F)  # rows: parent (factors then actions), columns: child
+        F = spec.num_factors
+        drawn = _per_name_draws(spec) if spec.draws == "per_name" else _joint_draws(spec)
         self_parent = torch.zeros(F, dtype=torch.bool)
         step = torch.zeros(F)
         for j, f in enumerate(spec.factors):
-            for p in f.factor_parents:
-                i = spec.index(p)
-                if i == j:
-                    self_parent[j] = True
-                else:
-                    weights[i, j] = signed(1).item()
-            for a in f.action_parents:
-                weights[F + a, j] = signed(1).item()
+            self_parent[j] = f.name in f.factor_parents
             step[j] = f.step
         static = torch.tensor([f.static for f in spec.factors])
         noise_std = torch.tensor([0.0 if f.static else f.noise_std for f in spec.factors])
@@ -151,12 +139,12 @@ class FactoredPOMDPEnv(EnvBase):
             targets = torch.zeros(0)
         else:
             pair_a = pair_b = torch.zeros(0, dtype=torch.long)
-            targets = torch.rand(len(spec.reward_parents), generator=g) - 0.5
+            targets = drawn.pop("targets")
             for k, name in enumerate(spec.reward_parents):
                 if name in spec.reward_targets:
                     targets[k] = spec.reward_targets[name]
         maps = dict(
-            weights=weights,
+            weights=drawn.pop("weights"),
             self_parent=self_parent,
             static=static,
             step=step,
@@ -167,6 +155,7 @@ class FactoredPOMDPEnv(EnvBase):
             pair_a=pair_a,
             pair_b=pair_b,
             targets=targets,
+            **drawn,
         )
         # Reveal gates of hidden factors: condition c reads column source[c] of [factors, action] and belongs to
         # factor owner[c]; a hidden factor shows while all of its conditions hold (never without conditions).
@@ -180,15 +169,6 @@ class FactoredPOMDPEnv(EnvBase):
         maps["reveal_low"] = torch.tensor([c[2] for c in conditions])
         maps["reveal_high"] = torch.tensor([c[3] for c in conditions])
         maps["has_reveal"] = maps["reveal_owner"].sum(0) > 0
-        if spec.obs_kind == "vector":
-            maps["obs_w1"] = torch.randn(F, _HIDDEN, generator=g) * (2.0 / math.sqrt(F))
-            maps["obs_b1"] = torch.randn(_HIDDEN, generator=g) * 0.5
-            maps["obs_w2"] = torch.randn(_HIDDEN, spec.obs_dim, generator=g) / math.sqrt(_HIDDEN)
-        else:
-            maps["track_start"] = torch.rand(F, 2, generator=g) * 0.8 + 0.1
-            maps["track_end"] = torch.rand(F, 2, generator=g) * 0.8 + 0.1
-            maps["colour"] = torch.rand(F, 3, generator=g) * 0.7 + 0.3
-            maps["grid"] = (torch.arange(spec.pixel_size) + 0.5) / spec.pixel_size
         self._maps = {k: v.to(self.device) for k, v in maps.items()}
 
     def _make_specs(self) -> None:
@@ -429,3 +409,83 @@ class FactoredPOMDPEnv(EnvBase):
             chosen = plans.gather(-3, best[..., None, None].expand(*best.shape, H, A))
             mean, std = chosen.mean(-3), chosen.std(-3).clamp_min(0.05)
         return mean[..., 0, :]
+
+
+def _signed(generator: torch.Generator, *shape: int) -> torch.Tensor:
+    """Random weights of magnitude in ``[0.5, 1.5)`` and random sign."""
+    magnitude = torch.rand(*shape, generator=generator) + 0.5
+    sign = torch.where(torch.rand(*shape, generator=generator) < 0.5, -1.0, 1.0)
+    return magnitude * sign
+
+
+def _joint_draws(spec: FactoredSpec) -> dict[str, torch.Tensor]:
+    """``draws: joint``: every drawn map from one generator seeded by ``spec.seed``, walking the factor list in
+    order (weights, then targets of a ``target`` reward, then the observation map). Adding a factor shifts every
+    later draw; kept bit-for-bit as before ``per_name`` existed, since published figures depend on it."""
+    g = torch.Generator().manual_seed(spec.seed)
+    F, A = spec.num_factors, spec.action_dim
+    weights = torch.zeros(F + A, F)  # rows: parent (factors then actions), columns: child
+    for j, f in enumerate(spec.factors):
+        for p in f.factor_parents:
+            i = spec.index(p)
+            if i != j:
+                weights[i, j] = _signed(g, 1).item()
+        for a in f.action_parents:
+            weights[F + a, j] = _signed(g, 1).item()
+    out = {"weights": weights}
+    if spec.reward_kind == "target":
+        out["targets"] = torch.rand(len(spec.reward_parents), generator=g) - 0.5
+    if spec.obs_kind == "vector":
+        out["obs_w1"] = torch.randn(F, _HIDDEN, generator=g) * (2.0 / math.sqrt(F))
+        out["obs_b1"] = torch.randn(_HIDDEN, generator=g) * 0.5
+        out["obs_w2"] = torch.randn(_HIDDEN, spec.obs_dim, generator=g) / math.sqrt(_HIDDEN)
+    else:
+        out["track_start"] = torch.rand(F, 2, generator=g) * 0.8 + 0.1
+        out["track_end"] = torch.rand(F, 2, generator=g) * 0.8 + 0.1
+        out["colour"] = torch.rand(F, 3, generator=g) * 0.7 + 0.3
+        out["grid"] = (torch.arange(spec.pixel_size) + 0.5) / spec.pixel_size
+    return out
+
+
+def _named_generator(key: str) -> torch.Generator:
+    """A generator seeded by a stable 64-bit hash of ``key`` (not Python's per-process salted ``hash``)."""
+    digest = hashlib.blake2b(key.encode(), digest_size=8).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest, "little") >> 1)
+
+
+def _per_name_draws(spec: FactoredSpec) -> dict[str, torch.Tensor]:
+    """``draws: per_name``: each entry from its own generator keyed by the seed and the names involved.
+
+    Keys: ``"{seed}/{child}/{parent}"`` (a transition weight), ``"{seed}/{child}/action:{a}"`` (an action
+    weight), ``"{seed}/target/{name}"`` (a drawn reward target), ``"{seed}/obs/{name}"`` (the factor's row of
+    ``obs_w1``; pixels: its track and colour) and ``"{seed}/obs"`` (the shared ``obs_b1`` and ``obs_w2``). The
+    scale of ``obs_w1`` is fixed at ``2 / sqrt(8)`` (joint: ``2 / sqrt(F)``), so a factor contributes the same
+    to the observation in a task with more factors. A factor with the same name and parents thus moves and looks
+    the same in every spec with the same seed; a new factor at value 0 leaves a vector observation unchanged.
+    """
+    seed, F, A = spec.seed, spec.num_factors, spec.action_dim
+    weights = torch.zeros(F + A, F)  # rows: parent (factors then actions), columns: child
+    for j, f in enumerate(spec.factors):
+        for p in f.factor_parents:
+            if p != f.name:
+                weights[spec.index(p), j] = _signed(_named_generator(f"{seed}/{f.name}/{p}"), 1).item()
+        for a in f.action_parents:
+            weights[F + a, j] = _signed(_named_generator(f"{seed}/{f.name}/action:{a}"), 1).item()
+    out = {"weights": weights}
+    if spec.reward_kind == "target":
+        out["targets"] = torch.cat([torch.rand(1, generator=_named_generator(f"{seed}/target/{n}")) - 0.5
+                                    for n in spec.reward_parents])
+    rows = [_named_generator(f"{seed}/obs/{n}") for n in spec.factor_names]
+    shared = _named_generator(f"{seed}/obs")
+    if spec.obs_kind == "vector":
+        scale = 2.0 / math.sqrt(_PER_NAME_REFERENCE_FACTORS)
+        out["obs_w1"] = torch.stack([torch.randn(_HIDDEN, generator=g) for g in rows]) * scale
+        out["obs_b1"] = torch.randn(_HIDDEN, generator=shared) * 0.5
+        out["obs_w2"] = torch.randn(_HIDDEN, spec.obs_dim, generator=shared) / math.sqrt(_HIDDEN)
+    else:
+        looks = [torch.rand(7, generator=g) for g in rows]  # track start (2), track end (2), colour (3)
+        out["track_start"] = torch.stack([x[0:2] for x in looks]) * 0.8 + 0.1
+        out["track_end"] = torch.stack([x[2:4] for x in looks]) * 0.8 + 0.1
+        out["colour"] = torch.stack([x[4:7] for x in looks]) * 0.7 + 0.3
+        out["grid"] = (torch.arange(spec.pixel_size) + 0.5) / spec.pixel_size
+    return out

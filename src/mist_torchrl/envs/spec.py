@@ -18,6 +18,7 @@ raises :class:`SpecError` with one message naming the field::
     reward: {kind: distance, pairs: [[agent_x, goal_x]]}   # or {kind: target}
     reward_statistic: [[agent_x, goal_x]]  # optional; default: the reward's own statistic (below)
     seed: 0
+    draws: joint                          # optional: joint (default) | per_name, see below
 
 Optional per-factor fields: ``static`` (constant within an episode, redrawn at
 reset), ``noise_std`` (transition noise, default 0.01), ``step`` (largest move
@@ -43,11 +44,21 @@ The *reward statistic* is what a sufficient latent must hold for the task, each 
 spec may state it as ``reward_statistic``, a list whose entries are a factor name (the factor itself) or
 a ``[a, b]`` pair (the difference ``a - b``). Both fields default to today's
 behaviour (observed, no gate), so specs without them are unchanged.
+
+*Draws.* The env draws its fixed maps (transition weights, drawn reward targets, the observation map or the
+pixel tracks and colours) from ``seed``. With ``draws: joint`` (the default, and what every figure before task
+sequences used) one generator walks the whole factor list, so adding a factor changes how every other factor
+moves and looks. With ``draws: per_name`` each entry comes from its own generator keyed by the seed and the names
+involved (``"{seed}/{child}/{parent}"`` for a weight, ``"{seed}/obs/{name}"`` for a factor's observation row), so
+a factor with the same name has the same dynamics and the same contribution to the observation in every spec that
+has it. :func:`sequence_specs` turns a list of specs into such a task sequence, checked to fit one agent;
+:data:`SEQUENCES` names the shipped ones.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -57,6 +68,7 @@ from typing import Any
 import yaml
 
 __all__ = [
+    "SEQUENCES",
     "FactorSpec",
     "FactoredSpec",
     "SpecError",
@@ -65,6 +77,8 @@ __all__ = [
     "load_spec",
     "mist_set",
     "reward_statistic",
+    "sequence_specs",
+    "spec_dict",
     "statistic_names",
     "statistic_values",
 ]
@@ -75,8 +89,9 @@ StatisticTerm = tuple[str, "str | None"]
 
 _OBS_KINDS = ("vector", "pixels")
 _REWARD_KINDS = ("distance", "target")
+_DRAWS = ("joint", "per_name")
 _TOP_FIELDS = ("action_dim", "obs", "episode_length", "factors", "reward_parents", "reward", "reward_statistic",
-               "seed", "name")
+               "seed", "name", "draws")
 _FACTOR_FIELDS = ("parents", "static", "noise_std", "step", "init", "observed", "reveal")
 
 
@@ -120,6 +135,10 @@ class FactoredSpec:
     seed: int = 0
     explicit_statistic: tuple[StatisticTerm, ...] | None = None
     """The spec's own ``reward_statistic`` field; ``None``: the reward's default (:attr:`reward_statistic`)."""
+    draws: str = "joint"
+    """How the env draws its fixed maps from ``seed``: ``"joint"`` (one generator over the whole factor list, so
+    adding a factor changes every map) or ``"per_name"`` (each entry from a generator keyed by the seed and the
+    names involved, so a factor keeps its dynamics and its look across specs; see :mod:`mist_torchrl.envs.factored`)."""
 
     @property
     def factor_names(self) -> tuple[str, ...]:
@@ -489,6 +508,9 @@ def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
     action_dim = _as_int(data["action_dim"], "action_dim", 1)
     episode_length = _as_int(data["episode_length"], "episode_length", 1)
     seed = _as_int(data.get("seed", 0), "seed", 0)
+    draws = data.get("draws", "joint")
+    if draws not in _DRAWS:
+        _fail("draws", f"got {draws!r}; valid values: {', '.join(_DRAWS)}")
     kind, obs_dim, pixel_size, obs_noise_std = _obs(data["obs"])
     factors = _factors(data["factors"], action_dim)
     names = [f.name for f in factors]
@@ -517,4 +539,131 @@ def load_spec(spec: str | Path | Mapping | FactoredSpec) -> FactoredSpec:
         reward_targets=targets,
         seed=seed,
         explicit_statistic=statistic,
+        draws=draws,
     )
+
+
+def spec_dict(spec: FactoredSpec) -> dict:
+    """The plain-data form of ``spec`` (what a YAML file holds): :func:`load_spec` reads it back to an equal spec.
+
+    For a config or a log that must hold plain data, e.g. one task of :func:`sequence_specs` written out.
+
+    Examples:
+        >>> spec = load_spec("default")
+        >>> load_spec(spec_dict(spec)) == spec
+        True
+    """
+    obs = {"kind": spec.obs_kind, "noise_std": spec.obs_noise_std}
+    obs.update({"dim": spec.obs_dim} if spec.obs_kind == "vector" else {"size": spec.pixel_size})
+    factors = {}
+    for f in spec.factors:
+        entry = {"parents": [*f.factor_parents, *(f"action:{a}" for a in f.action_parents)], "static": f.static,
+                 "noise_std": f.noise_std, "step": f.step, "init": list(f.init), "observed": f.observed}
+        if f.reveal:
+            entry["reveal"] = {src: [lo, hi] for src, lo, hi in f.reveal}
+        factors[f.name] = entry
+    if spec.reward_kind == "distance":
+        reward = {"kind": "distance", "pairs": [list(pair) for pair in spec.reward_pairs]}
+    else:
+        reward = {"kind": "target", "targets": dict(spec.reward_targets)}
+    out = {"name": spec.name, "action_dim": spec.action_dim, "obs": obs, "episode_length": spec.episode_length,
+           "factors": factors, "reward_parents": list(spec.reward_parents), "reward": reward, "seed": spec.seed,
+           "draws": spec.draws}
+    if spec.explicit_statistic is not None:
+        out["reward_statistic"] = [a if b is None else [a, b] for a, b in spec.explicit_statistic]
+    return out
+
+
+#: The shipped task sequences, for a recipe to name one: sequence name -> its tasks' built-in spec names, in
+#: training order (:func:`sequence_specs` loads them). ``pair``: one factor set, the reward moves from reaching a
+#: goal to heating through the lamp. ``object``: a box appears in task 1 and the agent must push it to the goal,
+#: then the lamp (a distractor so far) joins the reward. ``move``: the goal is reached by the agent, then by a
+#: hand that was a distractor, then the hand must reach a beacon that appears only in task 2. Each spec's header
+#: comment states its true MIST set.
+SEQUENCES: dict[str, tuple[str, ...]] = {
+    "pair": ("pair_reach", "pair_lamp"),
+    "object": ("seq_object_1", "seq_object_2", "seq_object_3"),
+    "move": ("seq_move_1", "seq_move_2", "seq_move_3"),
+}
+
+_SHARED_FACTOR_FIELDS = ("static", "init", "noise_std", "step", "observed", "reveal")
+
+
+def _task(i: int, spec: FactoredSpec) -> str:
+    return f"task[{i}] {spec.name!r}"
+
+
+def _check_one_agent(specs: list[FactoredSpec]) -> None:
+    """Every task has the first task's observation kind and size, action dim and episode length."""
+    def interface(s: FactoredSpec) -> dict:
+        size = {"obs.dim": s.obs_dim} if s.obs_kind == "vector" else {"obs.size": s.pixel_size}
+        return {"obs.kind": s.obs_kind, **size, "action_dim": s.action_dim, "episode_length": s.episode_length}
+
+    first = interface(specs[0])
+    for i, s in enumerate(specs[1:], start=1):
+        for key, value in interface(s).items():
+            if first.get(key) != value:
+                raise SpecError(f"{_task(i, s)} has {key} {value} but {_task(0, specs[0])} has {first.get(key)}; "
+                                "every task of a sequence must fit one agent")
+
+
+def _check_shared_factors(specs: list[FactoredSpec]) -> None:
+    """A factor in two tasks has the same options, and the same parents among the factors both tasks have."""
+    for i, a in enumerate(specs):
+        for j in range(i + 1, len(specs)):
+            b = specs[j]
+            common = set(a.factor_names) & set(b.factor_names)
+            for name in (n for n in a.factor_names if n in common):
+                fa, fb = a.factors[a.index(name)], b.factors[b.index(name)]
+                for key in _SHARED_FACTOR_FIELDS:
+                    if getattr(fa, key) != getattr(fb, key):
+                        raise SpecError(f"factor {name!r} has {key} {getattr(fa, key)} in {_task(i, a)} but "
+                                        f"{getattr(fb, key)} in {_task(j, b)}; a factor shared by two tasks must "
+                                        f"keep {', '.join(_SHARED_FACTOR_FIELDS)}")
+                pa = sorted(p for p in fa.factor_parents if p in common)
+                pb = sorted(p for p in fb.factor_parents if p in common)
+                if pa != pb or sorted(fa.action_parents) != sorted(fb.action_parents):
+                    raise SpecError(
+                        f"factor {name!r} has parents {pa + [f'action:{x}' for x in sorted(fa.action_parents)]} in "
+                        f"{_task(i, a)} but {pb + [f'action:{x}' for x in sorted(fb.action_parents)]} in "
+                        f"{_task(j, b)} (parents both tasks have); a shared factor may differ only by parents "
+                        "that one of the two tasks lacks")
+
+
+def sequence_specs(specs: str | list | tuple) -> list[FactoredSpec]:
+    """The tasks of a task sequence, as specs that one agent can train on in turn.
+
+    Args:
+        specs: a name in :data:`SEQUENCES`, or a list of specs (built-in names, YAML paths, dicts or
+            :class:`FactoredSpec`), in training order.
+
+    Returns:
+        Copies with ``draws="per_name"`` and the first spec's ``seed``: a factor with the same name then has the
+        same transition weights from the parents both tasks have, the same drawn reward target and the same row of
+        the observation map (pixels: the same track and colour) in every task, so an encoder that learned it in
+        one task still reads it in the next.
+
+    Raises:
+        SpecError: an unknown sequence name; a task whose ``obs.kind``, ``obs.dim`` (pixels: ``obs.size``),
+            ``action_dim`` or ``episode_length`` differs from the first task's (naming the task and both values);
+            a factor in two tasks with a different ``static``, ``init``, ``noise_std``, ``step``, ``observed`` or
+            ``reveal``, or with different parents among the factors both tasks have (naming factor and tasks).
+
+    Examples:
+        >>> [s.name for s in sequence_specs("object")]
+        ['seq_object_1', 'seq_object_2', 'seq_object_3']
+        >>> sequence_specs(["pair_reach", "pair_lamp"])[1].draws
+        'per_name'
+    """
+    if isinstance(specs, str):
+        if specs not in SEQUENCES:
+            raise SpecError(f"unknown task sequence {specs!r}; shipped sequences: {', '.join(SEQUENCES)} "
+                            "(or pass a list of specs)")
+        specs = SEQUENCES[specs]
+    if not isinstance(specs, (list, tuple)) or not specs:
+        raise SpecError(f"a task sequence must be a non-empty list of specs or a name in SEQUENCES, got {specs!r}")
+    loaded = [load_spec(s) for s in specs]
+    out = [dataclasses.replace(s, draws="per_name", seed=loaded[0].seed) for s in loaded]
+    _check_one_agent(out)
+    _check_shared_factors(out)
+    return out
