@@ -4,12 +4,22 @@ RoboSuite, Franka Kitchen), all built by :func:`make_env` with one tensordict la
 from mist_torchrl.envs.common import MissingDependencyError, SimulatorGuard, SuiteInfo, UnknownTaskError
 from mist_torchrl.envs.distractors import DistractorTransform
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
-from mist_torchrl.envs.factory import DESCRIPTORS, EnvFactory, WorkerEnv
+from mist_torchrl.envs.factory import DESCRIPTORS, EnvFactory, WorkerEnv, sequence_factories
 from mist_torchrl.envs.make import SUITE_EXTRAS, SUITES, add_recurrent_primer, canonical_task, make_env, suite_tasks
-from mist_torchrl.envs.spec import FactoredSpec, SpecError, builtin_specs, load_spec, mist_set
+from mist_torchrl.envs.spec import (
+    SEQUENCES,
+    FactoredSpec,
+    SpecError,
+    builtin_specs,
+    load_spec,
+    mist_set,
+    sequence_specs,
+    spec_dict,
+)
 
 __all__ = [
     "DESCRIPTORS",
+    "SEQUENCES",
     "SUITES",
     "SUITE_EXTRAS",
     "DistractorTransform",
@@ -28,5 +38,8 @@ __all__ = [
     "load_spec",
     "make_env",
     "mist_set",
+    "sequence_factories",
+    "sequence_specs",
+    "spec_dict",
     "suite_tasks",
 ]

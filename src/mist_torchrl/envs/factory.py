@@ -16,8 +16,9 @@ from mist_torchrl import keys
 from mist_torchrl.arguments import check_choice
 from mist_torchrl.envs.distractors import DistractorTransform
 from mist_torchrl.envs.make import add_recurrent_primer, make_env
+from mist_torchrl.envs.spec import FactoredSpec, load_spec, sequence_specs
 
-__all__ = ["DESCRIPTORS", "EnvFactory", "WorkerEnv"]
+__all__ = ["DESCRIPTORS", "EnvFactory", "WorkerEnv", "sequence_factories"]
 
 #: Task-descriptor encoders (:func:`mist_torchrl.text.make_text_encoder`); ``none``: no ``"task"`` key.
 DESCRIPTORS = ("none", "minilm", "roberta")
@@ -29,7 +30,8 @@ class EnvFactory:
     and, given ``state_dim`` / ``belief_dim``, the recurrent-state primer a DreamerV3 policy reads.
 
     Keyword Args:
-        suite, task, spec: as :func:`~mist_torchrl.envs.make_env` (``spec``: factored only).
+        suite, task, spec: as :func:`~mist_torchrl.envs.make_env` (``spec``: factored only; a YAML path, a dict or a
+            :class:`~mist_torchrl.envs.FactoredSpec`, which pickles with the factory).
         env_kwargs: further ``make_env`` keyword arguments (``from_pixels``, ``action_repeat``, ``render``,
             ``max_episode_steps``, ``parallel``, ``batched``, ``suite_kwargs``).
         distractors: :class:`~mist_torchrl.envs.DistractorTransform` keyword arguments (``random_walks``,
@@ -39,7 +41,7 @@ class EnvFactory:
 
     suite: str
     task: str | None = None
-    spec: str | None = None
+    spec: str | Mapping | FactoredSpec | None = None
     env_kwargs: Mapping = field(default_factory=dict)
     distractors: Mapping = field(default_factory=dict)
     task_descriptor: str = "none"
@@ -49,9 +51,12 @@ class EnvFactory:
 
     @property
     def pixels(self) -> bool:
-        """Whether the env observes pixels (the built-in factored ``pixels`` task, or ``from_pixels``)."""
-        builtin_pixels = self.suite == "factored" and self.spec is None and self.task == "pixels"
-        return bool(self.env_kwargs.get("from_pixels", False)) or builtin_pixels
+        """Whether the env observes pixels (``from_pixels``, or a factored spec with ``obs.kind: pixels``)."""
+        if bool(self.env_kwargs.get("from_pixels", False)):
+            return True
+        if self.suite != "factored" or (self.spec is None and self.task is None):
+            return False
+        return load_spec(self.spec if self.spec is not None else self.task).obs_kind == "pixels"
 
     def _transforms(self, seed: int) -> list:
         d = dict(self.distractors)
@@ -90,3 +95,24 @@ class WorkerEnv:
         torch.manual_seed(self.seed)
         return self.factory(num_envs=self.num_envs, seed=self.seed, state_dim=self.state_dim,
                             belief_dim=self.belief_dim)
+
+
+def sequence_factories(specs: str | list | tuple, *, env_kwargs: Mapping | None = None,
+                       distractors: Mapping | None = None, task_descriptor: str = "none") -> list[EnvFactory]:
+    """One factored :class:`EnvFactory` per task of a task sequence (:func:`~mist_torchrl.envs.sequence_specs`):
+    ``factories[i](num_envs=..., seed=...)`` builds task ``i``'s env, whose spec draws its maps ``per_name``.
+
+    Args:
+        specs: a name in :data:`~mist_torchrl.envs.SEQUENCES` or a list of specs, in training order.
+
+    Keyword Args:
+        env_kwargs, distractors, task_descriptor: as :class:`EnvFactory`, the same for every task.
+
+    Examples:
+        >>> factories = sequence_factories("move")
+        >>> [f(num_envs=1, seed=0).suite_info.mist_factors[:2] for f in factories]
+        [('agent_x', 'agent_y'), ('hand_x', 'hand_y'), ('hand_x', 'hand_y')]
+    """
+    return [EnvFactory(suite="factored", task=s.name, spec=s, env_kwargs=dict(env_kwargs or {}),
+                       distractors=dict(distractors or {}), task_descriptor=task_descriptor)
+            for s in sequence_specs(specs)]

@@ -12,7 +12,7 @@ from torchrl.envs import EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCount
 from mist_torchrl import keys
 from mist_torchrl.envs.common import SuiteInfo, require
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
-from mist_torchrl.envs.spec import builtin_specs
+from mist_torchrl.envs.spec import FactoredSpec, builtin_specs
 
 __all__ = ["SUITES", "SUITE_EXTRAS", "add_recurrent_primer", "make_env", "suite_tasks"]
 
@@ -99,7 +99,7 @@ def make_env(
     suite: str,
     *,
     task: str | None = None,
-    spec: str | Path | dict | None = None,
+    spec: str | Path | dict | FactoredSpec | None = None,
     num_envs: int = 1,
     device: str | torch.device = "cpu",
     seed: int = 0,
@@ -120,7 +120,8 @@ def make_env(
     Args:
         suite: one of :data:`SUITES`.
         task: task name within the suite (factored: a built-in spec name; see :func:`suite_tasks`).
-        spec: factored only: a spec YAML path or dict; overrides ``task``.
+        spec: factored only: a spec YAML path, dict or :class:`~mist_torchrl.envs.FactoredSpec` (e.g. one task of
+            :func:`~mist_torchrl.envs.sequence_specs`); overrides ``task``.
         num_envs: batch size.
         device: env device.
         seed: seed of the env's per-episode randomness (worker ``i`` gets ``seed + i``).
@@ -166,8 +167,8 @@ def make_env(
     return env
 
 
-def _make_factored(task: str | None, spec: str | Path | dict | None, *, num_envs: int, device: str | torch.device,
-                   seed: int) -> tuple[TransformedEnv, SuiteInfo]:
+def _make_factored(task: str | None, spec: str | Path | dict | FactoredSpec | None, *, num_envs: int,
+                   device: str | torch.device, seed: int) -> tuple[TransformedEnv, SuiteInfo]:
     """The built-in factored POMDP from a built-in ``task`` name or a ``spec`` (which overrides it)."""
     if spec is None:
         names = builtin_specs()
@@ -177,7 +178,7 @@ def _make_factored(task: str | None, spec: str | Path | dict | None, *, num_envs
     base: EnvBase = FactoredPOMDPEnv(spec, num_envs=num_envs, device=device, seed=seed)
     info = SuiteInfo(
         suite="factored",
-        task=str(task if spec == task else spec),
+        task=spec.name if isinstance(spec, FactoredSpec) else str(task if spec == task else spec),
         obs_key=base.obs_key,
         factor_names=tuple(base.factor_names),
         episode_length=base.spec_.episode_length,
