@@ -575,11 +575,12 @@ def spec_dict(spec: FactoredSpec) -> dict:
 
 
 #: The shipped task sequences, for a recipe to name one: sequence name -> its tasks' built-in spec names, in
-#: training order (:func:`sequence_specs` loads them). ``pair``: one factor set, the reward moves from reaching a
-#: goal to heating through the lamp. ``object``: a box appears in task 1 and the agent must push it to the goal,
-#: then the lamp (a distractor so far) joins the reward. ``move``: the goal is reached by the agent, then by a
-#: hand that was a distractor, then the hand must reach a beacon that appears only in task 2. Each spec's header
-#: comment states its true MIST set.
+#: training order (load them with :func:`sequence_specs`). ``pair``: one factor set, the reward moves from reaching
+#: a goal (MIST set: agent, goal) to heating through the lamp (lamp, heat). ``object``: reach the goal (agent,
+#: goal); then a box appears and the agent pushes it to the goal (agent, goal, box); then the lamp, a distractor
+#: so far, joins the box in a target reward (agent, lamp, box). ``move``: the agent reaches the goal (agent,
+#: goal); then the hand, a distractor so far, reaches it (hand, goal); then the hand reaches a beacon that appears
+#: only in the last task (hand, beacon). Each spec's header comment states its true MIST set.
 SEQUENCES: dict[str, tuple[str, ...]] = {
     "pair": ("pair_reach", "pair_lamp"),
     "object": ("seq_object_1", "seq_object_2", "seq_object_3"),
