@@ -19,6 +19,10 @@ except while all of its ``reveal`` conditions hold on the current factors and th
 step's action (see :attr:`FactoredPOMDPEnv.revealed`): the probing scaffolds
 ``probe_mass`` and ``probe_switch``, where random actions rarely show it.
 
+The fixed maps come from the spec's ``seed``: ``draws: joint`` (default) from one generator over the whole factor
+list, ``draws: per_name`` per entry from the seed and the names involved, so that a factor keeps its dynamics and
+its look in every spec of a task sequence (:func:`~mist_torchrl.envs.sequence_specs`).
+
 Ground truth is written under ``"state_factors"`` (the agent never reads it);
 :attr:`FactoredPOMDPEnv.mist_factors` is the true MIST set (Definition 1).
 """
@@ -52,7 +56,8 @@ class FactoredPOMDPEnv(EnvBase):
         spec (str, Path, dict or FactoredSpec): the spec (see
             :mod:`mist_torchrl.envs.spec`); a string is a YAML path or a
             built-in name (``"default"``, ``"pixels"``, ``"pair_reach"``,
-            ``"pair_lamp"``, the probing scaffolds ``"probe_mass"``, ``"probe_switch"``, ...).
+            ``"pair_lamp"``, the probing scaffolds ``"probe_mass"``, ``"probe_switch"``, the task sequences'
+            ``"seq_object_1"`` ... ``"seq_move_3"``, ...).
 
     Keyword Args:
         num_envs (int): batch size ``N``. Default: 1.
