@@ -87,6 +87,10 @@ def warmup_frames(cfg: DictConfig) -> int:
 
 def validate_config(cfg: DictConfig) -> None:
     """Check every value ``mist_dreamer.py`` reads; raise :class:`ConfigError` on the first bad one."""
+    if OmegaConf.select(cfg, "sequence.tasks"):
+        from task_sequence import check_sequence
+
+        check_sequence(cfg)
     validate_env(cfg)
     if cfg.env.name == "factored":
         spec = load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)

@@ -5,6 +5,7 @@
     python recipes/mist_dreamer.py env.task=pixels collector.total_frames=100000 device=cuda
     python recipes/mist_dreamer.py checkpoint.every=10000
     python recipes/mist_dreamer.py resume=runs/<date>/<time>/checkpoints
+    python recipes/mist_dreamer.py sequence.tasks=[pair_reach,pair_lamp]   # a task sequence (task_sequence.py)
 
 The loop, top to bottom: a TorchRL ``Collector`` runs the recurrent policy in a
 batched env; transitions go to a ``ReplayBuffer`` whose ``SliceSampler`` returns
@@ -42,6 +43,7 @@ from dreamer_builders import (
 from dreamer_config import validate_config
 from dreamer_config import warmup_frames as first_update_frames
 from exploration_config import exploration_frames, explore_phase
+from task_sequence import train_sequence
 
 from mist_torchrl import keys
 from mist_torchrl.evaluation import (
@@ -78,12 +80,20 @@ def main(cfg: DictConfig) -> None:
 
 
 def train(cfg: DictConfig, run_dir: Path | None = None) -> dict:
-    """One run (``run_dir``: default hydra's run folder); every env it builds is closed on the way out
-    (``ParallelEnv`` worker processes included), error or not."""
+    """One run (``run_dir``: default hydra's run folder), or with ``sequence.tasks`` one run per task
+    (``task_sequence.py``); every env it builds is closed on the way out (``ParallelEnv`` worker processes
+    included), error or not."""
+    if cfg.sequence.tasks:
+        return in_run_folder(cfg, run_dir, lambda c, envs, d: train_sequence(
+            c, envs, d, train_task=_train, build_optimizer=build_optimizer, build_env=build_env,
+            device=resolve_device(c)))
     return in_run_folder(cfg, run_dir, _train)
 
 
-def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
+def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *, start=None, handoff=None) -> dict:
+    """One task. ``start``: the agent to begin from (a :class:`~mist_torchrl.world_model.Growth`: parts and their
+    optimizer), else a fresh one; ``handoff`` (a dict): receives the trained ``parts``, ``optimizer`` and
+    ``replay_buffer`` (a task sequence goes on from them)."""
     record = RunRecord()
     device = resolve_device(cfg)
     seed_everything(cfg.seed)
@@ -91,7 +101,7 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     def env(num_envs: int, seed: int, parts=None):
         return envs.enter_context(closing_env(build_env(cfg, num_envs=num_envs, seed=seed, parts=parts)))
 
-    parts = build_agent(cfg, env(1, cfg.seed), device)
+    parts = start.parts if start is not None else build_agent(cfg, env(1, cfg.seed), device)
     # collector.workers > 1 or backend=ray: every worker builds its own envs (build_collector), none here
     train_env = None if distributed_collection(cfg) else env(cfg.collector.num_envs, cfg.seed, parts)
     eval_seed = cfg.seed + EVAL_SEED_OFFSET
@@ -104,7 +114,8 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     stored_keys = replay_keys(parts.loss)  # what the loss reads, less the recurrent state each sample starts from
     replay_buffer = build_replay_buffer(cfg, obs_key=info.obs_key, episode_length=episode_length, run_dir=run_dir)
     # The stepper checks every loss term before the optimizer step: a NaN never reaches the weights (eager only).
-    learner = DreamerLearner(parts=parts, optimizer=build_optimizer(cfg, parts), replay_buffer=replay_buffer,
+    optimizer = start.optimizer if start is not None and start.optimizer is not None else build_optimizer(cfg, parts)
+    learner = DreamerLearner(parts=parts, optimizer=optimizer, replay_buffer=replay_buffer,
                              batch_size=cfg.replay_buffer.batch_size, seq_len=cfg.replay_buffer.seq_len,
                              train_ratio=cfg.optim.train_ratio, total_frames=cfg.collector.total_frames,
                              compile=cfg.optim.compile, device=device)
@@ -197,6 +208,8 @@ def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path) -> dict:
     print(dreamer_summary(cfg, result, info=info, run_dir=run_dir))
     if logger is not None and hasattr(logger, "experiment") and cfg.logger.backend == "wandb":
         logger.experiment.finish()
+    if handoff is not None:
+        handoff.update(parts=parts, optimizer=optimizer, replay_buffer=replay_buffer)
     return result
 
 

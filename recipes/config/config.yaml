@@ -26,6 +26,22 @@ mist:
   lr: 1.0e-3            # mask, masked reward head, MINE
   mine_hidden: 128
 
+sequence:               # a task sequence (README "Task sequences"); tasks empty: one task, the env section's
+  tasks: []             # each a built-in factored spec (pair_reach), a spec path (*.yaml) or suite/task (metaworld/door-open)
+  prior: true           # true: each task starts from the agent the last one left, the latent grown by sequence.grow;
+                        # false: every task from scratch with the same budget (the baseline transfer is measured against)
+  grow: 32              # latent coordinates added on entering each task after the first (paper: 32); a multiple of
+                        # networks.num_classes (whole categoricals); 0: no growth
+  carry: all            # all: every weight carried, widened (mask and MINE heads too, as the paper's appendix);
+                        # world_model: each task's mask, MINE, masked reward head, actor and value start fresh
+  curriculum: fixed     # which task is entered next: fixed (the given order) | random (uniform: the paper's
+                        # w/o-curriculum ablation) | disagreement (Eq. 6 on each task left; task_sequence.py)
+  eta: 0.1              # disagreement: Boltzmann temperature (paper's curriculum table)
+  p_dr: 0.3             # disagreement: probability of a uniform pick (domain randomisation)
+  members: 5            # disagreement: ensemble members M
+  ensemble_updates: 200 # disagreement: the ensemble's updates on the last task's latent transitions
+  score_steps: 64       # disagreement: random-policy steps per env (collector.num_envs envs) scored per candidate
+
 collector:
   total_frames: 40000   # env steps, summed over the parallel envs
   num_envs: 8           # parallel envs in the (batched) training env

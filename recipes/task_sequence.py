@@ -1,0 +1,309 @@
+"""``mist_dreamer.py sequence.tasks=[A,B,C]``: tasks trained one after another, each from the agent the last one left
+(``sequence.prior=true``: the latent grown by ``sequence.grow``) or from scratch (``false``, the baseline).
+
+How growth and the curriculum combine (README, "Task sequences"): a task is *entered* once, when the curriculum
+picks it among the tasks not trained yet, and entering it grows the latent; it is then trained for
+``collector.total_frames`` on its own replay buffer, with its own mask, policy and value (each task's copy, started
+from the last task's with ``sequence.carry=all``, fresh with ``world_model``). ``sequence.curriculum``: ``fixed``
+the given order; ``random`` uniform among the tasks left (the paper's w/o-curriculum ablation); ``disagreement``
+Eq. 6: an ensemble of one-step latent predictors fitted on the last task's latent transitions scores each task left
+on a batch of random-policy steps in its env (disagreement plus the world model's reward loss), and the next task
+is drawn from the Boltzmann distribution of the scores (with domain randomisation ``sequence.p_dr``; uniform
+before any world model is trained, the empty-buffer rule).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+
+import torch
+import yaml
+from config_checks import CONFIG_DIR, ConfigError
+from omegaconf import DictConfig, OmegaConf
+
+from mist_torchrl.curriculum import CARRY, TaskScorer, carry_agent, choose_task, latent_transitions
+from mist_torchrl.envs import SUITES, SpecError, builtin_specs
+from mist_torchrl.evaluation import write_json
+from mist_torchrl.training import replay_keys, rng_state, set_rng_state
+
+CURRICULA = ("fixed", "random", "disagreement")
+SEQUENCE_STATE = "sequence.pt"
+
+
+# --------------------------------------------------------------------------- tasks
+def parse_task(entry) -> tuple[str, str, str | None]:
+    """``(suite, task, spec path or None)`` of one ``sequence.tasks`` entry: ``suite/task`` (``metaworld/door-open``),
+    a factored spec path (``*.yaml``), or a built-in factored spec name (``pair_reach``)."""
+    entry = str(entry)
+    suite, _, task = entry.partition("/")
+    if task and suite in SUITES:
+        return suite, task, None
+    if entry.endswith((".yaml", ".yml")) or Path(entry).is_file():
+        if not Path(entry).is_file():
+            raise ConfigError(f"sequence.tasks entry {entry!r}: no such spec file")
+        return "factored", Path(entry).stem, entry
+    if entry in builtin_specs():
+        return "factored", entry, None
+    raise ConfigError(f"sequence.tasks entry {entry!r} is not a task: give suite/task (suites: {', '.join(SUITES)}), "
+                      f"a factored spec path (*.yaml) or a built-in spec ({', '.join(sorted(builtin_specs()))})")
+
+
+def _spec_source(suite_task: tuple[str, str, str | None]) -> str:
+    _, task, path = suite_task
+    return path or task
+
+
+def check_sequence(cfg: DictConfig) -> None:
+    """``sequence.*`` before any compute: every entry a task, the factored specs able to share one agent, the
+    switches valid, and growth possible on this config's latent (one line naming the bad value)."""
+    s = cfg.sequence
+    tasks = list(s.tasks or [])
+    if len(tasks) < 2:
+        raise ConfigError(f"sequence.tasks={tasks} needs at least 2 tasks (one task: leave sequence.tasks empty)")
+    parsed = [parse_task(t) for t in tasks]
+    if len({str(t) for t in tasks}) != len(tasks):
+        raise ConfigError(f"sequence.tasks={tasks} names a task twice; each task is entered once")
+    for key, valid in (("curriculum", CURRICULA), ("carry", CARRY)):
+        if s[key] not in valid:
+            raise ConfigError(f"sequence.{key}={s[key]!r}; valid choices: {', '.join(valid)}")
+    if not isinstance(s.prior, bool):
+        raise ConfigError(f"sequence.prior={s.prior!r}; valid choices: true, false")
+    grow, classes = s.grow, cfg.networks.num_classes
+    if isinstance(grow, bool) or not isinstance(grow, int) or grow < 0 or grow % classes:
+        raise ConfigError(f"sequence.grow={grow!r} is out of range: a multiple of networks.num_classes={classes} "
+                          "(the latent grows by whole categoricals), >= 0")
+    if s.prior and grow and cfg.networks.independent_blocks:
+        raise ConfigError("sequence.grow > 0 with networks.independent_blocks=true: growth would reassign the "
+                          "categoricals to blocks; use sequence.grow=0 or independent_blocks=false")
+    if s.prior and grow and cfg.mist.enabled and cfg.mist.gate == "block":
+        raise ConfigError("sequence.grow > 0 with mist.gate=block: the block gate follows the independent blocks")
+    for key, low, high in (("eta", 0.0, float("inf")), ("p_dr", 0.0, 1.0)):
+        value = s[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high or (
+                key == "eta" and value == 0):
+            raise ConfigError(f"sequence.{key}={value!r} is out of range: valid {'> 0' if key == 'eta' else '0..1'}")
+    for key in ("score_steps", "ensemble_updates", "members"):
+        if isinstance(s[key], bool) or not isinstance(s[key], int) or s[key] < (2 if key == "members" else 1):
+            raise ConfigError(f"sequence.{key}={s[key]!r} is out of range: an integer >= "
+                              f"{2 if key == 'members' else 1}")
+    factored = [(i, p) for i, p in enumerate(parsed) if p[0] == "factored"]
+    if factored:
+        from mist_torchrl.envs.spec import sequence_specs
+
+        try:
+            specs = sequence_specs([_spec_source(p) for _, p in factored])
+        except SpecError as err:
+            raise ConfigError(f"sequence.tasks: {err}") from None
+        pixels = any(sp.obs_kind == "pixels" for sp in specs)
+        if pixels and s.prior and grow:
+            raise ConfigError("sequence.grow > 0 on pixel observations: growth keeps the function of vector "
+                              "agents only (mist_torchrl.world_model.grow_latent); use sequence.grow=0")
+    if s.prior and grow and any(p[0] != "factored" for p in parsed) and cfg.env.get("from_pixels", False):
+        raise ConfigError("sequence.grow > 0 with env.from_pixels=true: growth keeps the function of vector agents "
+                          "only; use sequence.grow=0")
+
+
+def task_configs(cfg: DictConfig, run_dir: Path) -> list[tuple[str, DictConfig]]:
+    """``(entry, config)`` of each ``sequence.tasks`` entry: ``cfg`` with its ``env`` section for that task (a
+    suite task: the suite's ``env/<suite>.yaml`` unless the run's env is that suite, with the run's distractors and
+    task descriptor), one-task keys (no sequence, no ``eval.out``), and a checkpoint folder per task. Factored
+    specs are written to ``<run_dir>/specs/`` with ``draws: per_name`` and the first one's seed, so that a factor of
+    one name keeps its dynamics and its part of the observation in every task (``envs.spec.sequence_specs``)."""
+    from mist_torchrl.envs.spec import sequence_specs, spec_dict
+
+    entries = [str(t) for t in cfg.sequence.tasks]
+    parsed = [parse_task(t) for t in entries]
+    factored = [i for i, p in enumerate(parsed) if p[0] == "factored"]
+    specs = dict(zip(factored, sequence_specs([_spec_source(parsed[i]) for i in factored]))) if factored else {}
+    root = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"
+    out = []
+    for i, (entry, (suite, task, _)) in enumerate(zip(entries, parsed)):
+        base = OmegaConf.to_container(cfg, resolve=True)
+        base.pop("sequence")
+        if suite == "factored":
+            spec_path = run_dir / "specs" / f"{i}-{task}.yaml"
+            spec_path.parent.mkdir(parents=True, exist_ok=True)
+            spec_path.write_text(yaml.safe_dump(spec_dict(specs[i]), sort_keys=False))
+            env = {**base["env"], "name": "factored", "task": task, "spec": str(spec_path)} if base["env"]["name"] == \
+                "factored" else {**OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "env" / "factored.yaml")),
+                                 "task": task, "spec": str(spec_path)}
+        elif base["env"]["name"] == suite:
+            env = {**base["env"], "task": task, "spec": None}
+        else:
+            env = {**OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "env" / f"{suite}.yaml")), "task": task}
+        for key in ("distractors", "task_descriptor"):
+            if key in base["env"] and key in env:
+                env[key] = base["env"][key]
+        base.update(env=env, resume=None)
+        base["eval"]["out"] = None
+        base["checkpoint"]["dir"] = str(root / f"task_{i}")
+        out.append((entry, OmegaConf.create(base)))
+    return out
+
+
+# --------------------------------------------------------------------------- curriculum
+def _samples(replay_buffer, parts, *, count: int, batch_size: int, seq_len: int, device) -> list:
+    keep = [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
+    return [replay_buffer.sample().reshape(batch_size, seq_len).select(*keep, strict=False).to(device)
+            for _ in range(count)]
+
+
+def score_tasks(cfg: DictConfig, candidates: list[tuple[str, DictConfig]], *, parts, replay_buffer, build_env,
+                device, seed: int) -> dict:
+    """Eq. 6's score of each candidate: a :class:`~mist_torchrl.curriculum.TaskScorer` fitted on the last task's
+    latent transitions (``sequence.ensemble_updates`` steps on 16 replayed batches), then on ``sequence.score_steps``
+    random-policy steps of each candidate's env (``collector.num_envs`` envs): the disagreement ``Delta_T`` and the
+    world model's reward loss. Returns their lists and the sum ``score``."""
+    s, rb = cfg.sequence, cfg.replay_buffer
+    fit = [latent_transitions(parts, b) for b in _samples(replay_buffer, parts, count=16, batch_size=rb.batch_size,
+                                                          seq_len=rb.seq_len, device=device)]
+    x, a, y = (torch.cat([f[k] for f in fit]) for k in ("x", "action", "target"))
+    scorer = TaskScorer(x_dim=x.shape[-1], action_dim=a.shape[-1], target_dim=y.shape[-1], members=s.members,
+                        seed=seed, device=device)
+    scorer.fit(x, a, y, updates=s.ensemble_updates, generator=torch.Generator(device=x.device).manual_seed(seed))
+    keep = [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
+    delta, reward = [], []
+    for _, task_cfg in candidates:
+        with contextlib.closing(build_env(task_cfg, num_envs=cfg.collector.num_envs, seed=seed, parts=parts)) as env:
+            batch = env.rollout(s.score_steps, break_when_any_done=False).select(*keep, strict=False).to(device)
+        t = latent_transitions(parts, batch)
+        delta.append(float(scorer.disagreement(t["x"], t["action"])))
+        reward.append(float(t["reward_loss"]))
+    return {"disagreement": delta, "reward_loss": reward, "score": [d + r for d, r in zip(delta, reward)]}
+
+
+def next_task(cfg: DictConfig, left: list[int], configs, *, trained, generator, build_env, device, seed) -> dict:
+    """The curriculum's pick among ``left`` (indices of ``configs``): a log entry with the candidates, their
+    scores and probabilities, the task chosen and how."""
+    names = [configs[i][0] for i in left]
+    mode = cfg.sequence.curriculum
+    entry = {"candidates": names, "scores": None, "probs": None}
+    if len(left) == 1 or mode == "fixed":
+        return {**entry, "chosen": left[0], "how": "last" if len(left) == 1 else "fixed"}
+    scores = torch.zeros(len(left))
+    sizes = torch.zeros(len(left)) if trained is None else torch.ones(len(left))  # nothing trained: uniform
+    p_dr = 1.0 if mode == "random" else cfg.sequence.p_dr
+    if mode == "disagreement" and trained is not None:
+        parts, replay_buffer = trained
+        entry.update(score_tasks(cfg, [configs[i] for i in left], parts=parts, replay_buffer=replay_buffer,
+                                 build_env=build_env, device=device, seed=seed))
+        scores = torch.tensor(entry["score"])
+    choice = choose_task(scores, sizes, eta=cfg.sequence.eta, p_dr=p_dr, generator=generator)
+    entry.update(probs=[round(float(p), 6) for p in choice.probs], chosen=left[choice.task], how=choice.mode)
+    if "score" in entry:
+        entry["scores"] = entry.pop("score")
+    return entry
+
+
+# --------------------------------------------------------------------------- the run
+def _resume_point(path) -> tuple[dict | None, Path | None]:
+    """``(boundary state, checkpoints folder of the sequence)`` of ``resume=``: a boundary folder
+    (``boundary_<n>/``: the next task from its start) or the sequence's checkpoints folder (its latest boundary, and
+    the next task's own checkpoints when it has some)."""
+    path = Path(path)
+    if (path / SEQUENCE_STATE).is_file():
+        return torch.load(path / SEQUENCE_STATE, weights_only=False), None
+    boundaries = sorted(path.glob("boundary_*/" + SEQUENCE_STATE))
+    if not boundaries and not list(path.glob("task_*/latest")):
+        raise ConfigError(f"resume={str(path)!r}: neither a sequence boundary (a folder with {SEQUENCE_STATE}) nor "
+                          "a sequence's checkpoints folder (boundary_*/ or task_*/latest)")
+    return (torch.load(boundaries[-1], weights_only=False) if boundaries else None), path
+
+
+def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *, train_task, build_optimizer,
+                   build_env, device) -> dict:
+    """Every task of ``sequence.tasks`` (module docstring); the result holds ``tasks`` (each task's result, in
+    training order) and ``curriculum`` (each pick's candidates, scores, probabilities)."""
+    from mist_torchrl.agent import make_agent
+
+    configs = task_configs(cfg, run_dir)
+    preflight(configs, build_env)
+    s = cfg.sequence
+    root = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"
+    generator = torch.Generator().manual_seed(cfg.seed)
+    results, order, picks, carried, in_task_root, pick = [], [], [], None, None, None
+    if cfg.resume is not None:
+        state, in_task_root = _resume_point(cfg.resume)
+        if state is not None:
+            results, order, picks, pick = state["results"], state["order"], state["picks"], state["pick"]
+            generator.set_state(state["generator"])
+            set_rng_state(state["rng"])
+            parts = make_agent(state["agent"], device=device)
+            parts.loss.load_state_dict(state["loss"])
+            optimizer = build_optimizer(configs[order[-1]][1], parts)
+            optimizer.load_state_dict(state["optimizer"])
+            carried = (parts, optimizer)
+        print(f"resumed the sequence after {len(order)} of {len(configs)} tasks")
+    if pick is None:
+        pick = next_task(cfg, list(range(len(configs))), configs, trained=None, generator=generator,
+                         build_env=build_env, device=device, seed=cfg.seed)
+    while True:
+        k = pick["chosen"]
+        entry, task_cfg = configs[k]
+        if in_task_root is not None and (in_task_root / f"task_{k}" / "latest").is_file():
+            task_cfg = OmegaConf.merge(task_cfg, {"resume": str(in_task_root / f"task_{k}")})
+        in_task_root = None
+        start = None
+        if s.prior and carried is not None:
+            start = carry_agent(*carried, grow=s.grow, carry=s.carry, seed=cfg.seed + len(order))
+        picks.append({**pick, "chosen": entry, "stage": len(order)})
+        handoff = {}
+        task_dir = run_dir / "tasks" / f"{len(order)}-{Path(entry).stem.replace('/', '-')}"
+        task_dir.mkdir(parents=True, exist_ok=True)
+        with contextlib.ExitStack() as task_envs:  # the task's envs are closed before the next task's
+            result = train_task(task_cfg, task_envs, task_dir, start=start, handoff=handoff)
+        results.append({"name": entry, "position": k, "run_dir": str(task_dir), **result})
+        order.append(k)
+        write_sequence_result(cfg, run_dir, results, picks)
+        left = [i for i in range(len(configs)) if i not in order]
+        if not left:
+            break
+        pick = next_task(cfg, left, configs, trained=(handoff["parts"], handoff["replay_buffer"]),
+                         generator=generator, build_env=build_env, device=device, seed=cfg.seed + 1000 * len(order))
+        carried = (handoff["parts"], handoff["optimizer"])
+        if cfg.checkpoint.every:
+            save_boundary(root / f"boundary_{len(order):03d}", results=results, order=order, picks=picks, pick=pick,
+                          generator=generator, parts=carried[0], optimizer=carried[1])
+    return write_sequence_result(cfg, run_dir, results, picks)
+
+
+def preflight(configs, build_env) -> None:
+    """Build each task's env once (one env) before training: the tasks must share observation and action shapes."""
+    shapes = []
+    for entry, task_cfg in configs:
+        with contextlib.closing(build_env(task_cfg, num_envs=1, seed=task_cfg.seed)) as env:
+            obs = tuple(env.observation_spec[env.suite_info.obs_key].shape[1:])
+            act = tuple(env.action_spec.shape[1:])
+        shapes.append((entry, obs, act))
+    first = shapes[0]
+    for entry, obs, act in shapes[1:]:
+        if (obs, act) != first[1:]:
+            raise ConfigError(f"sequence.tasks: {entry!r} has observation {obs} and action {act}, {first[0]!r} has "
+                              f"{first[1]} and {first[2]}: the tasks of a sequence share one agent")
+
+
+def save_boundary(folder: Path, *, results, order, picks, pick, generator, parts, optimizer) -> None:
+    """``<folder>/sequence.pt``, atomically: the results so far, the order, the picks and the next one, the
+    curriculum's and the global random streams, and the last trained agent (spec, weights, optimizer state)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / (SEQUENCE_STATE + ".tmp")
+    torch.save({"results": results, "order": order, "picks": picks, "pick": pick, "generator": generator.get_state(),
+                "rng": rng_state(), "agent": parts.spec, "loss": parts.loss.state_dict(),
+                "optimizer": optimizer.state_dict()}, tmp)
+    tmp.replace(folder / SEQUENCE_STATE)
+
+
+def write_sequence_result(cfg: DictConfig, run_dir: Path, results: list, picks: list) -> dict:
+    """The sequence's result (``eval.out``, and ``<run_dir>/sequence.json``): the switches, ``tasks`` in training
+    order, ``curriculum``; and ``sequence.png`` (each task's eval curve, and the curriculum's scores at each pick)."""
+    from mist_torchrl.evaluation.transfer import plot_sequence
+
+    result = {"sequence": OmegaConf.to_container(cfg.sequence, resolve=True), "seed": cfg.seed,
+              "tasks": results, "curriculum": {"mode": cfg.sequence.curriculum, "picks": picks},
+              "wall_time_s": round(sum(r.get("wall_time_s", 0.0) for r in results), 2)}
+    if cfg.eval.out:
+        write_json(cfg.eval.out, result)
+    write_json(run_dir / "sequence.json", result)
+    plot_sequence(run_dir / "sequence.png", result)
+    return result
