@@ -89,8 +89,13 @@ def check_sequence(cfg: DictConfig) -> None:
                               f"{2 if key == 'members' else 1}")
     factored = [(i, p) for i, p in enumerate(parsed) if p[0] == "factored"]
     if factored:
-        from mist_torchrl.envs.spec import sequence_specs
+        from mist_torchrl.envs.spec import load_spec, sequence_specs
 
+        for i, p in factored:
+            try:
+                load_spec(_spec_source(p))
+            except SpecError as err:
+                raise ConfigError(f"sequence.tasks entry {str(tasks[i])!r}: {err}") from None
         try:
             specs = sequence_specs([_spec_source(p) for _, p in factored])
         except SpecError as err:

@@ -97,7 +97,7 @@ class TaskScorer:
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
-        return float(loss)
+        return float(loss.detach())
 
     @torch.no_grad()
     def disagreement(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,153 @@
+"""Task sequences: the curriculum's proxy, the agent carried between tasks, transfer figures, and the recipe's
+``sequence.*`` run (bad inputs refused before compute, a run resumed across a task boundary)."""
+
+import json
+import re
+
+import agents
+import pytest
+import torch
+from test_recipe import run_recipe
+
+from mist_torchrl.curriculum import TaskScorer, carry_agent, choose_task, latent_transitions
+from mist_torchrl.evaluation.transfer import steps_to_reach, transfer_summary
+from mist_torchrl.training import replay_keys
+
+TINY = ("preset=debug", "collector.total_frames=600", "eval.every=300", "eval.probe_episodes=0", "sequence.grow=4",
+        "logger.backend=none", "logger.progress=false")
+
+
+def refused(proc, message):
+    lines = proc.stderr.strip().splitlines()
+    return proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and re.search(message, lines[0])
+
+
+def test_the_scorer_disagrees_most_on_the_pair_it_has_not_seen_and_the_curriculum_picks_it():
+    """One pair's transitions are learnable and were fitted; the other pair's inputs lie where no member was fitted.
+    Its disagreement is the larger, and at a low temperature without domain randomisation the curriculum picks it."""
+    g = torch.Generator().manual_seed(0)
+    x, a = torch.rand(2000, 6, generator=g), torch.rand(2000, 2, generator=g)
+    w = torch.randn(8, 4, generator=g)
+    target = torch.tanh(torch.cat([x, a], -1) @ w)
+    scorer = TaskScorer(x_dim=6, action_dim=2, target_dim=4, members=5, hidden=32, seed=0)
+    before = scorer.disagreement(x, a)
+    scorer.fit(x, a, target, updates=300, generator=g)
+    seen = scorer.disagreement(x, a)
+    unexplored = scorer.disagreement(x + 3.0, a)
+    assert seen < before and unexplored > 3 * seen
+    choice = choose_task(torch.tensor([float(seen), float(unexplored)]), [1, 1], eta=1e-3, p_dr=0.0, generator=g)
+    assert choice.task == 1 and choice.mode == "boltzmann"
+
+
+def test_latent_transitions_pair_each_step_with_the_next_posterior():
+    env = agents.env_factory()(num_envs=2, seed=0, state_dim=16, belief_dim=16)
+    parts = agents.agent(env, dreamer=agents.DEBUG_DREAMER)
+    keep = [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
+    batch = env.rollout(9, break_when_any_done=False).select(*keep, strict=False)
+    t = latent_transitions(parts, batch)
+    assert t["x"].shape == (16, 32) and t["action"].shape == (16, 2) and t["target"].shape == (16, 16)
+    torch.testing.assert_close(t["action"].reshape(2, 8, 2), batch["action"][:, 1:])
+    assert torch.allclose(t["target"].reshape(16, 4, 4).sum(-1), torch.ones(16, 4))  # class probabilities
+    assert t["reward_loss"].ndim == 0 and torch.isfinite(t["reward_loss"])
+
+
+@pytest.mark.parametrize("carry", ["all", "world_model"])
+def test_carry_keeps_the_world_model_and_resets_the_task_heads_only_when_asked(carry):
+    env = agents.env_factory()(num_envs=1, seed=0, state_dim=16, belief_dim=16)
+    parts = agents.agent(env, dreamer=agents.DEBUG_DREAMER)
+    with torch.no_grad():  # a trained agent's heads differ from a fresh agent's
+        for p in parts.loss.parameters():
+            p.add_(0.01)
+    opt = agents.optimizer(parts)
+    grown = carry_agent(parts, opt, grow=4, carry=carry, seed=1)
+    assert grown.parts.state_dim == parts.state_dim + 4
+    old, new = parts.encoder.state_dict(), grown.parts.encoder.state_dict()
+    assert all(torch.equal(old[k], new[k]) for k in old)  # the encoder is kept as it was
+    old_actor = dict(parts.actor.named_parameters())
+    new_actor = dict(grown.parts.actor.named_parameters())
+    # the actor's hidden layers read the same width after the first: kept (all) or fresh (world_model)
+    same = [torch.equal(old_actor[k], new_actor[k]) for k in old_actor if old_actor[k].shape == new_actor[k].shape]
+    assert same and (all(same) if carry == "all" else not any(same))
+    if carry == "world_model":
+        params = dict(grown.parts.loss.named_parameters())
+        actor_param = next(p for n, p in params.items() if n.startswith("actor_loss.actor_model."))
+        moments = [v for v in grown.optimizer.state.get(actor_param, {}).values()
+                   if torch.is_tensor(v) and v.shape == actor_param.shape]
+        assert all(not m.any() for m in moments)
+
+
+def test_transfer_summary_reads_steps_to_the_scratch_level_and_the_gap_at_equal_steps():
+    def task(name, frames, returns):
+        return {"name": name, "eval_curve": {"frames": frames, "eval_return": returns}, "random_return": -100.0,
+                "oracle_return": 0.0}
+
+    prior = {"tasks": [task("a", [10, 20], [-50, -40]), task("b", [10, 20, 30, 40], [-80, -30, -20, -20])]}
+    scratch = {"tasks": [task("a", [10, 20], [-60, -50]), task("b", [10, 20, 30, 40], [-90, -70, -50, -30])]}
+    (row,) = transfer_summary(prior, scratch)
+    assert row["name"] == "b" and row["steps_to_reach"] == 20 and row["steps_ratio"] == 0.5
+    assert row["normalized_gap"] == pytest.approx(0.8 - 0.7)
+    assert steps_to_reach({"frames": [1, 2], "eval_return": [0, 1]}, 2) is None
+    with pytest.raises(ValueError, match="'b' is not in the from-scratch result"):
+        transfer_summary(prior, {"tasks": scratch["tasks"][:1]})
+
+
+@pytest.mark.parametrize("overrides, message", [
+    (["sequence.tasks=[pair_reach,no_such_task]"], r"'no_such_task' is not a task: give suite/task"),
+    (["sequence.tasks=[pair_reach]"], r"needs at least 2 tasks"),
+    (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.grow=6"], r"sequence.grow=6 .* multiple of networks"),
+    (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.curriculum=greedy"], r"sequence.curriculum='greedy'; valid"),
+    (["sequence.tasks=[pair_reach,missing.yaml]"], r"'missing.yaml': no such spec file"),
+])
+def test_a_bad_sequence_is_refused_before_compute(tmp_path, overrides, message):
+    proc = run_recipe(tmp_path, *overrides, forked=True)
+    assert refused(proc, message), proc.stderr
+
+
+def test_a_spec_that_does_not_parse_or_cannot_share_the_agent_is_refused(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("action_dim: 2\nobs: {kind: vector, dim: 32}\nepisode_length: 200\nfactors: {}\n")
+    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{bad}]", forked=True)
+    assert refused(proc, r"sequence.tasks entry '.*bad.yaml': invalid factored spec field"), proc.stderr
+    narrow = tmp_path / "narrow.yaml"
+    narrow.write_text("action_dim: 2\nobs: {kind: vector, dim: 16}\nepisode_length: 200\n"
+                      "factors:\n  a: {parents: [a, 'action:0']}\nreward_parents: [a]\n"
+                      "reward: {kind: target, targets: {a: 0.5}}\n")
+    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{narrow}]", forked=True)
+    assert refused(proc, r"sequence.tasks: .*obs.dim 16 .* 32"), proc.stderr
+
+
+@pytest.mark.metaworld
+def test_tasks_whose_actions_differ_are_refused_before_training(tmp_path):
+    proc = run_recipe(tmp_path, *TINY, "sequence.tasks=[pair_reach,metaworld/door-open]")
+    assert refused(proc, r"'metaworld/door-open' has observation .* action \(4,\).* share one agent"), proc.stderr
+    assert not (tmp_path / "run" / "tasks").exists()
+
+
+def test_a_sequence_run_resumes_across_a_task_boundary(tmp_path):
+    """A two-task run with the prior, and the same run resumed from the checkpoint at its task boundary: the second
+    task's result is the same to the last digit, the latent grew on entering it, the first task was not run again."""
+    seq = "sequence.tasks=[pair_reach,pair_lamp]"
+    full, again = tmp_path / "full", tmp_path / "again"
+    full.mkdir()
+    again.mkdir()
+    proc = run_recipe(full, *TINY, seq, "checkpoint.every=600", f"eval.out={full / 'r.json'}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads((full / "r.json").read_text())
+    first, second = result["tasks"]
+    assert [t["name"] for t in result["tasks"]] == ["pair_reach", "pair_lamp"]
+    assert second["latent_dims"] == first["latent_dims"] + 4
+    for key in ("eval_return", "random_return", "oracle_return", "normalized_return", "eval_curve", "mask_f1",
+                "factor_r2_masked", "factor_r2_full", "mist_factors", "latent_dims"):
+        assert key in second
+    assert second["mist_factors"] == ["lamp", "heat"] and first["frames"] == second["frames"] == 600
+    assert [p["how"] for p in result["curriculum"]["picks"]] == ["fixed", "last"]
+    assert (full / "run" / "sequence.png").stat().st_size > 0
+
+    proc = run_recipe(again, *TINY, seq, f"resume={full / 'run' / 'checkpoints' / 'boundary_001'}",
+                      f"eval.out={again / 'r.json'}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "resumed the sequence after 1 of 2 tasks" in proc.stdout
+    resumed = json.loads((again / "r.json").read_text())
+    assert resumed["tasks"][0] == first
+    assert resumed["tasks"][1]["eval_curve"] == second["eval_curve"]
+    assert not (again / "run" / "tasks" / "0-pair_reach").exists()  # the first task was not trained again
