@@ -123,7 +123,7 @@ def validate_config(cfg: DictConfig) -> None:
     number(cfg, "mist.lr", 0.0, 1.0, open_low=True)
     for key in ("collector.total_frames", "collector.num_envs", "collector.frames_per_batch",
                 "replay_buffer.size", "replay_buffer.batch_size", "replay_buffer.seq_len", "eval.episodes",
-                "loss.imagination_horizon"):
+                "eval.probe_steps", "loss.imagination_horizon"):
         positive_int(cfg, key)
     for key in ("collector.init_random_frames", "optim.warmup_steps", "eval.every", "checkpoint.every", "checkpoint.keep",
                 "eval.probe_episodes"):

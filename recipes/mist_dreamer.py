@@ -265,7 +265,7 @@ def probe_structure(cfg: DictConfig, parts, make_env, *, info, run_dir: Path, de
         return {}
     per_round = episodes if info.suite == "factored" else min(episodes, cfg.collector.num_envs)
     report = structure_report(parts, make_env, episodes=episodes, per_round=per_round, steps=info.episode_length,
-                              seed=cfg.seed, device=device)
+                              seed=cfg.seed, device=device, probe_steps=cfg.eval.probe_steps)
     plot_r2_matrix(run_dir / "r2_matrix.png", report["r2_rows"], info.mist_factors or ())
     return report
 

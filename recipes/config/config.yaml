@@ -142,6 +142,7 @@ eval:
   episodes: 16          # parallel evaluation episodes
   out: null             # path of a JSON result file to write at the end
   probe_episodes: 64    # episodes (random factor configurations) for the R^2 probes at the end (0: skip)
+  probe_steps: 1500     # optimisation steps of each probe fit (fewer: faster, lower R^2 where a probe has not converged)
 
 checkpoint:
   every: 0              # env steps between checkpoints (0: none)

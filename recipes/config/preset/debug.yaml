@@ -27,6 +27,7 @@ eval:
   every: 600
   episodes: 4
   probe_episodes: 8
+  probe_steps: 300      # a smoke test's probes: the structure report in seconds, not its figures
 exploration:
   skills:
     dim: 2

@@ -46,7 +46,7 @@ def actor_inputs(parts, state: torch.Tensor, belief: torch.Tensor) -> torch.Tens
 
 
 def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes: int, per_round: int, steps: int,
-                     seed: int = 0, device: torch.device | str = "cpu") -> dict:
+                     seed: int = 0, device: torch.device | str = "cpu", probe_steps: int = 1500) -> dict:
     """Probe what the latent, and the MIST states, hold about each true factor.
 
     Args:
@@ -55,6 +55,8 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
             (random factor configurations); called once, the env is closed afterwards.
         episodes: probe episodes in all, collected ``per_round`` at a time with ``parts.policy``.
         steps: steps per episode. ``seed``: the probes' split and initialisation.
+        probe_steps: optimisation steps of each probe fit (:func:`~mist_torchrl.evaluation.probes.probe_r2`'s
+            ``steps``; fewer fit faster and score lower where the probe has not converged).
 
     Returns:
         ``factor_r2_full`` (factor -> R^2 from the full latent ``[posterior probabilities of z, h]``) and
@@ -92,7 +94,7 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
                        for chunk_state, chunk_belief in zip(state.split(4096), belief.split(4096))])
 
     def probe(features):
-        return probe_r2(features, factors, names=names, seed=seed, groups=episode)
+        return probe_r2(features, factors, names=names, seed=seed, groups=episode, steps=probe_steps)
 
     out = {"factor_r2_full": probe(full), "factor_r2_masked": None, "kept_factors": None, "mask_f1": None,
            "mask_active_dims": None}
@@ -116,22 +118,22 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
             rows[f"block {block}"] = probe(full[:, parts.latent_blocks == block])
     out["r2_rows"] = rows
     out.update(statistic_probes(getattr(info, "reward_statistic", None), names, factors, actor=actor, full=full,
-                                groups=episode, seed=seed))
+                                groups=episode, seed=seed, steps=probe_steps))
     return out
 
 
 def statistic_probes(terms, names, factors: torch.Tensor, *, actor: torch.Tensor, full: torch.Tensor,
-                     groups: torch.Tensor, seed: int = 0) -> dict:
+                     groups: torch.Tensor, seed: int = 0, steps: int = 1500) -> dict:
     """``statistic_r2`` (from ``actor``, the features the actor reads) and ``statistic_r2_full`` (from ``full``): the
     reward statistic's ``terms`` (:func:`~mist_torchrl.envs.spec.reward_statistic`) computed from ``factors``
     (columns ``names``), each coordinate scored by :func:`~mist_torchrl.evaluation.probes.probe_r2` split by
-    ``groups`` (episodes). ``terms`` ``None`` (unknown): both ``None`` and ``statistic_note`` says why."""
+    ``groups`` (episodes), ``steps`` optimisation steps. ``terms`` ``None`` (unknown): both ``None`` and ``statistic_note`` says why."""
     if terms is None:
         return {"statistic_r2": None, "statistic_r2_full": None, "statistic_note": STATISTIC_NOTE}
     statistic, stat_names = statistic_values(terms, names, factors), list(statistic_names(terms))
 
     def probe(features):
-        return probe_r2(features, statistic, names=stat_names, seed=seed, groups=groups)
+        return probe_r2(features, statistic, names=stat_names, seed=seed, groups=groups, steps=steps)
 
     return {"statistic_r2": probe(actor), "statistic_r2_full": probe(full), "statistic_note": None}
 
