@@ -22,7 +22,7 @@ import yaml
 from config_checks import CONFIG_DIR, ConfigError
 from omegaconf import DictConfig, OmegaConf
 
-from mist_torchrl.curriculum import CARRY, TaskScorer, carry_agent, choose_task, latent_transitions
+from mist_torchrl.curriculum import CARRY, carry_agent, choose_task, score_candidates
 from mist_torchrl.envs import SUITES, SpecError, builtin_specs
 from mist_torchrl.evaluation import write_json
 from mist_torchrl.training import replay_keys, rng_state, set_rng_state
@@ -156,26 +156,17 @@ def _samples(replay_buffer, parts, *, count: int, batch_size: int, seq_len: int,
 
 def score_tasks(cfg: DictConfig, candidates: list[tuple[str, DictConfig]], *, parts, replay_buffer, build_env,
                 device, seed: int) -> dict:
-    """Eq. 6's score of each candidate: a :class:`~mist_torchrl.curriculum.TaskScorer` fitted on the last task's
-    latent transitions (``sequence.ensemble_updates`` steps on 16 replayed batches), then on ``sequence.score_steps``
-    random-policy steps of each candidate's env (``collector.num_envs`` envs): the disagreement ``Delta_T`` and the
-    world model's reward loss. Returns their lists and the sum ``score``."""
+    """Eq. 6's score of each candidate (:func:`~mist_torchrl.curriculum.score_candidates`): the ensemble fitted on
+    16 replayed batches of the last task, each candidate's batch ``sequence.score_steps`` random-policy steps of its
+    env in ``collector.num_envs`` envs."""
     s, rb = cfg.sequence, cfg.replay_buffer
-    fit = [latent_transitions(parts, b) for b in _samples(replay_buffer, parts, count=16, batch_size=rb.batch_size,
-                                                          seq_len=rb.seq_len, device=device)]
-    x, a, y = (torch.cat([f[k] for f in fit]) for k in ("x", "action", "target"))
-    scorer = TaskScorer(x_dim=x.shape[-1], action_dim=a.shape[-1], target_dim=y.shape[-1], members=s.members,
-                        seed=seed, device=device)
-    scorer.fit(x, a, y, updates=s.ensemble_updates, generator=torch.Generator(device=x.device).manual_seed(seed))
+    fit = _samples(replay_buffer, parts, count=16, batch_size=rb.batch_size, seq_len=rb.seq_len, device=device)
     keep = [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
-    delta, reward = [], []
+    batches = []
     for _, task_cfg in candidates:
         with contextlib.closing(build_env(task_cfg, num_envs=cfg.collector.num_envs, seed=seed, parts=parts)) as env:
-            batch = env.rollout(s.score_steps, break_when_any_done=False).select(*keep, strict=False).to(device)
-        t = latent_transitions(parts, batch)
-        delta.append(float(scorer.disagreement(t["x"], t["action"])))
-        reward.append(float(t["reward_loss"]))
-    return {"disagreement": delta, "reward_loss": reward, "score": [d + r for d, r in zip(delta, reward)]}
+            batches.append(env.rollout(s.score_steps, break_when_any_done=False).select(*keep, strict=False).to(device))
+    return score_candidates(parts, fit, batches, members=s.members, updates=s.ensemble_updates, seed=seed)
 
 
 def next_task(cfg: DictConfig, left: list[int], configs, *, trained, generator, build_env, device, seed) -> dict:

@@ -7,7 +7,7 @@ from mist_torchrl.curriculum.scheduler import (
     ensemble_disagreement,
     normalize_scores,
 )
-from mist_torchrl.curriculum.tasks import CARRY, TaskScorer, carry_agent, latent_transitions
+from mist_torchrl.curriculum.tasks import CARRY, TaskScorer, carry_agent, latent_transitions, score_candidates
 
 __all__ = ["CARRY", "CurriculumChoice", "TaskScorer", "boltzmann", "carry_agent", "choose_task", "ensemble_disagreement",
-           "latent_transitions", "normalize_scores"]
+           "latent_transitions", "normalize_scores", "score_candidates"]

@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from mist_torchrl.curriculum.scheduler import ensemble_disagreement
 from mist_torchrl.exploration.ensemble import EnsembleMLP
 
-__all__ = ["CARRY", "TaskScorer", "carry_agent", "latent_transitions"]
+__all__ = ["CARRY", "TaskScorer", "carry_agent", "latent_transitions", "score_candidates"]
 
 #: What :func:`carry_agent` keeps of the trained agent: ``all`` (every weight, widened: the paper's appendix
 #: widens decoders, reward, continuation, MINE and mask heads with their old weights), ``world_model`` (the task's
@@ -103,6 +103,26 @@ class TaskScorer:
     def disagreement(self, x: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``Delta = E[Tr Cov_m f_m(x, a)]`` over the rows of ``x`` (a scalar)."""
         return ensemble_disagreement(self.ensemble(self._inputs(x, action)))
+
+
+def score_candidates(parts, fit_samples, candidate_batches, *, members: int = 5, updates: int = 200, hidden: int = 64,
+                     seed: int = 0) -> dict[str, list[float]]:
+    """Eq. 6's score of each candidate pair: a :class:`TaskScorer` fitted (``updates`` steps) on the latent
+    transitions of ``fit_samples`` (replayed ``[B, T]`` samples of the data the world model was trained on), then
+    each of ``candidate_batches`` (a ``[B, T]`` batch of that pair's steps) scored by the ensemble's disagreement
+    ``Delta_T`` plus the world model's reward loss there. Returns ``disagreement``, ``reward_loss`` and their sum
+    ``score``, one entry per candidate."""
+    fit = [latent_transitions(parts, sample) for sample in fit_samples]
+    x, a, y = (torch.cat([f[k] for f in fit]) for k in ("x", "action", "target"))
+    scorer = TaskScorer(x_dim=x.shape[-1], action_dim=a.shape[-1], target_dim=y.shape[-1], members=members,
+                        hidden=hidden, seed=seed, device=x.device)
+    scorer.fit(x, a, y, updates=updates, generator=torch.Generator(device=x.device).manual_seed(seed))
+    delta, reward = [], []
+    for batch in candidate_batches:
+        t = latent_transitions(parts, batch)
+        delta.append(float(scorer.disagreement(t["x"], t["action"])))
+        reward.append(float(t["reward_loss"]))
+    return {"disagreement": delta, "reward_loss": reward, "score": [d + r for d, r in zip(delta, reward)]}
 
 
 def _task_head_keys(state: dict) -> set[str]:
