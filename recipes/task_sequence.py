@@ -83,6 +83,16 @@ def check_sequence(cfg: DictConfig) -> None:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high or (
                 key == "eta" and value == 0):
             raise ConfigError(f"sequence.{key}={value!r} is out of range: valid {'> 0' if key == 'eta' else '0..1'}")
+    targets = s.get("targets", 0)
+    if isinstance(targets, bool) or not isinstance(targets, int) or not 0 <= targets < len(tasks):
+        raise ConfigError(f"sequence.targets={targets!r} is out of range: the number of final entries of "
+                          f"sequence.tasks held for last, 0..{len(tasks) - 1}")
+    target_frames = s.get("target_frames")
+    low = cfg.collector.num_envs * cfg.replay_buffer.seq_len
+    if target_frames is not None and (isinstance(target_frames, bool) or not isinstance(target_frames, int)
+                                      or target_frames < low):
+        raise ConfigError(f"sequence.target_frames={target_frames!r} is out of range: null (collector.total_frames) "
+                          f"or an integer >= num_envs * seq_len = {low}")
     for key in ("score_steps", "ensemble_updates", "members"):
         if isinstance(s[key], bool) or not isinstance(s[key], int) or s[key] < (2 if key == "members" else 1):
             raise ConfigError(f"sequence.{key}={s[key]!r} is out of range: an integer >= "
@@ -143,6 +153,8 @@ def task_configs(cfg: DictConfig, run_dir: Path) -> list[tuple[str, DictConfig]]
         base.update(env=env, resume=None)
         base["eval"]["out"] = None
         base["checkpoint"]["dir"] = str(root / f"task_{i}")
+        if i >= len(entries) - cfg.sequence.get("targets", 0) and cfg.sequence.get("target_frames") is not None:
+            base["collector"]["total_frames"] = cfg.sequence.target_frames
         out.append((entry, OmegaConf.create(base)))
     return out
 
@@ -201,6 +213,17 @@ def next_task(cfg: DictConfig, left: list[int], configs, *, trained, generator, 
     return entry
 
 
+def pick_next(cfg: DictConfig, left: list[int], configs, **kwargs) -> dict:
+    """:func:`next_task` among the sources left; once none is left, the targets (the last ``sequence.targets``
+    entries) one by one in the given order (``how``: ``target``)."""
+    first_target = len(configs) - cfg.sequence.get("targets", 0)
+    sources = [i for i in left if i < first_target]
+    if sources:
+        return next_task(cfg, sources, configs, **kwargs)
+    return {"candidates": [configs[i][0] for i in left], "scores": None, "probs": None, "chosen": left[0],
+            "how": "target"}
+
+
 # --------------------------------------------------------------------------- the run
 def _resume_point(path) -> tuple[dict | None, Path | None]:
     """``(boundary state, checkpoints folder of the sequence)`` of ``resume=``: a boundary folder
@@ -241,7 +264,7 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
             carried = (parts, optimizer)
         print(f"resumed the sequence after {len(order)} of {len(configs)} tasks")
     if pick is None:
-        pick = next_task(cfg, list(range(len(configs))), configs, trained=None, generator=generator,
+        pick = pick_next(cfg, list(range(len(configs))), configs, trained=None, generator=generator,
                          build_env=build_env, device=device, seed=cfg.seed)
     while True:
         k = pick["chosen"]
@@ -264,7 +287,7 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
         left = [i for i in range(len(configs)) if i not in order]
         if not left:
             break
-        pick = next_task(cfg, left, configs, trained=(handoff["parts"], handoff["replay_buffer"]),
+        pick = pick_next(cfg, left, configs, trained=(handoff["parts"], handoff["replay_buffer"]),
                          generator=generator, build_env=build_env, device=device, seed=cfg.seed + 1000 * len(order))
         carried = (handoff["parts"], handoff["optimizer"])
         if cfg.checkpoint.every:

@@ -36,6 +36,9 @@ sequence:               # a task sequence (README "Task sequences"); tasks empty
                         # world_model: each task's mask, MINE, masked reward head, actor and value start fresh
   curriculum: fixed     # which task is entered next: fixed (the given order) | random (uniform: the paper's
                         # w/o-curriculum ablation) | disagreement (Eq. 6 on each task left; task_sequence.py)
+  targets: 0            # the last N entries of tasks are targets (skill / compositional generalization): entered
+                        # after every other task, in the given order; the curriculum orders the others (0: all)
+  target_frames: null   # env steps of each target task (the paper's adaptation steps); null: collector.total_frames
   eta: 0.1              # disagreement: Boltzmann temperature (paper's curriculum table)
   p_dr: 0.3             # disagreement: probability of a uniform pick (domain randomisation)
   members: 5            # disagreement: ensemble members M
