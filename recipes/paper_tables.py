@@ -25,6 +25,15 @@ observations; ``policy_mist_adapted`` keeps training the world model on the poli
 (``adapt.enabled=true``, the paper's "Adaptation" rows); ``wo_mask`` / ``wo_mi`` / ``wo_sufficiency``
 are the world-model ablations.
 
+Sequence settings (``budget.sequences``: the paper's skill, compositional and unseen-task generalization, Appendix
+"Generalization tasks"): each maps a name to its ``sources`` and ``targets`` (``sequence.tasks`` entries). One run per
+target: ``mist_wm_prior`` is ``mist_dreamer.py sequence.tasks=[sources..., target] sequence.targets=1
+sequence.prior=true`` with the setting's curriculum (the sources in the curriculum's order, the target last);
+``dreamer_finetune`` the same sequence with MIST off, no growth, the given order (DreamerV3 fine-tuned);
+``dreamer_scratch`` DreamerV3 on the target alone; ``wo_curriculum`` ``mist_wm_prior`` with
+``sequence.curriculum=random`` (the paper's w/o-curriculum ablation). Their table reports the target task's figures
+(:func:`~mist_torchrl.evaluation.grid.target_figures`), beside the paper's where its text gives them.
+
 This file holds the grid's configuration (its checks, the methods' overrides, one :class:`GridRun` per run); running
 the runs and writing the tables is :mod:`mist_torchrl.evaluation.grid`.
 """
@@ -46,7 +55,11 @@ from dreamer_config import validate_config
 from mist_ppo import PPO_CONFIG_DIR, validate_ppo_config
 from mist_sac import SAC_CONFIG_DIR, validate_sac_config
 
+from task_sequence import CURRICULA, parse_task
+
 from mist_torchrl.envs import SUITES, SpecError
+from mist_torchrl.envs.common import MissingDependencyError
+from mist_torchrl.envs.make import canonical_task, suite_tasks
 from mist_torchrl.evaluation.grid import GridRun, git_commit, grid_summary, mark_existing, run_grid, write_grid_outputs
 
 RECIPES = Path(__file__).resolve().parent
@@ -59,7 +72,7 @@ WORLD_MODEL_RECIPE = ("mist_dreamer", CONFIG_DIR, validate_config)
 
 @dataclass(frozen=True)
 class Method:
-    kind: str                  # world_model | policy
+    kind: str                  # world_model | policy | sequence (a row of a sequence setting; budget.sequences)
     overrides: tuple[str, ...]
     label: str                 # "{algo}" is replaced by the suite's policy algorithm
     reads: str | None = None   # the world-model method whose checkpoints a policy run reads
@@ -76,9 +89,22 @@ METHODS = {
     "wo_mask": Method("world_model", ("mist.enabled=true", "mist.mask=false"), "w/o mask"),
     "wo_mi": Method("world_model", ("mist.enabled=true", "mist.mi_weight=0.0"), "w/o MI"),
     "wo_sufficiency": Method("world_model", ("mist.enabled=true", "mist.sufficiency=0.0"), "w/o sufficiency"),
+    # sequence settings: the setting's curriculum (sequence.curriculum=...) comes before these overrides
+    "mist_wm_prior": Method("sequence", ("mist.enabled=true", "sequence.prior=true"), "MIST-WM (prior)"),
+    "dreamer_finetune": Method("sequence", ("mist.enabled=false", "sequence.prior=true", "sequence.grow=0",
+                                            "sequence.curriculum=fixed"), "DreamerV3 fine-tuned"),
+    "dreamer_scratch": Method("sequence", ("mist.enabled=false",), "DreamerV3 from scratch"),
+    "wo_curriculum": Method("sequence", ("mist.enabled=true", "sequence.prior=true", "sequence.curriculum=random"),
+                            "MIST-WM w/o curriculum"),
 }
 MAIN_COLUMNS = ("policy_mist", "policy_mist_adapted", "mist_wm", "dreamer_v3", "policy_latent", "policy_observation")
 ABLATION_COLUMNS = ("mist_wm", "wo_mask", "wo_mi", "wo_sufficiency")
+SEQUENCE_COLUMNS = ("mist_wm_prior", "dreamer_finetune", "dreamer_scratch", "wo_curriculum")
+SEQUENCE_KEYS = ("sources", "targets", "curriculum", "frames", "target_frames", "seeds", "world_model")
+# The paper's figures for a target task, where its text gives one: only Table "Ablation comparing METRA and DIAYN as
+# skill-library initializers" (tab:diayn_ablation), row Coffee-push, column "Ours (METRA)" (MIST-WM). Fig. res_gen /
+# res_gen_short (the other targets) are figures without numbers in the text.
+PAPER_FIGURES = {("metaworld/coffee-push", "success_rate"): "0.89 ± 0.05 (Table tab:diayn_ablation, Ours (METRA))"}
 
 
 # --------------------------------------------------------------------------- the grid
@@ -122,10 +148,58 @@ def validate_grid_config(cfg: DictConfig) -> None:
             value = s.get(key)
             need(isinstance(value, ListConfig) and all(isinstance(v, str) for v in value), f"{where}.{key}", value,
                  "a list of recipe overrides (key=value strings); [] for none")
+    validate_sequences(cfg)
     if cfg.suites is not None:
         need(isinstance(cfg.suites, ListConfig), "suites", cfg.suites, "a list of suites, or null for all")
         for suite in cfg.suites:
             need(suite in b.suites, "suites", suite, f"the budget's suites: {', '.join(b.suites)}")
+
+
+def validate_sequences(cfg: DictConfig) -> None:
+    """``budget.sequences`` (name -> sources, targets, curriculum, frames, target_frames, seeds, world_model) and the
+    ``sequences`` filter: every entry a task of its suite (one line naming the setting and the entry)."""
+    sequences = OmegaConf.select(cfg, "budget.sequences")
+    need(sequences is None or isinstance(sequences, DictConfig), "budget.sequences", sequences,
+         "a mapping of setting name -> {sources, targets, ...}, or null for none")
+    for name, s in (sequences or {}).items():
+        where = f"budget.sequences.{name}"
+        need(name not in SUITES and "/" not in name, "budget.sequences", name,
+             f"a setting's name is neither a suite ({', '.join(SUITES)}) nor holds '/'")
+        need(isinstance(s, DictConfig), where, s, f"a mapping with keys {', '.join(SEQUENCE_KEYS)}")
+        unknown = set(s) - set(SEQUENCE_KEYS)
+        need(not unknown, where, sorted(unknown), f"valid keys: {', '.join(SEQUENCE_KEYS)}")
+        for key in ("sources", "targets"):
+            need(isinstance(s.get(key), ListConfig) and len(s[key]) > 0, f"{where}.{key}", s.get(key),
+                 "a non-empty list of sequence.tasks entries (suite/task, a factored spec name or path)")
+            for entry in s[key]:
+                _check_entry(f"{where}.{key}", str(entry))
+        need(s.get("curriculum") in CURRICULA, f"{where}.curriculum", s.get("curriculum"),
+             f"the curriculum of mist_wm_prior; valid choices: {', '.join(CURRICULA)}")
+        for key in ("frames", "target_frames"):
+            value = s.get(key)
+            need(value is None or (isinstance(value, int) and not isinstance(value, bool) and value > 0),
+                 f"{where}.{key}", value, "a positive int, or null for the presets' own")
+        if s.get("seeds") is not None:
+            _int_list(s.seeds, f"{where}.seeds")
+        value = s.get("world_model")
+        need(isinstance(value, ListConfig) and all(isinstance(v, str) for v in value), f"{where}.world_model", value,
+             "a list of mist_dreamer.py overrides (key=value strings); [] for none")
+    if cfg.get("sequences") is not None:
+        need(isinstance(cfg.sequences, ListConfig), "sequences", cfg.sequences, "a list of settings, or null for all")
+        for name in cfg.sequences:
+            need(name in (sequences or {}), "sequences", name,
+                 f"the budget's sequence settings: {', '.join(sequences or {}) or '(none)'}")
+
+
+def _check_entry(where: str, entry: str) -> None:
+    """One ``sequence.tasks`` entry of a setting: a task of its suite (:class:`ConfigError` naming it)."""
+    try:
+        suite, task, _ = parse_task(entry)
+        tasks = suite_tasks(suite) if suite != "factored" else None
+    except (ConfigError, MissingDependencyError) as err:
+        raise ConfigError(f"{where}: {err}") from None
+    need(tasks is None or canonical_task(suite, task) in tasks, where, entry,
+         f"unknown {suite} task {task!r}; valid {suite} tasks: {', '.join(tasks or [])}")
 
 
 def _int_list(value, key: str) -> None:
@@ -144,7 +218,8 @@ def build_grid(cfg: DictConfig) -> list[GridRun]:
         seeds = list(s.seeds if s.get("seeds") is not None else b.seeds)
         for task in s.tasks:
             world_models: dict[tuple[str, int], GridRun] = {}
-            ordered = sorted(b.methods, key=lambda m: METHODS[m].kind != "world_model")
+            ordered = sorted((m for m in b.methods if METHODS[m].kind != "sequence"),
+                             key=lambda m: METHODS[m].kind != "world_model")
             for method in ordered:
                 m = METHODS[method]
                 recipe, config_dir, validate = WORLD_MODEL_RECIPE if m.kind == "world_model" else ALGOS[s.algo]
@@ -175,7 +250,61 @@ def build_grid(cfg: DictConfig) -> list[GridRun]:
                     except ValueError as err:
                         raise ConfigError(str(err)) from None
                     runs.append(run)
+    return runs + sequence_runs(cfg)
+
+
+def sequence_runs(cfg: DictConfig) -> list[GridRun]:
+    """The sequence settings' runs (one per setting, target, sequence method and seed) in
+    ``<out>/runs/sequences/<setting>/<target>/<method>/seed<k>``, each checked by ``mist_dreamer.py``'s validation."""
+    b, out = cfg.budget, Path(cfg.out)
+    methods = [m for m in b.methods if METHODS[m].kind == "sequence"]
+    runs: list[GridRun] = []
+    for name, s in (OmegaConf.select(b, "sequences") or {}).items():
+        if cfg.get("sequences") is not None and name not in cfg.sequences:
+            continue
+        seeds = list(s.seeds if s.get("seeds") is not None else b.seeds)
+        for target in map(str, s.targets):
+            task = parse_task(target)[1]
+            for method in methods:
+                base, scratch = sequence_overrides(s, target=target, method=method), method == "dreamer_scratch"
+                checked = _check_run(f"{name}/{task}/{method}", base, CONFIG_DIR, validate_config)
+                per_task = int(checked.collector.total_frames)
+                last = per_task if scratch or checked.sequence.target_frames is None else int(
+                    checked.sequence.target_frames)
+                frames = last + (0 if scratch else per_task * len(s.sources))
+                for seed in seeds:
+                    folder = out / "runs" / "sequences" / name / task / method / f"seed{seed}"
+                    argv = [*base, f"seed={seed}", "logger.progress=false", f"hydra.run.dir={folder}",
+                            f"eval.out={folder / 'result.json'}", f"checkpoint.every={math.ceil(min(per_task, last) / 4)}",
+                            f"checkpoint.dir={folder / 'checkpoints'}", "checkpoint.keep=1"]
+                    run = GridRun(name, task, method, seed, "mist_dreamer", RECIPES / "mist_dreamer.py", "world_model",
+                                  argv, folder, frames, setting=name, target=None if scratch else target)
+                    try:
+                        mark_existing(run)
+                    except ValueError as err:
+                        raise ConfigError(str(err)) from None
+                    runs.append(run)
     return runs
+
+
+def sequence_overrides(setting: DictConfig, *, target: str, method: str) -> list[str]:
+    """``mist_dreamer.py``'s overrides of one sequence method on ``target``: the sequence ``[sources..., target]``
+    with the target held last, or (``dreamer_scratch``) a single-task run on the target with its frames."""
+    suite, task, spec = parse_task(target)
+    frames, target_frames = setting.get("frames"), setting.get("target_frames")
+    if method == "dreamer_scratch":
+        env = [f"env={suite}", f"env.task={task}"] + ([f"env.spec={spec}"] if spec else [])
+        steps = target_frames if target_frames is not None else frames
+        return [*env, *setting.world_model, *METHODS[method].overrides] + (
+            [f"collector.total_frames={steps}"] if steps is not None else [])
+    tasks = ",".join([*map(str, setting.sources), target])
+    argv = [f"env={suite}", *setting.world_model, f"sequence.tasks=[{tasks}]", "sequence.targets=1",
+            f"sequence.curriculum={setting.curriculum}", *METHODS[method].overrides]
+    if frames is not None:
+        argv.append(f"collector.total_frames={frames}")
+    if target_frames is not None:
+        argv.append(f"sequence.target_frames={target_frames}")
+    return argv
 
 
 def _check_run(name: str, overrides: list[str], config_dir: Path, validate) -> DictConfig:
@@ -192,10 +321,15 @@ def write_outputs(cfg: DictConfig, runs: list[GridRun]) -> dict:
     intro = (f"Written by `python recipes/paper_tables.py budget={b.name}` at commit {git_commit(RECIPES)}. Cells: "
              "mean ± standard error over seeds (a single seed: its value). Policy runs count their own env "
              "steps; the world model they read trained for its own. Every run: `runs.csv`.")
+    paper = {}
+    for name, s in (OmegaConf.select(b, "sequences") or {}).items():
+        for target in map(str, s.targets):
+            paper.update({(f"{name}/{parse_task(target)[1]}", key): text for (entry, key), text in PAPER_FIGURES.items()
+                          if entry == target})
     return write_grid_outputs(cfg.out, runs, algos={suite: s.algo for suite, s in b.suites.items()},
                               labels={m: METHODS[m].label for m in b.methods}, main_columns=MAIN_COLUMNS,
                               ablation_columns=ABLATION_COLUMNS, title=f"# Paper tables (budget={b.name})",
-                              intro=intro)
+                              intro=intro, sequence_columns=SEQUENCE_COLUMNS, paper_figures=paper)
 
 
 def main(argv: list[str]) -> int:
@@ -205,7 +339,10 @@ def main(argv: list[str]) -> int:
     except (ConfigError, SpecError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print("\n".join(grid_summary(runs, title=f"paper_tables budget={cfg.budget.name}: {len(runs)} runs in {cfg.out}")))
+    n_sequence = sum(r.setting is not None for r in runs)
+    title = f"paper_tables budget={cfg.budget.name}: {len(runs) - n_sequence} runs in {cfg.out}" + (
+        f" and {n_sequence} runs of sequence settings" if n_sequence else "")
+    print("\n".join(grid_summary(runs, title=title)))
     if cfg.dry_run:
         return 0
     run_grid(runs, jobs=cfg.jobs, stop_on_error=cfg.stop_on_error, progress=cfg.progress)

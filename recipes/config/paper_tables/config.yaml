@@ -16,4 +16,5 @@ jobs: 1                 # runs at a time (each one process; on 2 cores, 1 is fas
 stop_on_error: false    # true: stop the grid at the first failed run; false: go on, list the failures at the end
 progress: true          # a progress bar over the runs
 suites: null            # run only these suites of the budget, e.g. [factored] (null: all)
+sequences: null         # run only these sequence settings of the budget (budget.sequences), e.g. [move]; [] none
 

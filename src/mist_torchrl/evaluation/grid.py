@@ -19,10 +19,10 @@ from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mist_torchrl.evaluation.tables import markdown_table, mean_se, plot_learning_curves, write_csv
+from mist_torchrl.evaluation.tables import format_cell, markdown_table, mean_se, plot_learning_curves, write_csv
 
 __all__ = ["CSV_FIELDS", "KINDS", "GridRun", "git_commit", "grid_summary", "launch", "mark_existing", "run_grid",
-           "write_grid_outputs"]
+           "target_figures", "write_grid_outputs"]
 
 KINDS = ("world_model", "policy")
 """What a run trains: a world model (with its own actor), or a policy (that may read a world model's checkpoints)."""
@@ -45,6 +45,10 @@ class GridRun:
         kind: one of :data:`KINDS`.
         argv: the recipe's overrides (without ``resume=``, which :func:`launch` adds).
         folder: the run's folder; ``frames``: its env steps; ``reads``: the world-model run it reads.
+        setting: the sequence setting (skill / compositional generalization) the run belongs to, or None for a
+            single-task run (then ``suite`` is the setting's name and ``task`` its target's short name).
+        target: the ``sequence.tasks`` entry whose figures the run reports (:func:`target_figures`); None: the
+            whole result (a single-task run, e.g. a sequence setting's from-scratch baseline).
     """
 
     suite: str
@@ -58,6 +62,8 @@ class GridRun:
     folder: Path
     frames: int = 0
     reads: GridRun | None = None
+    setting: str | None = None
+    target: str | None = None
     status: str = "pending"
     error: str | None = None
     extra: list[str] = field(default_factory=list)  # added at launch (resume=...)
@@ -84,6 +90,32 @@ class GridRun:
     def result(self) -> dict:
         return json.loads(self.result_path.read_text())
 
+    def figures(self) -> dict:
+        """The figures the tables report: the result, or its target task's (:func:`target_figures`)."""
+        return target_figures(self.result(), self.target)
+
+
+def target_figures(result: dict, target: str | None) -> dict:
+    """The figures of ``target`` in a sequence result (the last entry of ``result["tasks"]`` named ``target``: its
+    eval return, success rate, eval curve, ...); ``target=None``: ``result`` itself (a single-task result). A
+    ``ValueError`` names the target and the tasks the result holds when it is not there."""
+    if target is None:
+        return result
+    tasks = result.get("tasks")
+    if not isinstance(tasks, list):
+        raise ValueError(f"target {target!r}: the result holds no task sequence (no 'tasks' list)")
+    found = [t for t in tasks if t.get("name") == target]
+    if not found:
+        raise ValueError(f"target {target!r} is not among the result's tasks: "
+                         f"{', '.join(str(t.get('name')) for t in tasks)}")
+    return found[-1]
+
+
+def _has_checkpoint(folder: Path) -> bool:
+    """A single run's ``latest``, or a task sequence's boundary state or a task's own ``latest``."""
+    return (folder / "latest").is_file() or any(folder.glob("boundary_*/sequence.pt")) or \
+        any(folder.glob("task_*/latest"))
+
 
 def mark_existing(run: GridRun) -> None:
     """Mark ``run`` ``done`` if its folder holds its result, ``resume`` if it holds a checkpoint; a ``ValueError``
@@ -97,7 +129,7 @@ def mark_existing(run: GridRun) -> None:
                              f"{', '.join(changed)}); use another out= or delete that folder")
     if run.result_path.is_file():
         run.status = "done"
-    elif (run.folder / "checkpoints" / "latest").is_file():
+    elif _has_checkpoint(run.folder / "checkpoints"):
         run.status = "resume"
 
 
@@ -154,7 +186,7 @@ def run_grid(runs: list[GridRun], *, jobs: int = 1, stop_on_error: bool = False,
                 future.result()
                 bar.update(1)
                 tqdm.write(f"{run.name}: {run.status} in {time.perf_counter() - start:.0f} s" +
-                           (f" ({run.error})" if run.error else f", eval return {run.result()['eval_return']:.1f}"))
+                           (f" ({run.error})" if run.error else f", eval return {run.figures()['eval_return']:.1f}"))
                 if run.status == "failed" and stop_on_error:
                     for other in todo:
                         other.status, other.error = "skipped", "stop_on_error after a failed run"
@@ -165,21 +197,30 @@ def run_grid(runs: list[GridRun], *, jobs: int = 1, stop_on_error: bool = False,
 
 def grid_summary(runs: Sequence[GridRun], *, title: str) -> list[str]:
     """The grid in lines: ``title``, one line per suite / task / method (its seeds, env steps each, how many are
-    done), then the total env steps (world models, policies, left to run)."""
+    done), then the total env steps (world models, policies, left to run) of the single-task runs, and those of
+    the sequence settings' runs (their rows: setting / target / method) when there are some."""
     groups: dict = {}
     for r in runs:
         groups.setdefault((r.suite, r.task, r.method), []).append(r)
-    lines = [title, f"{'suite':<10} {'task':<16} {'method':<20} {'recipe':<13} {'seeds':<12} {'env steps':>12}  done"]
+    wide = max([10, *(len(r.suite) for r in runs)])
+    lines = [title, f"{'suite':<{wide}} {'task':<16} {'method':<20} {'recipe':<13} {'seeds':<12} {'env steps':>12}  "
+                    "done"]
     for (suite, task, method), rs in groups.items():
         seeds = ",".join(str(r.seed) for r in rs)
         done = sum(r.status == "done" for r in rs)
-        lines.append(f"{suite:<10} {task:<16} {method:<20} {rs[0].recipe:<13} {seeds:<12} {rs[0].frames:>12,}  "
+        lines.append(f"{suite:<{wide}} {task:<16} {method:<20} {rs[0].recipe:<13} {seeds:<12} {rs[0].frames:>12,}  "
                      f"{done}/{len(rs)}")
-    world = sum(r.frames for r in runs if r.kind == "world_model")
-    policy = sum(r.frames for r in runs if r.kind == "policy")
-    left = sum(r.frames for r in runs if r.status != "done")
+    single = [r for r in runs if r.setting is None]
+    world = sum(r.frames for r in single if r.kind == "world_model")
+    policy = sum(r.frames for r in single if r.kind == "policy")
+    left = sum(r.frames for r in single if r.status != "done")
     lines.append(f"total env steps: {world + policy:,} (world models {world:,}, policies {policy:,}); "
                  f"{left:,} left to run")
+    sequence = [r for r in runs if r.setting is not None]
+    if sequence:
+        left = sum(r.frames for r in sequence if r.status != "done")
+        lines.append(f"sequence settings' env steps: {sum(r.frames for r in sequence):,} ({len(sequence)} runs, every "
+                     f"task of a sequence counted); {left:,} left to run")
     return lines
 
 
@@ -237,8 +278,50 @@ def _suite_section(suite: str, srun: list[GridRun], results: dict, *, algo: str,
     return lines
 
 
+def _sequence_section(srun: list[GridRun], results: dict, *, columns: list[str], labels: dict[str, str],
+                      paper: dict, curves_dir: Path, plots: list[Path]) -> list[str]:
+    """The sequence settings' part of ``tables.md``: one row per setting / target, one column per method and the
+    paper's figure where the paper gives one (``paper[(row, key)]``: text), per measure; each row's curves."""
+    rows = list(dict.fromkeys(f"{r.suite}/{r.task}" for r in srun))
+    steps = "; ".join(sorted({f"{r.suite}/{r.task} {labels[r.method]}: {r.frames:,}" for r in srun}))
+    n_seeds = len({r.seed for r in srun})
+    lines = [f"## Sequence settings: the target task's figures ({n_seeds} seed{'s' * (n_seeds > 1)})", "",
+             "Each row is a setting's target task (skill / compositional / unseen-task generalization): the "
+             "sequence methods' figures are those of the target's entry in the result's `tasks`, the from-scratch "
+             f"baseline's its own run's. Env steps per run (every task of a sequence): {steps}.", ""]
+    for key, title, digits in MEASURES:
+        cells: dict = {}
+        for r in srun:
+            if r.name in results:
+                cells.setdefault((f"{r.suite}/{r.task}", r.method), []).append(results[r.name].get(key))
+        given = {row: paper[(row, key)] for row in rows if (row, key) in paper}
+        if not any(v is not None for vs in cells.values() for v in vs) and not given:
+            continue
+        header = ["Setting / target", *(labels[m] for m in columns)] + (["Paper"] if given else [])
+        table = ["| " + " | ".join(header) + " |", "| " + " | ".join(["---"] * len(header)) + " |"]
+        for row in rows:
+            line = [row, *(format_cell(cells.get((row, m), ()), digits) for m in columns)]
+            table.append("| " + " | ".join(line + ([given.get(row, "")] if given else [])) + " |")
+        lines += [f"### {title}", "", *table, ""]
+    for row in rows:
+        curves = {labels[m]: [results[r.name]["eval_curve"] for r in srun if f"{r.suite}/{r.task}" == row and
+                              r.method == m and r.name in results and results[r.name].get("eval_curve")]
+                  for m in columns}
+        curves = {k: v for k, v in curves.items() if v}
+        if not curves:
+            continue
+        refs = [results[r.name] for r in srun if f"{r.suite}/{r.task}" == row and r.name in results]
+        references = {name: mean_se(x.get(f"{name}_return") for x in refs)[0] for name in ("random", "oracle")}
+        path = curves_dir / f"sequence_{row.replace('/', '_')}.png"
+        plot_learning_curves(path, curves, title=f"{row} (target task)", references=references)
+        plots.append(path)
+        lines += [f"![{row}](curves/{path.name})", ""]
+    return lines
+
+
 def write_grid_outputs(out: str | Path, runs: Sequence[GridRun], *, algos: dict[str, str], labels: dict[str, str],
-                       main_columns: Sequence[str], ablation_columns: Sequence[str], title: str, intro: str) -> dict:
+                       main_columns: Sequence[str], ablation_columns: Sequence[str], title: str, intro: str,
+                       sequence_columns: Sequence[str] = (), paper_figures: dict | None = None) -> dict:
     """``tables.md``, ``runs.csv`` and ``curves/*.png`` in ``out`` from every finished run of ``runs``.
 
     Args:
@@ -247,15 +330,17 @@ def write_grid_outputs(out: str | Path, runs: Sequence[GridRun], *, algos: dict[
         main_columns, ablation_columns: the methods of the main and the ablation tables, in column order (the
             ones without a run are left out).
         title, intro: the heading of ``tables.md`` and the paragraph under it.
+        sequence_columns: the methods of the sequence settings' table (runs with a ``setting``), in column order.
+        paper_figures: the paper's figures beside that table, ``{("<setting>/<target>", measure): text}``.
 
     Returns ``{"tables": path, "csv": path, "plots": [paths]}``.
     """
-    missing = sorted({r.suite for r in runs} - set(algos)) + sorted({r.method for r in runs} - set(labels))
+    missing = sorted({r.suite for r in runs if r.setting is None} - set(algos)) + sorted({r.method for r in runs} - set(labels))
     if missing:
         raise ValueError(f"algos / labels have no entry for: {', '.join(missing)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    results = {r.name: r.result() for r in runs if r.status in ("done", "ran")}
+    results = {r.name: r.figures() for r in runs if r.status in ("done", "ran")}
     records = []
     for r in runs:
         res = results.get(r.name, {})
@@ -271,10 +356,16 @@ def write_grid_outputs(out: str | Path, runs: Sequence[GridRun], *, algos: dict[
     curves_dir = out / "curves"
     curves_dir.mkdir(exist_ok=True)
     plots: list[Path] = []
-    for suite in dict.fromkeys(r.suite for r in runs):
-        lines += _suite_section(suite, [r for r in runs if r.suite == suite], results, algo=algos[suite], main=main,
+    single = [r for r in runs if r.setting is None]
+    for suite in dict.fromkeys(r.suite for r in single):
+        lines += _suite_section(suite, [r for r in single if r.suite == suite], results, algo=algos[suite], main=main,
                                 ablations=ablations, label=lambda m, algo: labels[m].format(algo=algo.upper()),
                                 curves_dir=curves_dir, plots=plots)
+    sequence = [r for r in runs if r.setting is not None]
+    if sequence:
+        columns = [m for m in sequence_columns if m in {r.method for r in sequence}]
+        lines += _sequence_section(sequence, results, columns=columns, labels=labels, paper=paper_figures or {},
+                                   curves_dir=curves_dir, plots=plots)
     failed = [r for r in runs if r.status in ("failed", "skipped")]
     if failed:
         lines += ["## Runs that did not finish", ""] + [f"- {r.name}: {r.status} ({r.error})" for r in failed] + [""]

@@ -3,7 +3,8 @@
 # task with 1 seed (each as issue-sized CPU runs, far below the paper's step counts).
 name: small
 seeds: [0, 1, 2]
-methods: [mist_wm, dreamer_v3, policy_mist, policy_latent, policy_observation, wo_mask, wo_mi, wo_sufficiency]
+methods: [mist_wm, dreamer_v3, policy_mist, policy_latent, policy_observation, wo_mask, wo_mi, wo_sufficiency,
+          mist_wm_prior, dreamer_finetune, dreamer_scratch, wo_curriculum]
 suites:
   factored:
     tasks: [default]
@@ -25,3 +26,21 @@ suites:
     frames: null
     world_model: []
     policy: []
+# Sequence settings: the factored sequence "move" at the default preset (3 seeds), and the paper's Meta-World
+# compositional setting with one target at 10,000 env steps a task (1 seed); far below the paper's steps.
+sequences:
+  move:
+    sources: [seq_move_1, seq_move_2]
+    targets: [seq_move_3]
+    curriculum: disagreement
+    frames: null
+    target_frames: null
+    world_model: [sequence.grow=32]
+  metaworld_compositional:
+    sources: [metaworld/door-unlock, metaworld/drawer-open, metaworld/faucet-close, metaworld/handle-pull]
+    targets: [metaworld/door-open]
+    curriculum: disagreement
+    frames: 10000
+    target_frames: 10000
+    seeds: [0]
+    world_model: [eval.every=5000]
