@@ -145,3 +145,121 @@ def test_paper_budget_dry_run_is_the_papers_grid(tmp_path):
     # every run's env steps: world models and policies
     assert f"total env steps: {per_method_seed * 8 * 5:,} (world models" in printed
     assert not (tmp_path / "runs").exists()  # nothing ran
+
+
+# --------------------------------------------------------------------------- sequence settings
+def test_target_figures_are_the_target_tasks_entry_of_a_sequence_result():
+    from mist_torchrl.evaluation.grid import target_figures
+
+    curve = {"frames": [300, 600], "eval_return": [1.0, 2.0]}
+    result = {"tasks": [{"name": "metaworld/door-unlock", "eval_return": 9.0, "success_rate": 0.9},
+                        {"name": "metaworld/drawer-open", "eval_return": 8.0, "success_rate": 0.8},
+                        {"name": "metaworld/door-open", "eval_return": 2.0, "success_rate": 0.5, "eval_curve": curve}],
+              "curriculum": {"mode": "disagreement", "picks": []}}
+    target = target_figures(result, "metaworld/door-open")
+    assert (target["eval_return"], target["success_rate"], target["eval_curve"]) == (2.0, 0.5, curve)
+    single = {"eval_return": 3.0, "success_rate": 0.25}
+    assert target_figures(single, None) is single  # dreamer_scratch: its own result
+    with pytest.raises(ValueError, match=r"'metaworld/coffee-push' is not among the result's tasks: metaworld/door"):
+        target_figures(result, "metaworld/coffee-push")
+
+
+def test_sequence_table_reports_the_target_beside_the_papers_figure(tmp_path):
+    from pathlib import Path
+
+    from mist_torchrl.evaluation.grid import GridRun, write_grid_outputs
+
+    runs = []
+    for method, target, ret in (("mist_wm_prior", "metaworld/coffee-push", 0.8), ("dreamer_scratch", None, 0.2)):
+        for seed, bump in ((0, 0.0), (1, 0.1)):
+            folder = tmp_path / method / f"seed{seed}"
+            folder.mkdir(parents=True)
+            figures = {"eval_return": 10 * (ret + bump), "success_rate": ret + bump,
+                       "eval_curve": {"frames": [100], "eval_return": [ret + bump]}}
+            result = figures if target is None else {"tasks": [{"name": "metaworld/door-unlock", "eval_return": -1.0,
+                                                               "success_rate": 0.0}, {"name": target, **figures}]}
+            (folder / "result.json").write_text(json.dumps(result))
+            runs.append(GridRun("unseen", "coffee-push", method, seed, "mist_dreamer", Path("x.py"), "world_model",
+                                [], folder, 100, setting="unseen", target=target, status="done"))
+    paths = write_grid_outputs(tmp_path / "out", runs, algos={}, labels={"mist_wm_prior": "P", "dreamer_scratch": "S"},
+                               main_columns=(), ablation_columns=(), title="# t", intro="i",
+                               sequence_columns=("mist_wm_prior", "dreamer_scratch"),
+                               paper_figures={("unseen/coffee-push", "success_rate"): "0.89 ± 0.05"})
+    tables = paths["tables"].read_text()
+    assert "| unseen/coffee-push | 0.85 ± 0.05 | 0.25 ± 0.05 | 0.89 ± 0.05 |" in tables  # success rate
+    assert "| unseen/coffee-push | 8.5 ± 0.5 | 2.5 ± 0.5 |" in tables  # eval return: no paper column
+    with open(paths["csv"]) as f:
+        assert sorted(float(r["success_rate"]) for r in csv.DictReader(f)) == pytest.approx([0.2, 0.3, 0.8, 0.9])
+    assert (tmp_path / "out" / "curves" / "sequence_unseen_coffee-push.png").stat().st_size > 0
+
+
+@pytest.mark.metaworld
+@pytest.mark.robosuite
+@pytest.mark.kitchen
+def test_paper_budget_dry_run_lists_the_sequence_settings(tmp_path):
+    proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", "suites=[]", timeout=300, forked=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    # 5 settings, 6 targets, 4 methods, 5 seeds
+    assert f"paper_tables budget=paper: 0 runs in {tmp_path} and {6 * 4 * 5} runs of sequence settings" in proc.stdout
+    rows = {tuple(line.split()[:3]): line.split()[-2] for line in proc.stdout.splitlines()[2:-2]}
+    assert rows[("metaworld_compositional", "door-open", "mist_wm_prior")] == f"{4 * 5_000_000 + 230_000:,}"
+    assert rows[("metaworld_compositional", "drawer-close", "dreamer_scratch")] == "230,000"
+    assert rows[("robosuite_stack", "stack", "wo_curriculum")] == f"{2 * 5_000_000 + 1_000_000:,}"
+    assert {k[0] for k in rows} == {"robosuite_stack", "kitchen_mt1", "kitchen_mt2", "metaworld_compositional",
+                                    "metaworld_unseen"}
+    sources = "metaworld/door-unlock,metaworld/drawer-open,metaworld/faucet-close,metaworld/handle-pull"
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import paper_tables
+
+    cfg = paper_tables.load_config([f"out={tmp_path}", "budget=paper", "suites=[]", "sequences=[metaworld_unseen]"])
+    argv = {r.method: r.argv for r in paper_tables.build_grid(cfg) if r.seed == 0}
+    prior = argv["mist_wm_prior"]
+    assert f"sequence.tasks=[{sources},metaworld/coffee-push]" in prior
+    assert {"sequence.prior=true", "sequence.targets=1", "sequence.curriculum=disagreement", "mist.enabled=true",
+            "collector.total_frames=5000000", "sequence.target_frames=230000"} <= set(prior)
+    assert {"sequence.curriculum=fixed", "mist.enabled=false", "sequence.grow=0"} <= set(argv["dreamer_finetune"])
+    assert "sequence.curriculum=random" in argv["wo_curriculum"]
+    assert argv["wo_curriculum"].index("sequence.curriculum=random") > argv["wo_curriculum"].index(
+        "sequence.curriculum=disagreement")  # the method's curriculum wins
+    scratch = argv["dreamer_scratch"]
+    assert {"env=metaworld", "env.task=coffee-push", "mist.enabled=false", "collector.total_frames=230000"} <= \
+        set(scratch) and not any(a.startswith("sequence.tasks") for a in scratch)
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("override, message", [
+    ("budget.sequences.move.targets=[metaworld/no-such-task]",
+     r"budget.sequences.move.targets='metaworld/no-such-task'.*unknown metaworld task 'no-such-task'"),
+    ("budget.sequences.move.sources=[nosuite/lift]", r"budget.sequences.move.sources: .*'nosuite/lift' is not a task"),
+    ("budget.sequences.move.curriculum=greedy", r"budget.sequences.move.curriculum='greedy'.*fixed, random"),
+    ("sequences=[nope]", r"sequences='nope'.*the budget's sequence settings: move"),
+])
+def test_a_bad_sequence_setting_is_named_before_any_run(tmp_path, override, message):
+    proc = run(tmp_path, f"out={tmp_path}", override, timeout=120, forked=True)
+    assert refused(proc, message), proc.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_ci_sequence_setting_runs_reports_the_target_and_is_reused(tmp_path):
+    """budget=ci's sequence setting "move" at its debug sizes with two of its methods (the prior run and the scratch
+    baseline), 200 env steps a task: the target's figures reach runs.csv and tables.md, the curve is drawn; the same
+    command again reuses both runs."""
+    out = tmp_path / "grid"
+    args = [f"out={out}", "suites=[]", "budget.methods=[mist_wm_prior,dreamer_scratch]", "progress=false",
+            "budget.sequences.move.frames=200", "budget.sequences.move.target_frames=200",
+            "budget.sequences.move.world_model=['preset=debug','eval.every=200','eval.probe_episodes=0',"
+            "'sequence.grow=4','collector.init_random_frames=100','collector.frames_per_batch=100']"]
+    proc = run(tmp_path, *args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(out / "runs.csv") as f:
+        rows = {r["method"]: r for r in csv.DictReader(f)}
+    assert set(rows) == {"mist_wm_prior", "dreamer_scratch"} and all(r["status"] == "ran" for r in rows.values())
+    result = json.loads((out / "runs/sequences/move/seq_move_3/mist_wm_prior/seed0/result.json").read_text())
+    assert result["tasks"][-1]["name"] == "seq_move_3"  # the target entered last
+    assert float(rows["mist_wm_prior"]["eval_return"]) == pytest.approx(result["tasks"][-1]["eval_return"])
+    assert "| move/seq_move_3 |" in (out / "tables.md").read_text()
+    assert (out / "curves" / "sequence_move_seq_move_3.png").stat().st_size > 0
+    proc = run(tmp_path, *args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(out / "runs.csv") as f:
+        assert {r["status"] for r in csv.DictReader(f)} == {"done"}
