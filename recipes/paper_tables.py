@@ -54,7 +54,6 @@ from config_checks import CONFIG_DIR, ConfigError, check_overrides, need, positi
 from dreamer_config import validate_config
 from mist_ppo import PPO_CONFIG_DIR, validate_ppo_config
 from mist_sac import SAC_CONFIG_DIR, validate_sac_config
-
 from task_sequence import CURRICULA, parse_task
 
 from mist_torchrl.envs import SUITES, SpecError
@@ -275,7 +274,8 @@ def sequence_runs(cfg: DictConfig) -> list[GridRun]:
                 for seed in seeds:
                     folder = out / "runs" / "sequences" / name / task / method / f"seed{seed}"
                     argv = [*base, f"seed={seed}", "logger.progress=false", f"hydra.run.dir={folder}",
-                            f"eval.out={folder / 'result.json'}", f"checkpoint.every={math.ceil(min(per_task, last) / 4)}",
+                            f"eval.out={folder / 'result.json'}",
+                            f"checkpoint.every={math.ceil(min(per_task, last) / 4)}",
                             f"checkpoint.dir={folder / 'checkpoints'}", "checkpoint.keep=1"]
                     run = GridRun(name, task, method, seed, "mist_dreamer", RECIPES / "mist_dreamer.py", "world_model",
                                   argv, folder, frames, setting=name, target=None if scratch else target)

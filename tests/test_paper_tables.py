@@ -247,8 +247,8 @@ def test_ci_sequence_setting_runs_reports_the_target_and_is_reused(tmp_path):
     out = tmp_path / "grid"
     args = [f"out={out}", "suites=[]", "budget.methods=[mist_wm_prior,dreamer_scratch]", "progress=false",
             "budget.sequences.move.frames=200", "budget.sequences.move.target_frames=200",
-            "budget.sequences.move.world_model=['preset=debug','eval.every=200','eval.probe_episodes=0',"
-            "'sequence.grow=4','collector.init_random_frames=100','collector.frames_per_batch=100']"]
+            ("budget.sequences.move.world_model=['preset=debug','eval.every=200','eval.probe_episodes=0',"
+             "'sequence.grow=4','collector.init_random_frames=100','collector.frames_per_batch=100']")]
     proc = run(tmp_path, *args)
     assert proc.returncode == 0, proc.stderr[-3000:]
     with open(out / "runs.csv") as f:

@@ -101,13 +101,11 @@ def target_figures(result: dict, target: str | None) -> dict:
     ``ValueError`` names the target and the tasks the result holds when it is not there."""
     if target is None:
         return result
-    tasks = result.get("tasks")
-    if not isinstance(tasks, list):
-        raise ValueError(f"target {target!r}: the result holds no task sequence (no 'tasks' list)")
+    tasks = result.get("tasks") if isinstance(result.get("tasks"), list) else []
     found = [t for t in tasks if t.get("name") == target]
     if not found:
         raise ValueError(f"target {target!r} is not among the result's tasks: "
-                         f"{', '.join(str(t.get('name')) for t in tasks)}")
+                         f"{', '.join(str(t.get('name')) for t in tasks) or '(none: not a sequence result)'}")
     return found[-1]
 
 
@@ -203,8 +201,8 @@ def grid_summary(runs: Sequence[GridRun], *, title: str) -> list[str]:
     for r in runs:
         groups.setdefault((r.suite, r.task, r.method), []).append(r)
     wide = max([10, *(len(r.suite) for r in runs)])
-    lines = [title, f"{'suite':<{wide}} {'task':<16} {'method':<20} {'recipe':<13} {'seeds':<12} {'env steps':>12}  "
-                    "done"]
+    header = f"{'suite':<{wide}} {'task':<16} {'method':<20} {'recipe':<13} {'seeds':<12} {'env steps':>12}  done"
+    lines = [title, header]
     for (suite, task, method), rs in groups.items():
         seeds = ",".join(str(r.seed) for r in rs)
         done = sum(r.status == "done" for r in rs)
@@ -286,9 +284,9 @@ def _sequence_section(srun: list[GridRun], results: dict, *, columns: list[str],
     steps = "; ".join(sorted({f"{r.suite}/{r.task} {labels[r.method]}: {r.frames:,}" for r in srun}))
     n_seeds = len({r.seed for r in srun})
     lines = [f"## Sequence settings: the target task's figures ({n_seeds} seed{'s' * (n_seeds > 1)})", "",
-             "Each row is a setting's target task (skill / compositional / unseen-task generalization): the "
-             "sequence methods' figures are those of the target's entry in the result's `tasks`, the from-scratch "
-             f"baseline's its own run's. Env steps per run (every task of a sequence): {steps}.", ""]
+             ("Each row is a setting's target task (skill / compositional / unseen-task generalization): the "
+              "sequence methods' figures are those of the target's entry in the result's `tasks`, the from-scratch "
+              f"baseline's its own run's. Env steps per run (every task of a sequence): {steps}."), ""]
     for key, title, digits in MEASURES:
         cells: dict = {}
         for r in srun:
@@ -335,7 +333,8 @@ def write_grid_outputs(out: str | Path, runs: Sequence[GridRun], *, algos: dict[
 
     Returns ``{"tables": path, "csv": path, "plots": [paths]}``.
     """
-    missing = sorted({r.suite for r in runs if r.setting is None} - set(algos)) + sorted({r.method for r in runs} - set(labels))
+    missing = (sorted({r.suite for r in runs if r.setting is None} - set(algos))
+               + sorted({r.method for r in runs} - set(labels)))
     if missing:
         raise ValueError(f"algos / labels have no entry for: {', '.join(missing)}")
     out = Path(out)
