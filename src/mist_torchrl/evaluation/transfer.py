@@ -2,7 +2,8 @@
 
 A sequence's result (``mist_dreamer.py sequence.tasks=[...] eval.out=...``) holds ``tasks``: each task's result in
 training order, with its ``eval_curve`` (``frames``, ``eval_return``) counted from that task's start.
-:func:`transfer_summary` reads two such results, one with ``sequence.prior=true`` and one with ``false``.
+:func:`transfer_summary` reads two such results, one with ``sequence.prior=true`` and one with ``false``; from the
+command line: ``python -m mist_torchrl.evaluation.transfer prior.json scratch.json``.
 """
 
 from __future__ import annotations
@@ -93,3 +94,25 @@ def plot_sequence(path: Path, result: dict) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m mist_torchrl.evaluation.transfer PRIOR.json SCRATCH.json``: :func:`transfer_summary` as JSON."""
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(description="transfer of a task sequence's prior against from-scratch runs")
+    parser.add_argument("prior", help="result JSON of a sequence run with sequence.prior=true")
+    parser.add_argument("scratch", help="result JSON with sequence.prior=false (or any run holding the same tasks)")
+    args = parser.parse_args(argv)
+    results = []
+    for path in (args.prior, args.scratch):
+        with open(path) as f:
+            results.append(json.load(f))
+        if "tasks" not in results[-1]:
+            parser.error(f"{path} is not a sequence result (no 'tasks'): run with sequence.tasks=[...] eval.out=...")
+    print(json.dumps(transfer_summary(*results), indent=1))
+
+
+if __name__ == "__main__":
+    main()
