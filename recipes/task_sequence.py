@@ -23,7 +23,7 @@ from config_checks import CONFIG_DIR, ConfigError
 from omegaconf import DictConfig, OmegaConf
 
 from mist_torchrl.curriculum import CARRY, carry_agent, choose_task, score_candidates
-from mist_torchrl.envs import SUITES, SpecError, builtin_specs
+from mist_torchrl.envs import SUITES, MissingDependencyError, SpecError, builtin_specs, canonical_task, suite_tasks
 from mist_torchrl.evaluation import write_json
 from mist_torchrl.training import replay_keys, rng_state, set_rng_state
 
@@ -97,6 +97,15 @@ def check_sequence(cfg: DictConfig) -> None:
         if isinstance(s[key], bool) or not isinstance(s[key], int) or s[key] < (2 if key == "members" else 1):
             raise ConfigError(f"sequence.{key}={s[key]!r} is out of range: an integer >= "
                               f"{2 if key == 'members' else 1}")
+    for entry, (suite, task, _) in zip(tasks, parsed):
+        if suite != "factored":
+            try:
+                valid = suite_tasks(suite)
+            except MissingDependencyError as err:
+                raise ConfigError(f"sequence.tasks entry {str(entry)!r}: {err}") from None
+            if canonical_task(suite, task) not in valid:
+                raise ConfigError(f"sequence.tasks entry {str(entry)!r}: unknown {suite} task {task!r}; valid "
+                                  f"{suite} tasks: {', '.join(valid)}")
     factored = [(i, p) for i, p in enumerate(parsed) if p[0] == "factored"]
     if factored:
         from mist_torchrl.envs.spec import load_spec, sequence_specs

@@ -97,6 +97,7 @@ def test_transfer_summary_reads_steps_to_the_scratch_level_and_the_gap_at_equal_
     (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.grow=6"], r"sequence.grow=6 .* multiple of networks"),
     (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.curriculum=greedy"], r"sequence.curriculum='greedy'; valid"),
     (["sequence.tasks=[pair_reach,missing.yaml]"], r"'missing.yaml': no such spec file"),
+    (["sequence.tasks=[metaworld/door-unlock,metaworld/door-shut]"], r"'metaworld/door-shut': unknown metaworld task"),
 ])
 def test_a_bad_sequence_is_refused_before_compute(tmp_path, overrides, message):
     proc = run_recipe(tmp_path, *overrides, forked=True)
