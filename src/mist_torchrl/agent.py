@@ -57,9 +57,12 @@ def agent_spec(env, *, dreamer: dict, structure: dict | None = None, structure_l
         defaults = {k: p.default for k, p in inspect.signature(make_dreamer_v3).parameters.items()}
         size = {k: dreamer.get(k, defaults[k]) for k in ("num_categoricals", "num_classes", "rnn_hidden_dim",
                                                          "hidden_dim", "num_blocks")}
-        state_dim = size["num_categoricals"] * size["num_classes"]
+        # A denoised latent's structure covers what the actor reads: x (one part of the stock sizes), or [x, y].
+        read = (len((dreamer.get("denoised") or {}).get("actor_input", "x"))
+                if dreamer.get("latent", "stock") == "denoised" else 1)
+        state_dim = read * size["num_categoricals"] * size["num_classes"]
         use_task = bool((structure_loss or {}).get("use_task", False))
-        fixed = {"state_dim": state_dim, "belief_dim": size["rnn_hidden_dim"], "action_dim": action_dim,
+        fixed = {"state_dim": state_dim, "belief_dim": read * size["rnn_hidden_dim"], "action_dim": action_dim,
                  "hidden_dim": size["hidden_dim"],
                  "task_dim": int(env.observation_spec[keys.TASK].shape[-1]) if use_task else 0}
         if structure.get("gate") == "block":

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -373,9 +374,13 @@ class MistDreamerV3Loss(DreamerV3Loss):
     once and ``DreamerV3OptimizationStepper`` still does one backward over every ``loss_*``.
     """
 
-    def __init__(self, model_loss, actor_loss, value_loss, structure_loss: MistStructureLoss, **kwargs):
+    def __init__(self, model_loss, actor_loss, value_loss, structure_loss: MistStructureLoss, *,
+                 latent_view: Callable | None = None, **kwargs):
+        """``latent_view``: ``(state, belief) -> (state, belief)``, the part of the posterior the structure reads
+        (``latent="denoised"``: the parts the actor reads); ``None`` (the paper's path): all of it."""
         super().__init__(model_loss, actor_loss, value_loss, **kwargs)
         self.structure_loss = structure_loss
+        self.latent_view = latent_view
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -396,10 +401,13 @@ class MistDreamerV3Loss(DreamerV3Loss):
         """What the structure loss reads: the detached posterior ``context`` (``state``, ``belief``) with the
         sample's actions, rewards and (``use_task``) task descriptor."""
         keys_ = self.structure_loss.tensor_keys
+        state, belief = context.get(self.tensor_keys.state), context.get(self.tensor_keys.belief)
+        if self.latent_view is not None:
+            state, belief = self.latent_view(state, belief)
         inputs = TensorDict(
             {
-                keys_.state: context.get(self.tensor_keys.state),
-                keys_.belief: context.get(self.tensor_keys.belief),
+                keys_.state: state,
+                keys_.belief: belief,
                 keys_.action: sample.get(keys_.action),
                 keys_.reward: self.structure_loss._read(sample, keys_.reward, fallback=keys_.raw_reward),
             },

@@ -22,6 +22,7 @@ an episode: ``belief_0 = 0``, ``state_0 = q(belief_0, encode(observation_0))``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -255,6 +256,15 @@ class DreamerV3Parts:
     posterior_net: RSSMPosteriorV3 | None = None
     prior_net: RSSMPriorV3 | None = None  # (state, belief, action) -> (prior logits, prior state, next belief)
     spec: dict | None = None  # the agent spec it was built from (mist_torchrl.agent.make_agent)
+    latent_layout: object = None  # DenoisedLayout of latent="denoised" (world_model/denoised.py); None: stock
+    actor_parts: str | None = None  # latent="denoised": the parts the actor and value read ("x" or "xy")
+
+    def actor_view(self, state: torch.Tensor, belief: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The part of ``(state, belief)`` the actor, the value and the MIST structure read: all of it on the stock
+        latent, the ``actor_parts`` of a denoised one."""
+        if self.latent_layout is None:
+            return state, belief
+        return self.latent_layout.view(state, belief, self.actor_parts)
 
     @torch.no_grad()
     def posterior_probs(self, observation: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
@@ -331,11 +341,15 @@ def make_reward_continue_heads(
 
 def make_world_model(
     *, encoder: nn.Module, decoder: nn.Module, prior_net: RSSMPriorV3, posterior_net: RSSMPosteriorV3,
-    reward_net: nn.Module, reward_decoder: nn.Module, continuation_net: nn.Module, obs_key: str,
+    reward_net: nn.Module, reward_decoder: nn.Module | None, continuation_net: nn.Module, obs_key: str,
 ) -> TensorDictSequential:
     """The world model on a replay slice ``[B, T]``: :class:`FirstObservationPosterior`, the encoder on the
     ``next`` observations, TorchRL's ``RSSMRolloutV3`` (``reset_key=None``; see the module docstring), then
-    the decoder (``("next", "reco_" + obs_key)``), reward and continuation heads on the posterior."""
+    the decoder (``("next", "reco_" + obs_key)``), reward and continuation heads on the posterior.
+
+    ``reward_decoder=None`` (``latent="denoised"``): ``reward_net`` is an
+    :class:`~mist_torchrl.world_model.denoised.AdditiveReward`, writing the predicted reward ``r_x + r_y``
+    (``("next", "reward")``) and its parts (``("next", "reward_x")`` / ``("next", "reward_y")``), no logits."""
     nxt = lambda k: ("next", k)
     rollout = RSSMRolloutV3(
         TensorDictModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION],
@@ -345,13 +359,18 @@ def make_world_model(
         reset_key=None,  # slices never cross episodes; FirstObservationPosterior starts them
     )
     latent = [nxt(keys.STATE), nxt(keys.BELIEF)]
+    if reward_decoder is None:
+        reward_heads = [KeyedModule(reward_net, in_keys=latent,
+                                    out_keys=[nxt(keys.REWARD), nxt("reward_x"), nxt("reward_y")])]
+    else:
+        reward_heads = [KeyedModule(reward_net, in_keys=latent, out_keys=[nxt("reward_logits")]),
+                        KeyedModule(reward_decoder, in_keys=[nxt("reward_logits")], out_keys=[nxt(keys.REWARD)])]
     return TensorDictSequential(
         FirstObservationPosterior(encoder, posterior_net, obs_key=obs_key),
         KeyedModule(encoder, in_keys=[nxt(obs_key)], out_keys=[nxt(keys.ENCODED)]),
         rollout,
         KeyedModule(decoder, in_keys=latent, out_keys=[nxt("reco_" + obs_key)]),
-        KeyedModule(reward_net, in_keys=latent, out_keys=[nxt("reward_logits")]),
-        KeyedModule(reward_decoder, in_keys=[nxt("reward_logits")], out_keys=[nxt(keys.REWARD)]),
+        *reward_heads,
         KeyedModule(continuation_net, in_keys=latent, out_keys=[nxt("continue_pred")]),
     )
 
@@ -359,7 +378,7 @@ def make_world_model(
 def make_actor_value(
     *, state_dim: int, belief_dim: int, action_low: torch.Tensor, action_high: torch.Tensor, structure=None,
     num_value_bins: int, mlp_layers: int, hidden_dim: int, norm_eps: float, policy_min_std: float,
-    policy_max_std: float,
+    policy_max_std: float, view: TensorDictModuleBase | None = None, latent_dims: tuple[int, int] | None = None,
 ) -> tuple[ProbabilisticTensorDictSequential, ProbabilisticTensorDictSequential, TensorDictSequential]:
     """``(actor, acting_actor, value)`` on ``(state, belief)``; the actor network is created before the value's.
 
@@ -370,8 +389,16 @@ def make_actor_value(
     weight syncs of the policy carry it, and the value reads it by reference (its slow target copy must not
     hold a mask of its own). Lazy shapes are materialised with one call of each on zeros (the actor draws
     one action there).
+
+    ``view`` (``latent="denoised"``): a :class:`~mist_torchrl.world_model.denoised.LatentView` put first in both,
+    so that they (and the mask) read only its part of the latent; ``state_dim`` / ``belief_dim`` are then that
+    part's sizes and ``latent_dims`` the whole latent's ``(state_dim, belief_dim)``.
     """
     action_dim = int(action_low.shape[-1])
+    if (view is None) != (latent_dims is None):
+        raise ValueError("make_actor_value: view and latent_dims go together (a denoised latent's part view)")
+    view_prefix = [] if view is None else [view]
+    view_keys = {} if view is None else dict(state_key=view.out_keys[0], belief_key=view.out_keys[1])
     if structure is not None:
         from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE
         from mist_torchrl.structure.networks import masked_features_module
@@ -382,8 +409,10 @@ def make_actor_value(
                 f"{structure.action_dim}) do not match the model ({state_dim}, {belief_dim}, {action_dim})"
             )
         head_keys = [MASKED_STATE, MASKED_BELIEF]
-        actor_prefix = [masked_features_module(structure, register=True)]
-        value_prefix = [masked_features_module(structure, register=False)]
+        actor_prefix = [*view_prefix, masked_features_module(structure, register=True, **view_keys)]
+        value_prefix = [*view_prefix, masked_features_module(structure, register=False, **view_keys)]
+    elif view is not None:
+        head_keys, actor_prefix, value_prefix = list(view.out_keys), [view], [view]
     else:
         head_keys, actor_prefix, value_prefix = [keys.STATE, keys.BELIEF], [], []
     feat_dim = state_dim + belief_dim
@@ -416,7 +445,8 @@ def make_actor_value(
         KeyedModule(SymExpTwoHot(num_value_bins), in_keys=["state_value_logits"], out_keys=["state_value"]),
     )
     with torch.no_grad():  # materialise lazy shapes once
-        probe = TensorDict({keys.STATE: torch.zeros(1, state_dim), keys.BELIEF: torch.zeros(1, belief_dim)}, [1])
+        full_state, full_belief = latent_dims or (state_dim, belief_dim)
+        probe = TensorDict({keys.STATE: torch.zeros(1, full_state), keys.BELIEF: torch.zeros(1, full_belief)}, [1])
         actor(probe.clone())
         value(probe.clone())
     return actor, acting_actor, value
@@ -425,16 +455,20 @@ def make_actor_value(
 def make_imagination_env(
     *, prior_net: RSSMPriorV3, reward_net: nn.Module, reward_decoder: nn.Module, state_dim: int, belief_dim: int,
     action_low: torch.Tensor, action_high: torch.Tensor, device: torch.device | str = "cpu",
+    reward_model: TensorDictModuleBase | None = None,
 ) -> ImaginationEnv:
     """The imagination env: the prior's transition and the world model's own reward head, in TorchRL's
     ``WorldModelWrapper`` (:class:`ImaginationEnv`, a ``DreamerEnv``), with its ``state`` / ``belief``,
-    action and reward specs."""
-    imagination = WorldModelWrapper(
-        KeyedModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", keys.STATE, keys.BELIEF]),
-        TensorDictSequential(
+    action and reward specs. ``reward_model`` (``latent="denoised"``: ``r_x`` alone) replaces the reward head
+    ``reward_decoder(reward_net(state, belief))``."""
+    if reward_model is None:
+        reward_model = TensorDictSequential(
             KeyedModule(reward_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["reward_logits"]),
             KeyedModule(reward_decoder, in_keys=["reward_logits"], out_keys=[keys.REWARD]),
-        ),
+        )
+    imagination = WorldModelWrapper(
+        KeyedModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", keys.STATE, keys.BELIEF]),
+        reward_model,
     )
     env = ImaginationEnv(imagination, prior_shape=torch.Size([state_dim]), belief_shape=torch.Size([belief_dim]),
                          device=device)
@@ -452,17 +486,27 @@ def make_losses(
     dynamic_loss_weight: float, representation_loss_weight: float, continuation_horizon: float,
     imagination_horizon: int, entropy_bonus: float, use_reinforce: bool, gamma: float, lmbda: float,
     replay_value_loss_weight: float, slow_critic_tau: float, device: torch.device | str = "cpu",
+    denoised: dict | None = None,
 ) -> tuple[DreamerV3Loss, SoftUpdate]:
     """``(loss, target_updater)``: TorchRL's ``DreamerV3ModelLoss`` / ``DreamerV3ActorLoss`` (TD(lambda) returns)
     / ``DreamerV3ValueLoss`` under one ``DreamerV3Loss`` (a :class:`~mist_torchrl.structure.MistDreamerV3Loss`
     with the structure terms when ``structure_loss`` is given), on ``device``, and the slow critic's
-    ``SoftUpdate``. The continuation model of imagination is ``sigmoid(continuation_net)``."""
-    model_loss = DreamerV3ModelLoss(
-        world_model, num_reward_bins=num_reward_bins, free_bits=free_bits, kl_mode="separate",
-        lambda_dynamic=dynamic_loss_weight, lambda_representation=representation_loss_weight, unimix=unimix,
-        lambda_continue=1.0, continue_target_scale=1.0 - 1.0 / continuation_horizon, reco_symlog=not pixels,
-        detach_output=replay_value_loss_weight == 0,
-    )
+    ``SoftUpdate``. The continuation model of imagination is ``sigmoid(continuation_net)``.
+
+    ``denoised`` (``latent="denoised"``): ``{"layout", "beta", "free_nats", "actor_parts"}``: the model loss is a
+    :class:`~mist_torchrl.world_model.denoised.PartedDreamerV3ModelLoss` (KL priced by part, the additive reward
+    fitted by symlog squared error), and the structure reads the ``actor_parts`` of the posterior."""
+    common = dict(num_reward_bins=num_reward_bins, kl_mode="separate", lambda_dynamic=dynamic_loss_weight,
+                  lambda_representation=representation_loss_weight, unimix=unimix, lambda_continue=1.0,
+                  continue_target_scale=1.0 - 1.0 / continuation_horizon, reco_symlog=not pixels,
+                  detach_output=replay_value_loss_weight == 0)
+    if denoised is None:
+        model_loss = DreamerV3ModelLoss(world_model, free_bits=free_bits, **common)
+    else:
+        from mist_torchrl.world_model.denoised import PartedDreamerV3ModelLoss
+
+        model_loss = PartedDreamerV3ModelLoss(world_model, layout=denoised["layout"], beta=denoised["beta"],
+                                              free_nats=denoised["free_nats"], reward_two_hot=False, **common)
     model_loss.set_keys(pixels=obs_key, reco_pixels="reco_" + obs_key)
     continuation = TensorDictSequential(
         KeyedModule(continuation_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["continue_logits"]),
@@ -482,7 +526,8 @@ def make_losses(
     else:
         from mist_torchrl.structure.loss import MistDreamerV3Loss
 
-        loss = MistDreamerV3Loss(model_loss, actor_loss, value_loss, structure_loss, **loss_kwargs)
+        view = None if denoised is None else functools.partial(denoised["layout"].view, parts=denoised["actor_parts"])
+        loss = MistDreamerV3Loss(model_loss, actor_loss, value_loss, structure_loss, latent_view=view, **loss_kwargs)
     loss = loss.to(device)
     return loss, SoftUpdate(value_loss, tau=slow_critic_tau)
 
@@ -497,7 +542,7 @@ def make_dreamer_v3(
     free_bits: float = 1.0, dynamic_loss_weight: float = 1.0, representation_loss_weight: float = 0.1,
     continuation_horizon: float = 333.0, entropy_bonus: float = 3e-4, use_reinforce: bool = False,
     replay_value_loss_weight: float = 0.3, slow_critic_tau: float = 0.02, independent_blocks: bool = False,
-    structure_loss=None, device: torch.device | str = "cpu",
+    structure_loss=None, latent: str = "stock", denoised: dict | None = None, device: torch.device | str = "cpu",
 ) -> DreamerV3Parts:
     """Build a DreamerV3 agent from TorchRL modules and losses.
 
@@ -517,6 +562,12 @@ def make_dreamer_v3(
         independent_blocks: factorise the RSSM into ``num_blocks`` independent blocks
             (:func:`~mist_torchrl.world_model.blocks.make_independent_blocks`), so that
             latent coordinates can align with independent factors of the world.
+        latent: ``"stock"`` (default, the paper's path): one RSSM. ``"denoised"``: three latent parts
+            ``x`` / ``y`` / ``z`` with their own RSSMs, the KL priced by part, an additive reward
+            ``r_x + r_y`` (``r_x`` alone in imagination) and the actor and value on ``x`` (or ``[x, y]``);
+            see :mod:`mist_torchrl.world_model.denoised`. Vector observations only.
+        denoised: the denoised latent's options (``beta``, ``free_nats``, ``actor_input``;
+            :func:`~mist_torchrl.world_model.denoised.denoised_options`); only with ``latent="denoised"``.
         The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
         names); ``mlp_layers`` is the depth of every MLP head.
 
@@ -534,30 +585,53 @@ def make_dreamer_v3(
     """
     action_dim = int(action_spec.shape[-1])
     low, high = (bound.reshape(-1, action_dim)[0].to(device) for bound in (action_spec.space.low, action_spec.space.high))
-    state_dim = num_categoricals * num_classes
-    feat_dim = state_dim + rnn_hidden_dim
+    layout, options = _denoised_setup(latent=latent, denoised=denoised, obs_shape=obs_shape, free_bits=free_bits,
+                                      independent_blocks=independent_blocks, num_categoricals=num_categoricals,
+                                      num_classes=num_classes, rnn_hidden_dim=rnn_hidden_dim)
+    state_dim = num_categoricals * num_classes if layout is None else layout.state_dim
+    belief_dim = rnn_hidden_dim if layout is None else layout.belief_dim
+    feat_dim = state_dim + belief_dim
     sizes = dict(hidden_dim=hidden_dim, norm_eps=norm_eps)
     encoder, decoder = make_observation_codec(obs_shape=obs_shape, feat_dim=feat_dim, obs_embed_dim=obs_embed_dim,
                                               mlp_layers=mlp_layers, cnn_depth=cnn_depth, cnn_mults=cnn_mults, **sizes)
-    prior_net, posterior_net = make_rssm(
-        action_dim=action_dim, rnn_hidden_dim=rnn_hidden_dim, num_categoricals=num_categoricals,
-        num_classes=num_classes, obs_embed_dim=obs_embed_dim, unimix=unimix, recurrent_model=recurrent_model,
-        num_blocks=num_blocks, independent_blocks=independent_blocks, **sizes)
-    reward_net, reward_decoder, continuation_net = make_reward_continue_heads(
-        feat_dim=feat_dim, num_reward_bins=num_reward_bins, **sizes)
+    if layout is None:
+        prior_net, posterior_net = make_rssm(
+            action_dim=action_dim, rnn_hidden_dim=rnn_hidden_dim, num_categoricals=num_categoricals,
+            num_classes=num_classes, obs_embed_dim=obs_embed_dim, unimix=unimix, recurrent_model=recurrent_model,
+            num_blocks=num_blocks, independent_blocks=independent_blocks, **sizes)
+        reward_net, reward_decoder, continuation_net = make_reward_continue_heads(
+            feat_dim=feat_dim, num_reward_bins=num_reward_bins, **sizes)
+    else:
+        from mist_torchrl.world_model.denoised import make_denoised_rssm
+
+        prior_net, posterior_net, reward_net, continuation_net = make_denoised_rssm(
+            layout=layout, action_dim=action_dim, obs_embed_dim=obs_embed_dim, unimix=unimix,
+            recurrent_model=recurrent_model, num_blocks=num_blocks, **sizes)
+        reward_decoder = None
     world_model = make_world_model(encoder=encoder, decoder=decoder, prior_net=prior_net, posterior_net=posterior_net,
                                    reward_net=reward_net, reward_decoder=reward_decoder,
                                    continuation_net=continuation_net, obs_key=obs_key)
     structure = structure_loss.structure if structure_loss is not None else None
+    view = dict(state_dim=state_dim, belief_dim=belief_dim)
+    imagination_reward, loss_denoised = None, None
+    if layout is not None:
+        from mist_torchrl.world_model.denoised import LatentView, PartReward
+
+        parts_read = options["actor_input"]
+        view = dict(state_dim=len(parts_read) * layout.part_state_dim, belief_dim=len(parts_read) * rnn_hidden_dim,
+                    view=LatentView(layout, parts=parts_read), latent_dims=(state_dim, belief_dim))
+        imagination_reward = KeyedModule(PartReward(reward_net, part="x"), in_keys=[keys.STATE, keys.BELIEF],
+                                         out_keys=[keys.REWARD])
+        loss_denoised = dict(layout=layout, beta=options["beta"], free_nats=options["free_nats"],
+                             actor_parts=parts_read)
     actor, acting_actor, value = make_actor_value(
-        state_dim=state_dim, belief_dim=rnn_hidden_dim, action_low=low, action_high=high, structure=structure,
-        num_value_bins=num_value_bins, mlp_layers=mlp_layers, policy_min_std=policy_min_std,
-        policy_max_std=policy_max_std, **sizes)
+        action_low=low, action_high=high, structure=structure, num_value_bins=num_value_bins, mlp_layers=mlp_layers,
+        policy_min_std=policy_min_std, policy_max_std=policy_max_std, **view, **sizes)
     policy = DreamerCollectionPolicy(encoder=encoder, posterior=posterior_net, actor=acting_actor, prior=prior_net,
                                      obs_key=obs_key)
     imagination_env = make_imagination_env(prior_net=prior_net, reward_net=reward_net, reward_decoder=reward_decoder,
-                                           state_dim=state_dim, belief_dim=rnn_hidden_dim, action_low=low,
-                                           action_high=high, device=device)
+                                           state_dim=state_dim, belief_dim=belief_dim, action_low=low,
+                                           action_high=high, device=device, reward_model=imagination_reward)
     loss, target_updater = make_losses(
         world_model=world_model, actor=actor, value=value, imagination_env=imagination_env,
         continuation_net=continuation_net, obs_key=obs_key, pixels=len(obs_shape) == 3, structure_loss=structure_loss,
@@ -565,11 +639,36 @@ def make_dreamer_v3(
         dynamic_loss_weight=dynamic_loss_weight, representation_loss_weight=representation_loss_weight,
         continuation_horizon=continuation_horizon, imagination_horizon=imagination_horizon,
         entropy_bonus=entropy_bonus, use_reinforce=use_reinforce, gamma=gamma, lmbda=lmbda,
-        replay_value_loss_weight=replay_value_loss_weight, slow_critic_tau=slow_critic_tau, device=device)
+        replay_value_loss_weight=replay_value_loss_weight, slow_critic_tau=slow_critic_tau, device=device,
+        denoised=loss_denoised)
     return DreamerV3Parts(
         world_model=world_model, policy=policy.to(device), actor=actor, value=value, imagination_env=imagination_env,
-        loss=loss, target_updater=target_updater, state_dim=state_dim, belief_dim=rnn_hidden_dim, obs_key=obs_key,
+        loss=loss, target_updater=target_updater, state_dim=state_dim, belief_dim=belief_dim, obs_key=obs_key,
         structure=structure, encoder=encoder, posterior_net=posterior_net, prior_net=prior_net,
         latent_blocks=(latent_blocks(state_dim=state_dim, belief_dim=rnn_hidden_dim, num_blocks=num_blocks)
                        if independent_blocks else None),
+        latent_layout=layout, actor_parts=None if layout is None else options["actor_input"],
     )
+
+
+def _denoised_setup(*, latent: str, denoised: dict | None, obs_shape: tuple[int, ...], free_bits: float,
+                    independent_blocks: bool, num_categoricals: int, num_classes: int, rnn_hidden_dim: int):
+    """``(layout, options)`` of ``latent="denoised"`` (``(None, None)`` for ``"stock"``), every unsupported
+    combination refused before anything is built."""
+    from mist_torchrl.world_model.denoised import DenoisedLayout, check_latent, denoised_options
+
+    check_latent(latent)
+    if latent == "stock":
+        if denoised:
+            raise ValueError(f"denoised options {sorted(denoised)} were given with latent='stock'; they apply to "
+                             "latent='denoised' only")
+        return None, None
+    if len(obs_shape) == 3:
+        raise ValueError(f"latent='denoised' supports vector observations only; got pixels of shape "
+                         f"{tuple(obs_shape)} (use latent='stock', or a vector observation)")
+    if independent_blocks:
+        raise ValueError("latent='denoised' does not support independent_blocks=True (each part has its own "
+                         "block GRU already); use independent_blocks=False, or latent='stock'")
+    options = denoised_options(denoised, free_bits=free_bits)
+    return DenoisedLayout(num_categoricals=num_categoricals, num_classes=num_classes,
+                          rnn_hidden_dim=rnn_hidden_dim), options
