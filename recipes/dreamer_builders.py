@@ -71,6 +71,9 @@ def agent_spec(cfg: DictConfig, env) -> dict:
                                        "policy_min_std", "policy_max_std")}
     dreamer.update({key: lo[key] for key in ("imagination_horizon", "gamma", "lmbda", "free_bits", "entropy_bonus",
                                              "replay_value_loss_weight", "slow_critic_tau")})
+    latent = m.get("latent", "stock")
+    if latent != "stock":  # the stock spec stays as it was (checkpoints, figures)
+        dreamer.update(latent=latent, denoised=OmegaConf.to_container(m.denoised) if m.get("denoised") else {})
     if not m.enabled:
         return make_agent_spec(env, dreamer=dreamer)
     structure = dict(cover=m.cover, use_mask=m.mask, mine_hidden=m.mine_hidden, gate=m.gate,
@@ -181,6 +184,7 @@ def dreamer_result(cfg: DictConfig, record: RunRecord, *, info, parts, report: d
         "instruction": info.instruction or None,
         "kept_factors": report.get("kept_factors"), "mask_f1": report.get("mask_f1"),
         "factor_r2_masked": report.get("factor_r2_masked"), "factor_r2_full": report.get("factor_r2_full"),
+        "factor_r2_parts": report.get("factor_r2_parts"),
         "mask_active_dims": report.get("mask_active_dims"),
         "reward_statistic": (list(statistic_names(info.reward_statistic)) if info.reward_statistic is not None
                              else None),

@@ -25,6 +25,13 @@ mist:
   schedule_end: 1.0     # fraction of training at which they reach their final values (paper: 1.0)
   lr: 1.0e-3            # mask, masked reward head, MINE
   mine_hidden: 128
+  latent: stock         # stock: the paper's path (one RSSM, one KL); denoised: three latent parts x / y / z with their
+                        # own RSSMs, KL priced by part, reward r_x(x) + r_y(y), actor / value (and the mask) on x
+                        # (after Denoised MDP; departs from the paper's gradient flow; vector observations only)
+  denoised:             # latent=denoised only
+    beta: 0.25          # KL weight of y and z (x's is 1)
+    free_nats: null     # null: loss.free_bits for each part; a number for all, or {x: .., y: .., z: ..}
+    actor_input: x      # x | xy: the parts the actor and value read
 
 collector:
   total_frames: 40000   # env steps, summed over the parallel envs

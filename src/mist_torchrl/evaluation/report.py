@@ -64,7 +64,10 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         more than half the samples), ``statistic_r2`` / ``statistic_r2_full`` (reward statistic coordinate ->
         R^2, from what the actor reads, on plain DreamerV3 too, and from the full latent; ``None`` where
         the suite's reward statistic is unknown, with ``statistic_note`` saying so) and ``r2_rows`` (latent
-        group -> factor -> R^2: full, masked, open / closed coordinates, z, h, blocks).
+        group -> factor -> R^2: full, masked, open / closed coordinates, z, h, blocks). ``factor_r2_parts``
+        (``latent="denoised"``): part name -> factor -> R^2 from that part's ``[z probabilities, h]``; ``None`` on
+        the stock latent. There the open / closed rows are over the coordinates the structure covers (the parts
+        the actor reads).
     """
     probe_env = make_probe_env(per_round)
     try:
@@ -95,11 +98,20 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         return probe_r2(features, factors, names=names, seed=seed, groups=episode)
 
     out = {"factor_r2_full": probe(full), "factor_r2_masked": None, "kept_factors": None, "mask_f1": None,
-           "mask_active_dims": None}
+           "mask_active_dims": None, "factor_r2_parts": None}
     rows = {"full latent": out["factor_r2_full"]}
+    layout = getattr(parts, "latent_layout", None)
+    if layout is not None:  # latent="denoised": each part probed from its own [z probabilities, h]
+        split, split_probs = layout.split(state, belief), layout.split_probs(probs)
+        out["factor_r2_parts"] = {part: probe(torch.cat([split_probs[part], split[part][1]], -1))
+                                  for part in layout.parts}
+        rows.update({f"part {part}": r2 for part, r2 in out["factor_r2_parts"].items()})
     if parts.structure is not None:
+        # The structure's coordinates: the whole latent, or the parts the actor reads of a denoised one.
+        view_state, view_belief = (parts.actor_view(state, belief) if layout is not None else (state, belief))
+        view_full = full if layout is None else torch.cat(parts.actor_view(probs, belief), -1)
         with torch.no_grad():
-            _, gate = parts.structure.masked(state.to(device), belief.to(device))
+            _, gate = parts.structure.masked(view_state.to(device), view_belief.to(device))
         gate = gate.cpu()
         open_dims = gate.float().mean(0) > 0.5
         masked = probe(actor)
@@ -107,8 +119,8 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         out.update(factor_r2_masked=masked, kept_factors=kept, mask_active_dims=int(open_dims.sum()),
                    mask_f1=f1_score(kept, info.mist_factors) if info.mist_factors is not None else None)
         rows["masked latent"] = masked
-        rows["open coordinates"] = probe(full[:, open_dims])
-        rows["closed coordinates"] = probe(full[:, ~open_dims])
+        rows["open coordinates"] = probe(view_full[:, open_dims])
+        rows["closed coordinates"] = probe(view_full[:, ~open_dims])
     rows["state (z)"] = probe(probs)
     rows["belief (h)"] = probe(belief)
     if parts.latent_blocks is not None:  # the paper's latent groups: one row per block

@@ -25,6 +25,8 @@ that reset and only those.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
@@ -85,6 +87,8 @@ class MistStateTransform(Transform):
         self.posterior: nn.Module = parts.posterior_net
         self.prior: nn.Module = parts.prior_net
         self.structure = parts.structure if features == "mist" else None
+        layout = getattr(parts, "latent_layout", None)
+        self.actor_view = None if layout is None else functools.partial(layout.view, parts=parts.actor_parts)
         self._device = torch.device(device) if device is not None else None
 
     @property
@@ -114,6 +118,8 @@ class MistStateTransform(Transform):
     def _features(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
         if self.structure is None:
             return torch.cat([state, belief], -1)
+        if self.actor_view is not None:  # latent="denoised": the mask covers the parts the actor reads
+            state, belief = self.actor_view(state, belief)
         return self.structure.masked(state, belief, frozen=True)[0]
 
     def _write(self, out: TensorDictBase, state: torch.Tensor, belief: torch.Tensor) -> TensorDictBase:
@@ -153,7 +159,8 @@ class MistStateTransform(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         batch = observation_spec.shape
         device = observation_spec.device
-        features = self.state_dim + self.belief_dim
+        features = (self.state_dim + self.belief_dim if self.structure is None
+                    else self.structure.state_dim + self.structure.belief_dim)
         observation_spec[self.state_key] = Unbounded((*batch, self.state_dim), device=device)
         observation_spec[self.belief_key] = Unbounded((*batch, self.belief_dim), device=device)
         observation_spec[self.out_key] = Unbounded((*batch, features), device=device)

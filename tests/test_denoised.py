@@ -1,0 +1,218 @@
+"""latent="denoised" (src/mist_torchrl/world_model/denoised.py): the parts' gradient flow, the additive reward and
+imagination's r_x, the actor's input, the per-part KL pricing, the refusals, and the stock path left as it was."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from agents import DEBUG_DREAMER, MIST_LOSS, MIST_STRUCTURE
+from tensordict import TensorDict
+
+from mist_torchrl import keys
+from mist_torchrl.agent import agent_spec, make_agent
+from mist_torchrl.envs import EnvFactory
+from mist_torchrl.world_model.denoised import PARTS, PartedDreamerV3ModelLoss, denoised_options
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = EnvFactory(suite="factored", task="default")(num_envs=2, seed=0)
+    yield env
+    env.close()
+
+
+def _agent(env, *, mist: bool = True, **denoised):
+    dreamer = {**DEBUG_DREAMER, "latent": "denoised", "denoised": denoised}
+    if not mist:
+        return make_agent(agent_spec(env, dreamer=dreamer))
+    return make_agent(agent_spec(env, dreamer=dreamer, structure=dict(MIST_STRUCTURE),
+                                 structure_loss={**MIST_LOSS, "total_steps": 100}))
+
+
+def _latent(parts, batch: int = 3, *, grad: bool = False):
+    state = torch.rand(batch, parts.state_dim, requires_grad=grad)
+    belief = torch.randn(batch, parts.belief_dim, requires_grad=grad)
+    return state, belief
+
+
+def _sample(parts, env, batch: int = 2, time: int = 6) -> TensorDict:
+    obs_dim = env.observation_spec[keys.OBSERVATION].shape[-1]
+    action_dim = env.action_spec.shape[-1]
+    flags = torch.zeros(batch, time, 1, dtype=torch.bool)
+    return TensorDict({
+        keys.OBSERVATION: torch.randn(batch, time, obs_dim), keys.ACTION: torch.rand(batch, time, action_dim) * 2 - 1,
+        keys.IS_INIT: flags.clone(), **parts.sample_template(batch, time),
+        "next": {keys.OBSERVATION: torch.randn(batch, time, obs_dim), keys.REWARD: torch.randn(batch, time, 1),
+                 "done": flags.clone(), "terminated": flags.clone()},
+    }, [batch, time])
+
+
+def _loc_scale(actor, state, belief) -> torch.Tensor:
+    """The actor's ``[loc, scale]``: its modules up to the action distribution."""
+    td = TensorDict({keys.STATE: state, keys.BELIEF: belief}, state.shape[:-1])
+    for module in list(actor.module)[:-1]:
+        td = module(td)
+    return torch.cat([td.get("loc"), td.get("scale")], -1)
+
+
+def test_prior_parts_read_only_their_inputs(env):
+    """x's prior output gets no gradient from y / z (states or beliefs); y's none from the action; z's reads all."""
+    parts = _agent(env)
+    layout, prior = parts.latent_layout, parts.prior_net
+    state, belief = _latent(parts, grad=True)
+    action = torch.rand(3, env.action_spec.shape[-1], requires_grad=True)
+    logits, _, next_belief = prior(state, belief, action)
+    c, h = layout.num_categoricals, layout.rnn_hidden_dim
+    s_dim = layout.part_state_dim
+    for i, part in enumerate(PARTS):
+        out = logits[:, i * c:(i + 1) * c].sum() + next_belief[:, i * h:(i + 1) * h].sum()
+        g_state, g_belief, g_action = torch.autograd.grad(out, [state, belief, action], retain_graph=True,
+                                                          allow_unused=True)
+        g_state = g_state.abs().reshape(3, len(PARTS), s_dim).sum((0, 2))
+        g_belief = g_belief.abs().reshape(3, len(PARTS), h).sum((0, 2))
+        reads = {"x": ("x",), "y": ("y",), "z": ("x", "y", "z")}[part]
+        for j, other in enumerate(PARTS):
+            assert (g_state[j] > 0) == (other in reads), (part, other, "state")
+            assert (g_belief[j] > 0) == (other in reads), (part, other, "belief")
+        action_read = g_action is not None and bool(g_action.abs().sum() > 0)
+        assert action_read == (part != "y"), part
+
+
+def test_posterior_parts_read_their_own_belief(env):
+    parts = _agent(env)
+    _, belief = _latent(parts, grad=True)
+    embedding = torch.randn(3, DEBUG_DREAMER["obs_embed_dim"])
+    logits, _ = parts.posterior_net(belief, embedding)
+    c, h = parts.latent_layout.num_categoricals, parts.latent_layout.rnn_hidden_dim
+    for i, _part in enumerate(PARTS):
+        (grad,) = torch.autograd.grad(logits[:, i * c:(i + 1) * c].sum(), belief, retain_graph=True)
+        read = grad.abs().reshape(3, len(PARTS), h).sum((0, 2)) > 0
+        assert read.tolist() == [j == i for j in range(len(PARTS))]
+
+
+def test_reward_is_additive_and_imagination_reads_x_alone(env):
+    parts = _agent(env)
+    layout = parts.latent_layout
+    with torch.no_grad():  # give the zero-initialised heads' output layers weights, so that they can differ
+        for head in parts.loss.model_loss.world_model.module[4].module.heads.values():
+            for p in head.parameters():
+                p.normal_()
+    reward = parts.loss.model_loss.world_model.module[4].module
+    state, belief = _latent(parts)
+    total, r_x, r_y = reward(state, belief)
+    torch.testing.assert_close(total, r_x + r_y)
+    assert not torch.allclose(r_x, r_y)
+    # Imagination's reward is r_x: changing y and z leaves it unchanged, changing x does not.
+    imagined = parts.imagination_env.world_model.module[1]
+    td = TensorDict({keys.STATE: state, keys.BELIEF: belief}, [3])
+    before = imagined(td.clone()).get(keys.REWARD)
+    torch.testing.assert_close(before, r_x)
+    split = layout.split(state, belief)
+    noisy = {p: (torch.rand_like(s), torch.randn_like(h)) if p != "x" else (s, h) for p, (s, h) in split.items()}
+    state_yz = torch.cat([noisy[p][0] for p in PARTS], -1)
+    belief_yz = torch.cat([noisy[p][1] for p in PARTS], -1)
+    after = imagined(TensorDict({keys.STATE: state_yz, keys.BELIEF: belief_yz}, [3])).get(keys.REWARD)
+    torch.testing.assert_close(after, before)
+    assert not torch.allclose(reward(state_yz, belief_yz)[2], r_y)  # r_y did read y
+    moved = imagined(TensorDict({keys.STATE: state, keys.BELIEF: belief + 1.0}, [3])).get(keys.REWARD)
+    assert not torch.allclose(moved, before)
+
+
+@pytest.mark.parametrize("mist", [True, False])
+def test_actor_reads_x_alone(env, mist):
+    """Perturbing y / z leaves the action distribution unchanged (with and without the MIST mask)."""
+    parts = _agent(env, mist=mist)
+    layout = parts.latent_layout
+    state, belief = _latent(parts)
+    actor = parts.actor
+
+    def loc_scale(s, b):
+        return _loc_scale(actor, s, b)
+
+    with torch.no_grad():
+        before = loc_scale(state, belief)
+        s_x, h_x = layout.split(state, belief)["x"]
+        x_state, x_belief = layout.part_state_dim, layout.rnn_hidden_dim
+        other_state = torch.cat([s_x, torch.rand(3, parts.state_dim - x_state)], -1)
+        other_belief = torch.cat([h_x, torch.randn(3, parts.belief_dim - x_belief)], -1)
+        torch.testing.assert_close(loc_scale(other_state, other_belief), before)
+        moved_belief = torch.cat([h_x + 1.0, belief[:, x_belief:]], -1)
+        assert not torch.allclose(loc_scale(state, moved_belief), before)
+    assert parts.value.in_keys == [keys.STATE, keys.BELIEF]
+
+
+def test_xy_actor_input_reads_y_too(env):
+    parts = _agent(env, actor_input="xy")
+    layout = parts.latent_layout
+    assert parts.structure.state_dim == 2 * layout.part_state_dim
+    state, belief = _latent(parts)
+    with torch.no_grad():
+        before = _loc_scale(parts.actor, state, belief)
+        moved = belief.clone()
+        moved[:, layout.rnn_hidden_dim:2 * layout.rnn_hidden_dim] += 1.0
+        assert not torch.allclose(_loc_scale(parts.actor, state, moved), before)
+        moved = belief.clone()
+        moved[:, 2 * layout.rnn_hidden_dim:] += 1.0  # z: still not read
+        torch.testing.assert_close(_loc_scale(parts.actor, state, moved), before)
+
+
+def test_kl_is_priced_by_part(env):
+    """loss_model_dynamic / representation are the weighted per-part terms: x at 1, y and z at beta."""
+    torch.manual_seed(0)
+    parts = _agent(env, beta=0.5, free_nats=0.0)
+    model_loss = parts.loss.model_loss
+    assert isinstance(model_loss, PartedDreamerV3ModelLoss)
+    losses, _ = model_loss(_sample(parts, env))
+    kl = {p: float(losses.get(f"kl_{p}")) for p in PARTS}
+    expected = kl["x"] + 0.5 * (kl["y"] + kl["z"])
+    assert float(losses.get("loss_model_representation")) == pytest.approx(
+        model_loss.lambda_representation * expected, rel=1e-5)
+    assert float(losses.get("loss_model_dynamic")) == pytest.approx(model_loss.lambda_dynamic * expected, rel=1e-5)
+
+
+def test_whole_loss_backpropagates(env):
+    parts = _agent(env)
+    out = parts.loss(_sample(parts, env))
+    total = sum(v for k, v in out.items() if isinstance(k, str) and k.startswith("loss_"))
+    total.backward()
+    grads = [p.grad for p in parts.prior_net.priors["z"].parameters()]
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+    assert parts.structure.state_dim == parts.latent_layout.part_state_dim
+
+
+def test_free_nats_options():
+    assert denoised_options(None, free_bits=1.0)["free_nats"] == {"x": 1.0, "y": 1.0, "z": 1.0}
+    assert denoised_options({"free_nats": 3}, free_bits=1.0)["free_nats"] == {"x": 3.0, "y": 3.0, "z": 3.0}
+    parts = denoised_options({"free_nats": {"x": 3, "y": 1, "z": 0.5}}, free_bits=1.0)["free_nats"]
+    assert parts == {"x": 3.0, "y": 1.0, "z": 0.5}
+
+
+@pytest.mark.parametrize(("dreamer", "match"), [
+    ({"latent": "denoisd"}, "latent='denoisd' is not a latent; valid values: stock, denoised"),
+    ({"latent": "stock", "denoised": {"beta": 0.5}}, "latent='denoised' only"),
+    ({"latent": "denoised", "denoised": {"betta": 0.5}}, r"unknown denoised latent options \['betta'\]"),
+    ({"latent": "denoised", "denoised": {"actor_input": "z"}}, "actor_input='z'; valid values: x, xy"),
+    ({"latent": "denoised", "denoised": {"beta": -1}}, "beta must be >= 0"),
+    ({"latent": "denoised", "denoised": {"free_nats": {"x": 1}}}, "one value per part"),
+    ({"latent": "denoised", "independent_blocks": True}, "does not support independent_blocks"),
+    ({"latent": "denoised", "obs_shape": [3, 64, 64], "obs_key": "pixels"}, "vector observations only"),
+])
+def test_refusals_name_the_bad_value(env, dreamer, match):
+    spec = agent_spec(env, dreamer={**DEBUG_DREAMER, **dreamer})
+    with pytest.raises(ValueError, match=match):
+        make_agent(spec)
+
+
+def test_stock_spec_and_agent_unchanged(env):
+    """The stock spec has no latent keys, and latent="stock" builds the very same weights as leaving it out."""
+    spec = agent_spec(env, dreamer=dict(DEBUG_DREAMER), structure=dict(MIST_STRUCTURE), structure_loss=dict(MIST_LOSS))
+    assert "latent" not in spec["dreamer"] and "denoised" not in spec["dreamer"]
+    torch.manual_seed(0)
+    plain = make_agent(spec)
+    torch.manual_seed(0)
+    named = make_agent({**spec, "dreamer": {**spec["dreamer"], "latent": "stock"}})
+    assert plain.latent_layout is None and plain.actor_view is not None
+    a, b = plain.loss.state_dict(), named.loss.state_dict()
+    assert list(a) == list(b)
+    for k in a:  # MINE's log_ema starts as nan
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, equal_nan=True)
