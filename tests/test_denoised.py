@@ -216,3 +216,36 @@ def test_stock_spec_and_agent_unchanged(env):
     assert list(a) == list(b)
     for k in a:  # MINE's log_ema starts as nan
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, equal_nan=True)
+
+
+def test_report_probes_each_part(env, monkeypatch):
+    """``factor_r2_parts``: each part probed from its own ``[z probabilities, h]``; the mask rows over x."""
+    from mist_torchrl.envs import make_env
+    from mist_torchrl.envs.make import add_recurrent_primer
+    from mist_torchrl.evaluation import report as report_module
+
+    parts = _agent(env)
+    layout = parts.latent_layout
+    calls = []
+
+    def fake_probe(features, targets, *, names, seed, groups):  # the call's index stands in for every R^2
+        calls.append(features.clone())
+        return {n: float(len(calls) - 1) for n in names}
+
+    monkeypatch.setattr(report_module, "probe_r2", fake_probe)
+
+    def make_probe_env(n):
+        return add_recurrent_primer(make_env("factored", spec="default", num_envs=n, seed=3),
+                                    state_dim=parts.state_dim, belief_dim=parts.belief_dim)
+
+    out = report_module.structure_report(parts, make_probe_env, episodes=2, per_round=2, steps=5)
+    assert list(out["factor_r2_parts"]) == list(PARTS)
+    full = calls[int(out["factor_r2_full"]["lamp"])]
+    s, h = layout.part_state_dim, layout.rnn_hidden_dim
+    for i, part in enumerate(PARTS):
+        features = calls[int(out["factor_r2_parts"][part]["lamp"])]
+        z_part, h_part = full[:, i * s:(i + 1) * s], full[:, layout.state_dim + i * h:layout.state_dim + (i + 1) * h]
+        expected = torch.cat([z_part, h_part],
+                             -1)
+        assert torch.equal(features, expected), part
+    assert out["mask_active_dims"] <= s + h
