@@ -85,6 +85,26 @@ def warmup_frames(cfg: DictConfig) -> int:
     return max(cfg.collector.init_random_frames, B * T, T * cfg.collector.num_envs)
 
 
+def validate_latent(cfg: DictConfig) -> None:
+    """``mist.latent`` and, with ``denoised``, ``mist.denoised.*``: the library's own checks, plus what the denoised
+    latent does not support (pixels, independent blocks), before any compute."""
+    from mist_torchrl.world_model.denoised import check_latent, denoised_options
+
+    latent = OmegaConf.select(cfg, "mist.latent", default="stock")
+    library_check(check_latent, "mist.", latent)
+    if latent != "denoised":
+        return
+    library_check(denoised_options, "mist.", OmegaConf.to_container(cfg.mist.denoised), free_bits=cfg.loss.free_bits)
+    pixels = bool(OmegaConf.select(cfg, "env.from_pixels", default=False)) or (
+        cfg.env.name == "factored" and cfg.env.task == "pixels")
+    if pixels:
+        raise ConfigError("mist.latent=denoised supports vector observations only; this env gives pixels "
+                          "(use mist.latent=stock, or a vector observation)")
+    if cfg.networks.independent_blocks is True:
+        raise ConfigError("mist.latent=denoised does not support networks.independent_blocks=true (each part has its "
+                          "own block GRU); valid: networks.independent_blocks=false, or mist.latent=stock")
+
+
 def validate_config(cfg: DictConfig) -> None:
     """Check every value ``mist_dreamer.py`` reads; raise :class:`ConfigError` on the first bad one."""
     validate_env(cfg)
@@ -101,6 +121,7 @@ def validate_config(cfg: DictConfig) -> None:
     library_check(check_choice, "mist.", "gate", cfg.mist.gate, GATES)
     if cfg.mist.gate == "block" and cfg.networks.independent_blocks is not True:
         raise ConfigError("mist.gate=block gates whole latent blocks; it needs networks.independent_blocks=true")
+    validate_latent(cfg)
     for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
         number(cfg, key, 0.0)
     positive_int(cfg, "mist.sufficiency_horizon")
