@@ -249,3 +249,18 @@ def test_report_probes_each_part(env, monkeypatch):
                              -1)
         assert torch.equal(features, expected), part
     assert out["mask_active_dims"] <= s + h
+
+
+@pytest.mark.parametrize(("override", "expected"), [
+    ("mist.latent=foo", "mist.latent='foo' is not a latent; valid values: stock, denoised"),
+    ("mist.latent=denoised env.task=pixels", "mist.latent=denoised supports vector observations only"),
+    ("mist.latent=denoised networks.independent_blocks=true", "does not support networks.independent_blocks=true"),
+])
+def test_recipe_refuses_before_compute(tmp_path, override, expected):
+    from test_recipe import run_recipe
+
+    proc = run_recipe(tmp_path, *override.split(), timeout=120, forked=True)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], proc.stderr
+    assert not (tmp_path / "run").exists()  # nothing ran
