@@ -37,9 +37,23 @@ from torchrl.objectives import DreamerV3ModelLoss, categorical_kl_terms
 
 from mist_torchrl import keys
 
-__all__ = ["ACTOR_INPUTS", "ACTOR_BELIEF", "ACTOR_STATE", "LATENTS", "PARTS", "AdditiveReward", "DenoisedLayout",
-           "DenoisedPosterior", "DenoisedPrior", "LatentView", "PartReward", "PartedDreamerV3ModelLoss",
-           "check_latent", "denoised_options", "make_denoised_rssm"]
+__all__ = [
+    "ACTOR_BELIEF",
+    "ACTOR_INPUTS",
+    "ACTOR_STATE",
+    "LATENTS",
+    "PARTS",
+    "AdditiveReward",
+    "DenoisedLayout",
+    "DenoisedPosterior",
+    "DenoisedPrior",
+    "LatentView",
+    "PartReward",
+    "PartedDreamerV3ModelLoss",
+    "check_latent",
+    "denoised_options",
+    "make_denoised_rssm",
+]
 
 #: The values of ``latent``: ``"stock"`` (the paper's path, one RSSM) and ``"denoised"`` (this module).
 LATENTS = ("stock", "denoised")

@@ -54,6 +54,14 @@ from torchrl.objectives.utils import SoftUpdate, ValueEstimators
 
 from mist_torchrl import keys
 from mist_torchrl.world_model.blocks import latent_blocks, make_independent_blocks
+from mist_torchrl.world_model.denoised import (
+    DenoisedLayout,
+    LatentView,
+    PartReward,
+    check_latent,
+    denoised_options,
+    make_denoised_rssm,
+)
 
 __all__ = ["DreamerActorNet", "DreamerCollectionPolicy", "DreamerV3Parts", "FirstObservationPosterior", "ImaginationEnv",
            "KeyedModule", "VectorDecoder", "VectorEncoder", "make_actor_value", "make_dreamer_v3", "make_imagination_env",
@@ -562,12 +570,9 @@ def make_dreamer_v3(
         independent_blocks: factorise the RSSM into ``num_blocks`` independent blocks
             (:func:`~mist_torchrl.world_model.blocks.make_independent_blocks`), so that
             latent coordinates can align with independent factors of the world.
-        latent: ``"stock"`` (default, the paper's path): one RSSM. ``"denoised"``: three latent parts
-            ``x`` / ``y`` / ``z`` with their own RSSMs, the KL priced by part, an additive reward
-            ``r_x + r_y`` (``r_x`` alone in imagination) and the actor and value on ``x`` (or ``[x, y]``);
-            see :mod:`mist_torchrl.world_model.denoised`. Vector observations only.
-        denoised: the denoised latent's options (``beta``, ``free_nats``, ``actor_input``;
-            :func:`~mist_torchrl.world_model.denoised.denoised_options`); only with ``latent="denoised"``.
+        latent: ``"stock"`` (default, the paper's path): one RSSM. ``"denoised"``: three latent parts with
+            their own RSSMs, the KL priced by part (:mod:`mist_torchrl.world_model.denoised`); vectors only.
+        denoised: its options (:func:`~mist_torchrl.world_model.denoised.denoised_options`).
         The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
         names); ``mlp_layers`` is the depth of every MLP head.
 
@@ -588,42 +593,28 @@ def make_dreamer_v3(
     layout, options = _denoised_setup(latent=latent, denoised=denoised, obs_shape=obs_shape, free_bits=free_bits,
                                       independent_blocks=independent_blocks, num_categoricals=num_categoricals,
                                       num_classes=num_classes, rnn_hidden_dim=rnn_hidden_dim)
-    state_dim = num_categoricals * num_classes if layout is None else layout.state_dim
-    belief_dim = rnn_hidden_dim if layout is None else layout.belief_dim
+    state_dim, belief_dim = ((num_categoricals * num_classes, rnn_hidden_dim) if layout is None
+                             else (layout.state_dim, layout.belief_dim))
     feat_dim = state_dim + belief_dim
     sizes = dict(hidden_dim=hidden_dim, norm_eps=norm_eps)
     encoder, decoder = make_observation_codec(obs_shape=obs_shape, feat_dim=feat_dim, obs_embed_dim=obs_embed_dim,
                                               mlp_layers=mlp_layers, cnn_depth=cnn_depth, cnn_mults=cnn_mults, **sizes)
+    rssm = dict(action_dim=action_dim, obs_embed_dim=obs_embed_dim, unimix=unimix, recurrent_model=recurrent_model,
+                num_blocks=num_blocks, **sizes)
     if layout is None:
-        prior_net, posterior_net = make_rssm(
-            action_dim=action_dim, rnn_hidden_dim=rnn_hidden_dim, num_categoricals=num_categoricals,
-            num_classes=num_classes, obs_embed_dim=obs_embed_dim, unimix=unimix, recurrent_model=recurrent_model,
-            num_blocks=num_blocks, independent_blocks=independent_blocks, **sizes)
+        prior_net, posterior_net = make_rssm(rnn_hidden_dim=rnn_hidden_dim, num_categoricals=num_categoricals,
+                                             num_classes=num_classes, independent_blocks=independent_blocks, **rssm)
         reward_net, reward_decoder, continuation_net = make_reward_continue_heads(
             feat_dim=feat_dim, num_reward_bins=num_reward_bins, **sizes)
     else:
-        from mist_torchrl.world_model.denoised import make_denoised_rssm
-
-        prior_net, posterior_net, reward_net, continuation_net = make_denoised_rssm(
-            layout=layout, action_dim=action_dim, obs_embed_dim=obs_embed_dim, unimix=unimix,
-            recurrent_model=recurrent_model, num_blocks=num_blocks, **sizes)
-        reward_decoder = None
+        (prior_net, posterior_net, reward_net, continuation_net), reward_decoder = make_denoised_rssm(
+            layout=layout, **rssm), None
     world_model = make_world_model(encoder=encoder, decoder=decoder, prior_net=prior_net, posterior_net=posterior_net,
                                    reward_net=reward_net, reward_decoder=reward_decoder,
                                    continuation_net=continuation_net, obs_key=obs_key)
     structure = structure_loss.structure if structure_loss is not None else None
-    view = dict(state_dim=state_dim, belief_dim=belief_dim)
-    imagination_reward, loss_denoised = None, None
-    if layout is not None:
-        from mist_torchrl.world_model.denoised import LatentView, PartReward
-
-        parts_read = options["actor_input"]
-        view = dict(state_dim=len(parts_read) * layout.part_state_dim, belief_dim=len(parts_read) * rnn_hidden_dim,
-                    view=LatentView(layout, parts=parts_read), latent_dims=(state_dim, belief_dim))
-        imagination_reward = KeyedModule(PartReward(reward_net, part="x"), in_keys=[keys.STATE, keys.BELIEF],
-                                         out_keys=[keys.REWARD])
-        loss_denoised = dict(layout=layout, beta=options["beta"], free_nats=options["free_nats"],
-                             actor_parts=parts_read)
+    view, imagination_reward, loss_denoised = _denoised_wiring(layout, options, reward_net, state_dim=state_dim,
+                                                               belief_dim=belief_dim)
     actor, acting_actor, value = make_actor_value(
         action_low=low, action_high=high, structure=structure, num_value_bins=num_value_bins, mlp_layers=mlp_layers,
         policy_min_std=policy_min_std, policy_max_std=policy_max_std, **view, **sizes)
@@ -651,12 +642,26 @@ def make_dreamer_v3(
     )
 
 
+def _denoised_wiring(layout, options: dict | None, reward_net: nn.Module, *, state_dim: int,
+                     belief_dim: int) -> tuple[dict, KeyedModule | None, dict | None]:
+    """What a denoised latent hands :func:`make_actor_value` (the part view and sizes), :func:`make_imagination_env`
+    (``r_x`` alone as the reward) and :func:`make_losses` (the per-part KL pricing); on the stock latent
+    (``layout=None``) the whole latent's sizes and ``None`` for the other two."""
+    if layout is None:
+        return dict(state_dim=state_dim, belief_dim=belief_dim), None, None
+
+    read = options["actor_input"]
+    view = dict(state_dim=len(read) * layout.part_state_dim, belief_dim=len(read) * layout.rnn_hidden_dim,
+                view=LatentView(layout, parts=read), latent_dims=(layout.state_dim, layout.belief_dim))
+    reward = KeyedModule(PartReward(reward_net, part="x"), in_keys=[keys.STATE, keys.BELIEF], out_keys=[keys.REWARD])
+    pricing = dict(layout=layout, beta=options["beta"], free_nats=options["free_nats"], actor_parts=read)
+    return view, reward, pricing
+
+
 def _denoised_setup(*, latent: str, denoised: dict | None, obs_shape: tuple[int, ...], free_bits: float,
                     independent_blocks: bool, num_categoricals: int, num_classes: int, rnn_hidden_dim: int):
     """``(layout, options)`` of ``latent="denoised"`` (``(None, None)`` for ``"stock"``), every unsupported
     combination refused before anything is built."""
-    from mist_torchrl.world_model.denoised import DenoisedLayout, check_latent, denoised_options
-
     check_latent(latent)
     if latent == "stock":
         if denoised:
