@@ -264,3 +264,10 @@ def test_recipe_refuses_before_compute(tmp_path, override, expected):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], proc.stderr
     assert not (tmp_path / "run").exists()  # nothing ran
+
+
+def test_grow_latent_refuses_a_denoised_latent(env):
+    from mist_torchrl.world_model import grow_latent
+
+    with pytest.raises(ValueError, match="grows the stock latent only, not latent='denoised'"):
+        grow_latent(_agent(env), grow=4)

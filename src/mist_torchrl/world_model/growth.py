@@ -80,6 +80,9 @@ def grown_spec(spec: dict, *, grow: int) -> dict:
     if sizes["independent_blocks"]:
         raise ValueError("grow_latent does not grow independent_blocks=True latents: the categoricals are assigned to "
                          "blocks by contiguous groups, which more categoricals would reassign")
+    if dreamer.get("latent", "stock") != "stock":
+        raise ValueError(f"grow_latent grows the stock latent only, not latent={dreamer['latent']!r}: a denoised "
+                         "latent's parts lie side by side in state / belief, which one wider state would shift")
     structure = spec.get("structure")
     if structure is not None and structure.get("gate") == "block":
         raise ValueError("grow_latent does not grow a gate='block' mask: its groups follow the independent blocks")
