@@ -183,6 +183,9 @@ def build_agent(cfg: DictConfig, env, device: torch.device | str = "cpu", *, mis
                "imagination_horizon": lo.imagination_horizon, "gamma": lo.gamma, "lmbda": lo.lmbda,
                "free_bits": lo.free_bits, "entropy_bonus": lo.entropy_bonus,
                "replay_value_loss_weight": lo.replay_value_loss_weight, "slow_critic_tau": lo.slow_critic_tau}
+    latent = OmegaConf.select(cfg, "mist.latent", default="stock")
+    if latent != "stock":  # as recipes/dreamer_builders.py: the stock spec stays as it was
+        dreamer.update(latent=latent, denoised=OmegaConf.to_container(cfg.mist.denoised))
     if not (cfg.mist.enabled if mist is None else mist):
         return make_agent(agent_spec(env, dreamer=dreamer), device=device)
     m = cfg.mist
