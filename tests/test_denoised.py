@@ -271,3 +271,23 @@ def test_grow_latent_refuses_a_denoised_latent(env):
 
     with pytest.raises(ValueError, match="grows the stock latent only, not latent='denoised'"):
         grow_latent(_agent(env), grow=4)
+
+
+@pytest.mark.slow
+def test_recipe_debug_run_writes_the_parts(tmp_path):
+    """``mist.latent=denoised`` end to end at debug sizes (1.5-4 min on 2 shared cores): the result JSON carries
+    ``factor_r2_parts`` (one entry per part, every factor) and the masked probe."""
+    import json
+
+    from test_recipe import run_recipe
+
+    out = tmp_path / "result.json"
+    proc = run_recipe(tmp_path, "preset=debug", "mist.latent=denoised", f"eval.out={out}", "logger.backend=none",
+                      "logger.progress=false", timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    names = {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
+    assert list(result["factor_r2_parts"]) == list(PARTS)
+    assert all(set(r2) == names for r2 in result["factor_r2_parts"].values())
+    assert set(result["factor_r2_masked"]) == names and result["mist"]["latent"] == "denoised"
+    assert result["latent_dims"] == 3 * (4 * 4 + 16)  # debug sizes, three parts
