@@ -76,6 +76,9 @@ def check_sequence(cfg: DictConfig) -> None:
     if s.prior and grow and cfg.networks.independent_blocks:
         raise ConfigError("sequence.grow > 0 with networks.independent_blocks=true: growth would reassign the "
                           "categoricals to blocks; use sequence.grow=0 or independent_blocks=false")
+    if s.prior and grow and cfg.mist.get("latent", "stock") != "stock":
+        raise ConfigError(f"sequence.grow > 0 with mist.latent={cfg.mist.latent}: growth knows the stock latent only; "
+                          "use sequence.grow=0 or mist.latent=stock")
     if s.prior and grow and cfg.mist.enabled and cfg.mist.gate == "block":
         raise ConfigError("sequence.grow > 0 with mist.gate=block: the block gate follows the independent blocks")
     for key, low, high in (("eta", 0.0, float("inf")), ("p_dr", 0.0, 1.0)):
