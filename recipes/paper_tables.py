@@ -2,7 +2,7 @@
 
     python recipes/paper_tables.py                              # budget=ci: minutes on CPU
     python recipes/paper_tables.py budget=small                 # hours on CPU
-    python recipes/paper_tables.py budget=paper dry_run=true    # the paper's grid and its env steps
+    python recipes/paper_tables.py budget=paper dry_run=true    # the paper's grid, its env steps, <out>/commands.json
     python recipes/paper_tables.py out=my_grid jobs=2 suites=[factored]
 
 Every run is the command a user would type (``python recipes/mist_dreamer.py ...``,
@@ -41,6 +41,7 @@ the runs and writing the tables is :mod:`mist_torchrl.evaluation.grid`.
 from __future__ import annotations
 
 import functools
+import json
 import math
 import sys
 from dataclasses import dataclass
@@ -343,7 +344,12 @@ def main(argv: list[str]) -> int:
     title = f"paper_tables budget={cfg.budget.name}: {len(runs) - n_sequence} runs in {cfg.out}" + (
         f" and {n_sequence} runs of sequence settings" if n_sequence else "")
     print("\n".join(grid_summary(runs, title=title)))
-    if cfg.dry_run:
+    if cfg.dry_run:  # every run's command, for a user to read or run by hand (nothing else is written)
+        Path(cfg.out).mkdir(parents=True, exist_ok=True)
+        commands = [{"suite": r.suite, "task": r.task, "method": r.method, "seed": r.seed, "recipe": r.recipe,
+                     "argv": list(r.argv)} for r in runs]
+        (Path(cfg.out) / "commands.json").write_text(json.dumps(commands, indent=1))
+        print(f"wrote {Path(cfg.out) / 'commands.json'} (every run's recipe and overrides)")
         return 0
     run_grid(runs, jobs=cfg.jobs, stop_on_error=cfg.stop_on_error, progress=cfg.progress)
     paths = write_outputs(cfg, runs)

@@ -228,7 +228,7 @@ def test_report_probes_each_part(env, monkeypatch):
     layout = parts.latent_layout
     calls = []
 
-    def fake_probe(features, targets, *, names, seed, groups):  # the call's index stands in for every R^2
+    def fake_probe(features, targets, *, names, seed, groups, steps):  # the call's index stands in for every R^2
         calls.append(features.clone())
         return {n: float(len(calls) - 1) for n in names}
 

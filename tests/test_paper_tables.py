@@ -201,18 +201,16 @@ def test_paper_budget_dry_run_lists_the_sequence_settings(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     # 5 settings, 6 targets, 4 methods, 5 seeds
     assert f"paper_tables budget=paper: 0 runs in {tmp_path} and {6 * 4 * 5} runs of sequence settings" in proc.stdout
-    rows = {tuple(line.split()[:3]): line.split()[-2] for line in proc.stdout.splitlines()[2:-2]}
+    lines = proc.stdout.splitlines()[2:-3]  # less the header, the totals and the commands.json line
+    rows = {tuple(line.split()[:3]): line.split()[-2] for line in lines}
     assert rows[("metaworld_compositional", "door-open", "mist_wm_prior")] == f"{4 * 5_000_000 + 230_000:,}"
     assert rows[("metaworld_compositional", "drawer-close", "dreamer_scratch")] == "230,000"
     assert rows[("robosuite_stack", "stack", "wo_curriculum")] == f"{2 * 5_000_000 + 1_000_000:,}"
     assert {k[0] for k in rows} == {"robosuite_stack", "kitchen_mt1", "kitchen_mt2", "metaworld_compositional",
                                     "metaworld_unseen"}
     sources = "metaworld/door-unlock,metaworld/drawer-open,metaworld/faucet-close,metaworld/handle-pull"
-    sys.path.insert(0, str(ROOT / "recipes"))
-    import paper_tables
-
-    cfg = paper_tables.load_config([f"out={tmp_path}", "budget=paper", "suites=[]", "sequences=[metaworld_unseen]"])
-    argv = {r.method: r.argv for r in paper_tables.build_grid(cfg) if r.seed == 0}
+    commands = json.loads((tmp_path / "commands.json").read_text())  # the dry run's every command
+    argv = {c["method"]: c["argv"] for c in commands if c["seed"] == 0 and c["suite"] == "metaworld_unseen"}
     prior = argv["mist_wm_prior"]
     assert f"sequence.tasks=[{sources},metaworld/coffee-push]" in prior
     assert {"sequence.prior=true", "sequence.targets=1", "sequence.curriculum=disagreement", "mist.enabled=true",

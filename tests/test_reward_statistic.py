@@ -161,7 +161,7 @@ def test_the_report_probes_what_the_actor_read_in_its_probe_episodes(monkeypatch
     parts = _agent()
     calls = []
 
-    def fake_probe(features, targets, *, names, seed, groups):  # the call's index stands in for every R^2
+    def fake_probe(features, targets, *, names, seed, groups, steps):  # the call's index stands in for every R^2
         calls.append((features.clone(), targets.clone(), list(names)))
         return {n: float(len(calls) - 1) for n in names}
 
