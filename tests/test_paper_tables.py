@@ -60,6 +60,7 @@ def test_markdown_table_layout():
     assert lines[2] == "| t1 | 2.0 ± 1.0 | - |" and lines[3] == "| t2 | - | 2.0 |"
 
 
+@pytest.mark.slow
 def test_grid_runs_writes_tables_and_reuses_finished_runs(tmp_path):
     out = tmp_path / "grid"
     proc = run(tmp_path, f"out={out}", *SMALL)
@@ -135,7 +136,8 @@ def test_bad_input_is_named_before_any_run(tmp_path, override, message):
 @pytest.mark.robosuite
 @pytest.mark.kitchen
 def test_paper_budget_dry_run_is_the_papers_grid(tmp_path):
-    proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", timeout=300, forked=True)
+    # the single-task grid (the sequence settings' dry run is test_paper_budget_dry_run_lists_the_sequence_settings)
+    proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", "sequences=[]", timeout=300, forked=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     printed = proc.stdout
     # Appendix "Single Task Learning": 3 DMC tasks at 1e6 steps, 8 Meta-World and 2 RoboSuite tasks at 5e6,

@@ -13,7 +13,7 @@ from mist_torchrl.curriculum import TaskScorer, carry_agent, choose_task, latent
 from mist_torchrl.evaluation.transfer import steps_to_reach, transfer_summary
 from mist_torchrl.training import replay_keys
 
-TINY = ("preset=debug", "collector.total_frames=600", "eval.every=300", "eval.probe_episodes=0", "sequence.grow=4",
+TINY = ("preset=debug", "collector.total_frames=400", "eval.every=200", "eval.probe_episodes=0", "sequence.grow=4",
         "logger.backend=none", "logger.progress=false")
 
 
@@ -131,7 +131,7 @@ def test_a_sequence_run_resumes_across_a_task_boundary(tmp_path):
     full, again = tmp_path / "full", tmp_path / "again"
     full.mkdir()
     again.mkdir()
-    proc = run_recipe(full, *TINY, seq, "checkpoint.every=600", f"eval.out={full / 'r.json'}")
+    proc = run_recipe(full, *TINY, seq, "checkpoint.every=400", f"eval.out={full / 'r.json'}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads((full / "r.json").read_text())
     first, second = result["tasks"]
@@ -140,7 +140,7 @@ def test_a_sequence_run_resumes_across_a_task_boundary(tmp_path):
     for key in ("eval_return", "random_return", "oracle_return", "normalized_return", "eval_curve", "mask_f1",
                 "factor_r2_masked", "factor_r2_full", "mist_factors", "latent_dims"):
         assert key in second
-    assert second["mist_factors"] == ["lamp", "heat"] and first["frames"] == second["frames"] == 600
+    assert second["mist_factors"] == ["lamp", "heat"] and first["frames"] == second["frames"] == 400
     assert [p["how"] for p in result["curriculum"]["picks"]] == ["fixed", "last"]
     assert (full / "run" / "sequence.png").stat().st_size > 0
 

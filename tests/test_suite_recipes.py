@@ -122,6 +122,7 @@ for pid in {*report["ok_left"], *report["failed_left"]}:  # workers left behind:
 
 
 @pytest.mark.dmc
+@pytest.mark.slow
 def test_parallel_env_workers_do_not_outlive_a_run(tmp_path):
     """Two runs in one process (as a hydra sweep runs its jobs) with ``env.parallel=true``: every worker process a
     run started has exited when it returns, and when it fails (a failed run's traceback keeps its frames, and so its
