@@ -111,7 +111,7 @@ def check_sequence(cfg: DictConfig) -> None:
                                   f"{suite} tasks: {', '.join(valid)}")
     factored = [(i, p) for i, p in enumerate(parsed) if p[0] == "factored"]
     if factored:
-        from mist_torchrl.envs.spec import load_spec, sequence_specs
+        from mist_torchrl.envs import load_spec, sequence_specs
 
         for i, p in factored:
             try:
@@ -136,8 +136,8 @@ def task_configs(cfg: DictConfig, run_dir: Path) -> list[tuple[str, DictConfig]]
     suite task: the suite's ``env/<suite>.yaml`` unless the run's env is that suite, with the run's distractors and
     task descriptor), one-task keys (no sequence, no ``eval.out``), and a checkpoint folder per task. Factored
     specs are written to ``<run_dir>/specs/`` with ``draws: per_name`` and the first one's seed, so that a factor of
-    one name keeps its dynamics and its part of the observation in every task (``envs.spec.sequence_specs``)."""
-    from mist_torchrl.envs.spec import sequence_specs, spec_dict
+    one name keeps its dynamics and its part of the observation in every task (``mist_torchrl.envs.sequence_specs``)."""
+    from mist_torchrl.envs import sequence_specs, spec_dict
 
     entries = [str(t) for t in cfg.sequence.tasks]
     parsed = [parse_task(t) for t in entries]

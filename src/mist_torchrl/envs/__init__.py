@@ -6,16 +6,8 @@ from mist_torchrl.envs.distractors import DistractorTransform
 from mist_torchrl.envs.factored import FactoredPOMDPEnv
 from mist_torchrl.envs.factory import DESCRIPTORS, EnvFactory, WorkerEnv, sequence_factories
 from mist_torchrl.envs.make import SUITE_EXTRAS, SUITES, add_recurrent_primer, canonical_task, make_env, suite_tasks
-from mist_torchrl.envs.spec import (
-    SEQUENCES,
-    FactoredSpec,
-    SpecError,
-    builtin_specs,
-    load_spec,
-    mist_set,
-    sequence_specs,
-    spec_dict,
-)
+from mist_torchrl.envs.sequences import SEQUENCES, sequence_specs
+from mist_torchrl.envs.spec import FactoredSpec, SpecError, builtin_specs, load_spec, mist_set, spec_dict
 
 __all__ = [
     "DESCRIPTORS",

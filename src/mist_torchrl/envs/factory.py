@@ -16,7 +16,8 @@ from mist_torchrl import keys
 from mist_torchrl.arguments import check_choice
 from mist_torchrl.envs.distractors import DistractorTransform
 from mist_torchrl.envs.make import add_recurrent_primer, make_env
-from mist_torchrl.envs.spec import FactoredSpec, load_spec, sequence_specs
+from mist_torchrl.envs.sequences import sequence_specs
+from mist_torchrl.envs.spec import FactoredSpec, load_spec
 
 __all__ = ["DESCRIPTORS", "EnvFactory", "WorkerEnv", "sequence_factories"]
 

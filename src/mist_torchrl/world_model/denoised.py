@@ -36,6 +36,7 @@ from torchrl.modules import DreamerV3MLP, RSSMPosteriorV3, RSSMPriorV3
 from torchrl.objectives import DreamerV3ModelLoss, categorical_kl_terms
 
 from mist_torchrl import keys
+from mist_torchrl.world_model.networks import KeyedModule
 
 __all__ = [
     "ACTOR_BELIEF",
@@ -340,3 +341,40 @@ def make_denoised_rssm(*, layout: DenoisedLayout, action_dim: int, obs_embed_dim
     continuation = DreamerV3MLP(layout.state_dim + layout.belief_dim, 1, depth=1, num_cells=hidden_dim,
                                 norm_eps=norm_eps)
     return prior, posterior, reward, continuation
+
+
+def denoised_wiring(layout, options: dict | None, reward_net: nn.Module, *, state_dim: int,
+                     belief_dim: int) -> tuple[dict, KeyedModule | None, dict | None]:
+    """What a denoised latent hands :func:`~mist_torchrl.world_model.dreamer.make_actor_value` (the part view and sizes), :func:`~mist_torchrl.world_model.dreamer.make_imagination_env`
+    (``r_x`` alone as the reward) and :func:`~mist_torchrl.world_model.dreamer.make_losses` (the per-part KL pricing); on the stock latent
+    (``layout=None``) the whole latent's sizes and ``None`` for the other two."""
+    if layout is None:
+        return dict(state_dim=state_dim, belief_dim=belief_dim), None, None
+
+    read = options["actor_input"]
+    view = dict(state_dim=len(read) * layout.part_state_dim, belief_dim=len(read) * layout.rnn_hidden_dim,
+                view=LatentView(layout, parts=read), latent_dims=(layout.state_dim, layout.belief_dim))
+    reward = KeyedModule(PartReward(reward_net, part="x"), in_keys=[keys.STATE, keys.BELIEF], out_keys=[keys.REWARD])
+    pricing = dict(layout=layout, beta=options["beta"], free_nats=options["free_nats"], actor_parts=read)
+    return view, reward, pricing
+
+
+def denoised_setup(*, latent: str, denoised: dict | None, obs_shape: tuple[int, ...], free_bits: float,
+                    independent_blocks: bool, num_categoricals: int, num_classes: int, rnn_hidden_dim: int):
+    """``(layout, options)`` of ``latent="denoised"`` (``(None, None)`` for ``"stock"``), every unsupported
+    combination refused before anything is built."""
+    check_latent(latent)
+    if latent == "stock":
+        if denoised:
+            raise ValueError(f"denoised options {sorted(denoised)} were given with latent='stock'; they apply to "
+                             "latent='denoised' only")
+        return None, None
+    if len(obs_shape) == 3:
+        raise ValueError(f"latent='denoised' supports vector observations only; got pixels of shape "
+                         f"{tuple(obs_shape)} (use latent='stock', or a vector observation)")
+    if independent_blocks:
+        raise ValueError("latent='denoised' does not support independent_blocks=True (each part has its own "
+                         "block GRU already); use independent_blocks=False, or latent='stock'")
+    options = denoised_options(denoised, free_bits=free_bits)
+    return DenoisedLayout(num_categoricals=num_categoricals, num_classes=num_classes,
+                          rnn_hidden_dim=rnn_hidden_dim), options

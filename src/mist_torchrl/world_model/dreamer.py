@@ -49,91 +49,18 @@ from torchrl.modules import (
     WorldModelWrapper,
 )
 from torchrl.modules.distributions.continuous import TanhNormal
-from torchrl.objectives import DreamerV3ActorLoss, DreamerV3Loss, DreamerV3ModelLoss, DreamerV3ValueLoss, symexp, symlog
+from torchrl.objectives import DreamerV3ActorLoss, DreamerV3Loss, DreamerV3ModelLoss, DreamerV3ValueLoss
 from torchrl.objectives.utils import SoftUpdate, ValueEstimators
 
 from mist_torchrl import keys
 from mist_torchrl.world_model.blocks import latent_blocks, make_independent_blocks
-from mist_torchrl.world_model.denoised import (
-    DenoisedLayout,
-    LatentView,
-    PartReward,
-    check_latent,
-    denoised_options,
-    make_denoised_rssm,
-)
+from mist_torchrl.world_model.denoised import denoised_setup, denoised_wiring, make_denoised_rssm
+from mist_torchrl.world_model.networks import DreamerActorNet, KeyedModule, VectorDecoder, VectorEncoder
 
 __all__ = ["DreamerActorNet", "DreamerCollectionPolicy", "DreamerV3Parts", "FirstObservationPosterior", "ImaginationEnv",
            "KeyedModule", "VectorDecoder", "VectorEncoder", "make_actor_value", "make_dreamer_v3", "make_imagination_env",
            "make_losses", "make_observation_codec", "make_reward_continue_heads", "make_rssm", "make_world_model",
            "policy_sequence"]
-
-
-class VectorEncoder(nn.Module):
-    """``DreamerV3MLP`` on symlog-squashed vector observations."""
-
-    def __init__(self, in_features: int, out_features: int, *, depth: int, num_cells: int, norm_eps: float):
-        super().__init__()
-        self.mlp = DreamerV3MLP(in_features, out_features, depth=depth, num_cells=num_cells, norm_eps=norm_eps)
-
-    def forward(self, observation: torch.Tensor) -> torch.Tensor:
-        return self.mlp(symlog(observation))
-
-
-class VectorDecoder(nn.Module):
-    """``DreamerV3MLP`` predicting symlog observations, decoded with ``symexp``."""
-
-    def __init__(self, in_features: int, out_features: int, *, depth: int, num_cells: int, norm_eps: float):
-        super().__init__()
-        self.mlp = DreamerV3MLP(in_features, out_features, depth=depth, num_cells=num_cells, norm_eps=norm_eps)
-
-    def forward(self, state: torch.Tensor, belief: torch.Tensor) -> torch.Tensor:
-        return symexp(self.mlp(state, belief))
-
-
-class DreamerActorNet(nn.Module):
-    """Gaussian actor head: ``(state, belief) -> (loc, scale)`` with a bounded scale."""
-
-    def __init__(
-        self, in_features: int, action_dim: int, *, depth: int, num_cells: int, norm_eps: float,
-        min_std: float, max_std: float,
-    ):
-        super().__init__()
-        self.backbone = DreamerV3MLP(
-            in_features, 2 * action_dim, depth=depth, num_cells=num_cells, outscale=0.01, norm_eps=norm_eps
-        )
-        self.action_dim, self.min_std, self.max_std = action_dim, min_std, max_std
-
-    def forward(self, state: torch.Tensor, belief: torch.Tensor):
-        loc, scale = self.backbone(state, belief).split(self.action_dim, -1)
-        return loc, (self.max_std - self.min_std) * torch.sigmoid(scale + 2.0) + self.min_std
-
-
-class KeyedModule(TensorDictModuleBase):
-    """``TensorDictModule`` for a network of tensors in, tensors out: reads ``in_keys``, writes ``out_keys``.
-
-    Writes its outputs with ``tensordict.set`` directly: ``TensorDictModule`` passes every output through
-    ``TensorDict.from_any``, which in tensordict 0.14 looks the ``pandas`` package up on the import path
-    (``importlib.util.find_spec``) for each plain tensor when pandas is not installed: 35-65 us per
-    output measured on 2 CPU cores, as much as the actor head itself on 8 envs.
-
-    An output key ``"_"`` drops that output, as in ``TensorDictModule``.
-    """
-
-    def __init__(self, module: nn.Module, *, in_keys: list, out_keys: list):
-        super().__init__()
-        self.module, self.in_keys = module, list(in_keys)
-        self._targets = list(out_keys)
-        self.out_keys = [k for k in self._targets if k != "_"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        outputs = self.module(*(tensordict.get(k) for k in self.in_keys))
-        if isinstance(outputs, torch.Tensor):
-            outputs = (outputs,)
-        for key, value in zip(self._targets, outputs, strict=True):
-            if key != "_":
-                tensordict.set(key, value)
-        return tensordict
 
 
 def policy_sequence(*, encoder: nn.Module, posterior: RSSMPosteriorV3, actor: ProbabilisticTensorDictSequential,
@@ -590,7 +517,7 @@ def make_dreamer_v3(
     """
     action_dim = int(action_spec.shape[-1])
     low, high = (bound.reshape(-1, action_dim)[0].to(device) for bound in (action_spec.space.low, action_spec.space.high))
-    layout, options = _denoised_setup(latent=latent, denoised=denoised, obs_shape=obs_shape, free_bits=free_bits,
+    layout, options = denoised_setup(latent=latent, denoised=denoised, obs_shape=obs_shape, free_bits=free_bits,
                                       independent_blocks=independent_blocks, num_categoricals=num_categoricals,
                                       num_classes=num_classes, rnn_hidden_dim=rnn_hidden_dim)
     state_dim, belief_dim = ((num_categoricals * num_classes, rnn_hidden_dim) if layout is None
@@ -613,7 +540,7 @@ def make_dreamer_v3(
                                    reward_net=reward_net, reward_decoder=reward_decoder,
                                    continuation_net=continuation_net, obs_key=obs_key)
     structure = structure_loss.structure if structure_loss is not None else None
-    view, imagination_reward, loss_denoised = _denoised_wiring(layout, options, reward_net, state_dim=state_dim,
+    view, imagination_reward, loss_denoised = denoised_wiring(layout, options, reward_net, state_dim=state_dim,
                                                                belief_dim=belief_dim)
     actor, acting_actor, value = make_actor_value(
         action_low=low, action_high=high, structure=structure, num_value_bins=num_value_bins, mlp_layers=mlp_layers,
@@ -640,40 +567,3 @@ def make_dreamer_v3(
                        if independent_blocks else None),
         latent_layout=layout, actor_parts=None if layout is None else options["actor_input"],
     )
-
-
-def _denoised_wiring(layout, options: dict | None, reward_net: nn.Module, *, state_dim: int,
-                     belief_dim: int) -> tuple[dict, KeyedModule | None, dict | None]:
-    """What a denoised latent hands :func:`make_actor_value` (the part view and sizes), :func:`make_imagination_env`
-    (``r_x`` alone as the reward) and :func:`make_losses` (the per-part KL pricing); on the stock latent
-    (``layout=None``) the whole latent's sizes and ``None`` for the other two."""
-    if layout is None:
-        return dict(state_dim=state_dim, belief_dim=belief_dim), None, None
-
-    read = options["actor_input"]
-    view = dict(state_dim=len(read) * layout.part_state_dim, belief_dim=len(read) * layout.rnn_hidden_dim,
-                view=LatentView(layout, parts=read), latent_dims=(layout.state_dim, layout.belief_dim))
-    reward = KeyedModule(PartReward(reward_net, part="x"), in_keys=[keys.STATE, keys.BELIEF], out_keys=[keys.REWARD])
-    pricing = dict(layout=layout, beta=options["beta"], free_nats=options["free_nats"], actor_parts=read)
-    return view, reward, pricing
-
-
-def _denoised_setup(*, latent: str, denoised: dict | None, obs_shape: tuple[int, ...], free_bits: float,
-                    independent_blocks: bool, num_categoricals: int, num_classes: int, rnn_hidden_dim: int):
-    """``(layout, options)`` of ``latent="denoised"`` (``(None, None)`` for ``"stock"``), every unsupported
-    combination refused before anything is built."""
-    check_latent(latent)
-    if latent == "stock":
-        if denoised:
-            raise ValueError(f"denoised options {sorted(denoised)} were given with latent='stock'; they apply to "
-                             "latent='denoised' only")
-        return None, None
-    if len(obs_shape) == 3:
-        raise ValueError(f"latent='denoised' supports vector observations only; got pixels of shape "
-                         f"{tuple(obs_shape)} (use latent='stock', or a vector observation)")
-    if independent_blocks:
-        raise ValueError("latent='denoised' does not support independent_blocks=True (each part has its own "
-                         "block GRU already); use independent_blocks=False, or latent='stock'")
-    options = denoised_options(denoised, free_bits=free_bits)
-    return DenoisedLayout(num_categoricals=num_categoricals, num_classes=num_classes,
-                          rnn_hidden_dim=rnn_hidden_dim), options
