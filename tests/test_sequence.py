@@ -91,6 +91,27 @@ def test_transfer_summary_reads_steps_to_the_scratch_level_and_the_gap_at_equal_
         transfer_summary(prior, {"tasks": scratch["tasks"][:1]})
 
 
+def test_the_sequence_plot_names_the_task_each_scored_pick_entered(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    from mist_torchrl.evaluation.transfer import plot_sequence
+
+    ticks = []
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_xticks",
+                        lambda self, t, labels=None, **kw: ticks.append((list(t), list(labels or []))))
+    curve = {"frames": [10, 20], "eval_return": [-5.0, -4.0]}
+    result = {"sequence": {"prior": True}, "tasks": [{"name": n, "eval_curve": curve} for n in "abc"],
+              "curriculum": {"picks": [
+                  {"candidates": ["a", "b", "c"], "scores": None, "probs": [1 / 3] * 3, "chosen": "a", "how": "random",
+                   "stage": 0},
+                  {"candidates": ["b", "c"], "scores": [2.0, 1.0], "probs": [0.99, 0.01], "chosen": "c",
+                   "how": "random", "stage": 1},
+                  {"candidates": ["b"], "scores": None, "probs": None, "chosen": "b", "how": "last", "stage": 2}]}}
+    plot_sequence(tmp_path / "s.png", result)
+    assert (tmp_path / "s.png").stat().st_size > 0
+    assert ticks == [([1], ["pick 1\nc (uniform)"])]  # one scored pick; the uniform one's choice, not the argmax
+
+
 @pytest.mark.parametrize("overrides, message", [
     (["sequence.tasks=[pair_reach,no_such_task]"], r"'no_such_task' is not a task: give suite/task"),
     (["sequence.tasks=[pair_reach]"], r"needs at least 2 tasks"),

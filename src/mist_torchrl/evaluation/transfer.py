@@ -83,14 +83,23 @@ def plot_sequence(path: Path, result: dict) -> None:
     if picks:
         ax = axes[0][1]
         width = 0.8 / max(len(p["candidates"]) for p in picks)
-        for j, p in enumerate(picks):
+        centres, labels = [], []
+        for p in picks:
+            n = len(p["candidates"])
             for c, (name, score) in enumerate(zip(p["candidates"], p["scores"])):
                 prob = p["probs"][c] if p.get("probs") else math.nan
-                ax.bar(p["stage"] + c * width, score, width, label=None)
-                ax.text(p["stage"] + c * width, score, f"{name}\np={prob:.2f}", ha="center", va="bottom", fontsize=7)
-        ax.set_xlabel("pick (tasks trained before it)")
+                x = p["stage"] + (c - (n - 1) / 2) * width
+                chosen = name == p["chosen"]
+                ax.bar(x, score, width * 0.95, color=f"C{c}", edgecolor="black" if chosen else "none",
+                       hatch="//" if chosen else None)
+                ax.text(x, score, f"{name}\np={prob:.2f}", ha="center", va="bottom", fontsize=7)
+            centres.append(p["stage"])
+            # "random": a domain-randomisation (or empty-buffer) pick, uniform whatever the scores
+            labels.append(f"pick {p['stage']}\n{p['chosen']} ({'uniform' if p['how'] == 'random' else p['how']})")
+        ax.set_xticks(centres, labels, fontsize=8)
+        ax.set_xlabel("pick (tasks trained before it; hatched: the task entered)")
         ax.set_ylabel("Eq. 6 score (disagreement + reward loss)")
-        ax.grid(alpha=0.3)
+        ax.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
