@@ -110,6 +110,7 @@ def main() -> None:
     # The fits read the masked latent directly; no actor is built over the structure (the loss warns of that).
     warnings.filterwarnings("ignore", message=".*no masked-features module")
     specs = sequence_specs(args.sequence)
+    torch.manual_seed(0)  # the random policy's actions: the same data in every invocation
     names, data = rollouts(specs, episodes=args.episodes, seed=0)
     n = len(specs)
     mist_sets = {spec.name: d["mist"] for spec, d in zip(specs, data)}
