@@ -22,6 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 from mist_torchrl.agent import agent_spec, make_agent
 from mist_torchrl.envs import EnvFactory
 from mist_torchrl.training import make_collector, make_dreamer_optimizer, sequence_replay_buffer
+from mist_torchrl.world_model.latents import latent_spec
 
 _DISTRACTORS = {"random_walks": 0, "oscillators": 0, "controllable": 0, "mode": "append"}
 
@@ -51,7 +52,8 @@ DREAMER = {
     "mist": {"enabled": True, "mask": True, "cover": "both", "gate": "paper", "sufficiency": 1.0, "descriptor": "auto",
              "sufficiency_horizon": 1, "mi_weight": 0.1, "sparsity": 1.0, "schedule_start": 0.1, "schedule_end": 1.0,
              "lr": 1.0e-3, "mine_hidden": 128, "latent": "stock",
-             "denoised": {"beta": 0.25, "free_nats": None, "actor_input": "x"}},
+             "denoised": {"beta": 0.25, "free_nats": None, "actor_input": "x"},
+             "repo": {"epsilon": 0.5, "beta_init": 1.0e-5, "beta_lr": 1.0e-4}},
     "collector": {"total_frames": 40_000, "num_envs": 8, "frames_per_batch": 400, "init_random_frames": 2000,
                   "workers": 1, "backend": "local", "ray_address": None, "compile_policy": False},
     "replay_buffer": {"size": 200_000, "batch_size": 16, "seq_len": 16, "pixels_once": True, "memmap": False},
@@ -183,9 +185,9 @@ def build_agent(cfg: DictConfig, env, device: torch.device | str = "cpu", *, mis
                "imagination_horizon": lo.imagination_horizon, "gamma": lo.gamma, "lmbda": lo.lmbda,
                "free_bits": lo.free_bits, "entropy_bonus": lo.entropy_bonus,
                "replay_value_loss_weight": lo.replay_value_loss_weight, "slow_critic_tau": lo.slow_critic_tau}
-    latent = OmegaConf.select(cfg, "mist.latent", default="stock")
-    if latent != "stock":  # as recipes/dreamer_builders.py: the stock spec stays as it was
-        dreamer.update(latent=latent, denoised=OmegaConf.to_container(cfg.mist.denoised))
+    latent = OmegaConf.select(cfg, "mist.latent", default="stock")  # as recipes/dreamer_builders.py
+    options = OmegaConf.select(cfg, f"mist.{latent}", default=None) if latent != "stock" else None
+    dreamer.update(latent_spec(latent, OmegaConf.to_container(options) if options else {}))
     if not (cfg.mist.enabled if mist is None else mist):
         return make_agent(agent_spec(env, dreamer=dreamer), device=device)
     m = cfg.mist

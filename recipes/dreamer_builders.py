@@ -19,12 +19,14 @@ from mist_torchrl.envs.spec import statistic_names
 from mist_torchrl.evaluation import format_summary, normalized_return, r2_table
 from mist_torchrl.evaluation.report import STATISTIC_NOTE, statistic_table
 from mist_torchrl.training import (
+    TRACED,
     RunRecord,
     make_collector,
     make_dreamer_optimizer,
     make_logger,
     sequence_replay_buffer,
 )
+from mist_torchrl.world_model.latents import latent_spec
 
 _COMMON_ENV_KEYS = {"name", "task", "spec", "from_pixels", "action_repeat", "max_episode_steps", "parallel", "batched",
                     "render", "distractors", "task_descriptor"}
@@ -71,9 +73,8 @@ def agent_spec(cfg: DictConfig, env) -> dict:
                                        "policy_min_std", "policy_max_std")}
     dreamer.update({key: lo[key] for key in ("imagination_horizon", "gamma", "lmbda", "free_bits", "entropy_bonus",
                                              "replay_value_loss_weight", "slow_critic_tau")})
-    latent = m.get("latent", "stock")
-    if latent != "stock":  # the stock spec stays as it was (checkpoints, figures)
-        dreamer.update(latent=latent, denoised=OmegaConf.to_container(m.denoised) if m.get("denoised") else {})
+    latent = m.get("latent", "stock")  # the stock spec stays as it was (checkpoints, figures)
+    dreamer.update(latent_spec(latent, OmegaConf.to_container(m[latent]) if m.get(latent) else {}))
     if not m.enabled:
         return make_agent_spec(env, dreamer=dreamer)
     structure = dict(cover=m.cover, use_mask=m.mask, mine_hidden=m.mine_hidden, gate=m.gate,
@@ -177,7 +178,7 @@ def dreamer_result(cfg: DictConfig, record: RunRecord, *, info, parts, report: d
         "subtask_success": dict(zip(info.subtasks, subtask)) if subtask is not None and info.subtasks else None,
         "sim_errors": c.get("sim_errors", 0), "wall_time_s": round(c["wall_time_s"], 2),
         "final_losses": ({k: float(v.float().mean()) for k, v in metrics.items()
-                          if isinstance(k, str) and k.startswith("loss_")} if metrics is not None else None),
+                          if isinstance(k, str) and k.startswith(TRACED)} if metrics is not None else None),
         "mist_factors": list(info.mist_factors) if info.mist_factors is not None else None,
         "mist_factors_note": None if info.mist_factors is not None else "the true MIST set is known for the "
                              "factored POMDP only; mask_f1 is null",

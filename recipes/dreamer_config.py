@@ -86,23 +86,28 @@ def warmup_frames(cfg: DictConfig) -> int:
 
 
 def validate_latent(cfg: DictConfig) -> None:
-    """``mist.latent`` and, with ``denoised``, ``mist.denoised.*``: the library's own checks, plus what the denoised
-    latent does not support (pixels, independent blocks), before any compute."""
+    """``mist.latent`` and, with ``denoised`` / ``repo``, ``mist.denoised.*`` / ``mist.repo.*``: the library's own
+    checks, plus what a parted latent does not support (pixels, independent blocks), before any compute."""
     from mist_torchrl.world_model.denoised import check_latent, denoised_options
+    from mist_torchrl.world_model.repo import repo_options
 
     latent = OmegaConf.select(cfg, "mist.latent", default="stock")
     library_check(check_latent, "mist.", latent)
-    if latent != "denoised":
+    if latent == "stock":
         return
-    library_check(denoised_options, "mist.", OmegaConf.to_container(cfg.mist.denoised), free_bits=cfg.loss.free_bits)
+    if latent == "denoised":
+        library_check(denoised_options, "mist.", OmegaConf.to_container(cfg.mist.denoised),
+                      free_bits=cfg.loss.free_bits)
+    else:
+        library_check(repo_options, "mist.", OmegaConf.to_container(cfg.mist.repo))
     pixels = bool(OmegaConf.select(cfg, "env.from_pixels", default=False)) or (
         cfg.env.name == "factored" and cfg.env.task == "pixels")
     if pixels:
-        raise ConfigError("mist.latent=denoised supports vector observations only; this env gives pixels "
+        raise ConfigError(f"mist.latent={latent} supports vector observations only; this env gives pixels "
                           "(use mist.latent=stock, or a vector observation)")
     if cfg.networks.independent_blocks is True:
-        raise ConfigError("mist.latent=denoised does not support networks.independent_blocks=true (each part has its "
-                          "own block GRU); valid: networks.independent_blocks=false, or mist.latent=stock")
+        raise ConfigError(f"mist.latent={latent} does not support networks.independent_blocks=true (each part has "
+                          "its own block GRU); valid: networks.independent_blocks=false, or mist.latent=stock")
 
 
 def validate_config(cfg: DictConfig) -> None:

@@ -188,7 +188,7 @@ def test_free_nats_options():
 
 
 @pytest.mark.parametrize(("dreamer", "match"), [
-    ({"latent": "denoisd"}, "latent='denoisd' is not a latent; valid values: stock, denoised"),
+    ({"latent": "denoisd"}, "latent='denoisd' is not a latent; valid values: stock, denoised, repo"),
     ({"latent": "stock", "denoised": {"beta": 0.5}}, "latent='denoised' only"),
     ({"latent": "denoised", "denoised": {"betta": 0.5}}, r"unknown denoised latent options \['betta'\]"),
     ({"latent": "denoised", "denoised": {"actor_input": "z"}}, "actor_input='z'; valid values: x, xy"),
@@ -252,7 +252,7 @@ def test_report_probes_each_part(env, monkeypatch):
 
 
 @pytest.mark.parametrize(("override", "expected"), [
-    ("mist.latent=foo", "mist.latent='foo' is not a latent; valid values: stock, denoised"),
+    ("mist.latent=foo", "mist.latent='foo' is not a latent; valid values: stock, denoised, repo"),
     ("mist.latent=denoised env.task=pixels", "mist.latent=denoised supports vector observations only"),
     ("mist.latent=denoised networks.independent_blocks=true", "does not support networks.independent_blocks=true"),
 ])

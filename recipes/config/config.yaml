@@ -27,11 +27,17 @@ mist:
   mine_hidden: 128
   latent: stock         # stock: the paper's path (one RSSM, one KL); denoised: three latent parts x / y / z with their
                         # own RSSMs, KL priced by part, reward r_x(x) + r_y(y), actor / value (and the mask) on x
-                        # (after Denoised MDP; departs from the paper's gradient flow; vector observations only)
+                        # (after Denoised MDP; departs from the paper's gradient flow; vector observations only);
+                        # repo: a task part x (reward, continuation, actor / value / mask; not trained by the decoder)
+                        # with its KL held under a budget, and a rest part z for the decoder (after RePo; departs too)
   denoised:             # latent=denoised only
     beta: 0.25          # KL weight of y and z (x's is 1)
     free_nats: null     # null: loss.free_bits for each part; a number for all, or {x: .., y: .., z: ..}
     actor_input: x      # x | xy: the parts the actor and value read
+  repo:                 # latent=repo only
+    epsilon: 0.5        # budget of x's KL in nats per step, held by a dual variable beta on x's KL (> 0)
+    beta_init: 1.0e-5   # beta's start (RePo's; > 0)
+    beta_lr: 1.0e-4     # the Adam learning rate of log(beta) (RePo's; > 0)
 
 sequence:               # a task sequence (README "Task sequences"); tasks empty: one task, the env section's
   tasks: []             # each a built-in factored spec (pair_reach), a spec path (*.yaml) or suite/task (metaworld/door-open)

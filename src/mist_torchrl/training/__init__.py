@@ -20,7 +20,7 @@ from mist_torchrl.training.compile import (
 from mist_torchrl.training.learner import DreamerLearner
 from mist_torchrl.training.logger import LOGGER_BACKENDS, make_logger
 from mist_torchrl.training.optim import ForeachDreamerV3Optimizer, dreamer_param_groups, make_dreamer_optimizer
-from mist_torchrl.training.record import RunRecord
+from mist_torchrl.training.record import TRACED, RunRecord
 from mist_torchrl.training.replay import TRAJ_KEY, SharedFrames, replay_keys, sequence_replay_buffer
 from mist_torchrl.training.stepper import (
                                               CheckedOptimizationStepper,
@@ -33,6 +33,7 @@ from mist_torchrl.training.stepper import (
 __all__ = [
     "LOGGER_BACKENDS",
     "REGIONAL_COMPILE",
+    "TRACED",
     "TRAJ_KEY",
     "CheckedOptimizationStepper",
     "DreamerLearner",

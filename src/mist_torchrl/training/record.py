@@ -9,7 +9,11 @@ from tensordict import TensorDictBase
 
 from mist_torchrl import keys
 
-__all__ = ["RunRecord"]
+__all__ = ["TRACED", "RunRecord"]
+
+#: The prefixes of the learner metrics a run traces: every loss term, and a parted latent's per-part KL and dual
+#: variable (``latent="denoised"`` / ``"repo"``; the stock latent writes neither).
+TRACED = ("loss_", "kl_", "repo_")
 
 
 class RunRecord:
@@ -63,7 +67,8 @@ class RunRecord:
             h["eval_subtask_success"] = result["subtask_success"]
 
     def record_metrics(self, metrics) -> None:
-        """A collector batch's mean learner metrics: the open-gate fraction and every scalar ``loss_*`` term."""
+        """A collector batch's mean learner metrics: the open-gate fraction and every scalar ``loss_*`` term, with a
+        parted latent's ``kl_<part>`` and ``repo_*`` (the dual variable) entries (:data:`TRACED`)."""
         h, frames = self.history, self.counters["frames"]
         if "mist_active_fraction" in metrics.keys():
             h.setdefault("gate_frames", []).append(frames)
@@ -71,7 +76,7 @@ class RunRecord:
         trace = h.setdefault("loss_trace", {"frames": []})
         trace["frames"].append(frames)
         for key, value in metrics.items():
-            if isinstance(key, str) and key.startswith("loss_") and value.numel() == 1:
+            if isinstance(key, str) and key.startswith(TRACED) and value.numel() == 1:
                 trace.setdefault(key, []).append(value.item())
 
     def state_dict(self) -> dict:

@@ -53,13 +53,18 @@ __all__ = [
     "PartedDreamerV3ModelLoss",
     "check_latent",
     "denoised_options",
+    "denoised_wiring",
     "make_denoised_rssm",
+    "part_view",
 ]
 
-#: The values of ``latent``: ``"stock"`` (the paper's path, one RSSM) and ``"denoised"`` (this module).
-LATENTS = ("stock", "denoised")
+#: The values of ``latent``: ``"stock"`` (the paper's path, one RSSM), ``"denoised"`` (this module) and ``"repo"``
+#: (:mod:`mist_torchrl.world_model.repo`).
+LATENTS = ("stock", "denoised", "repo")
 #: The latent parts, in the order they are concatenated.
 PARTS = ("x", "y", "z")
+#: What each part's prior reads: part -> (the other parts whose ``[s, h]`` it reads, whether it reads the action).
+DENOISED_READS = {"x": ((), True), "y": ((), False), "z": (("x", "y"), True)}
 #: The values of ``actor_input``: the parts the actor and the value read.
 ACTOR_INPUTS = ("x", "xy")
 #: Keys of the part of ``[state, belief]`` the actor and value read (written by :class:`LatentView`).
@@ -147,39 +152,51 @@ class DenoisedLayout:
 
 
 class DenoisedPrior(nn.Module):
-    """Three ``RSSMPriorV3``, one per part, as one prior ``(state, belief, action) -> (logits, state, belief)``.
+    """One ``RSSMPriorV3`` per part, as one prior ``(state, belief, action) -> (logits, state, belief)``.
 
-    ``x``'s reads ``(s_x, h_x, a)``; ``y``'s ``(s_y, h_y, 0)`` (a constant zero of width 1 for the action:
-    TorchRL's block GRU cannot initialise a zero-width input); ``z``'s ``(s_z, h_z, [a, s_x, h_x, s_y, h_y])``.
-    The logits ``[.., 3 * num_categoricals, num_classes]`` are the parts' concatenated along the categoricals.
+    ``reads`` (default :data:`DENOISED_READS`) says what each part's prior reads besides its own ``(s, h)``: with
+    Denoised MDP's, ``x``'s reads ``(s_x, h_x, a)``; ``y``'s ``(s_y, h_y, 0)`` (a constant zero of width 1 for the
+    action: TorchRL's block GRU cannot initialise a zero-width input); ``z``'s ``(s_z, h_z, [a, s_x, h_x, s_y, h_y])``.
+    ``detach_context``: the other parts' ``[s, h]`` are read detached (no gradient flows back into them).
+    The logits ``[.., parts * num_categoricals, num_classes]`` are the parts' concatenated along the categoricals.
     It has the attributes and step methods (``_belief_and_logits``, ``_update_belief``) of an ``RSSMPriorV3``
     that TorchRL's tensor rollout and :class:`~mist_torchrl.policies.MistStateTransform` call.
     """
 
     def __init__(self, *, layout: DenoisedLayout, action_dim: int, hidden_dim: int, unimix: float,
-                 recurrent_model: str, num_blocks: int, norm_eps: float):
+                 recurrent_model: str, num_blocks: int, norm_eps: float, reads: dict | None = None,
+                 detach_context: bool = False):
         super().__init__()
         self.layout = layout
+        self.reads = dict(DENOISED_READS if reads is None else reads)
+        if set(self.reads) != set(layout.parts):
+            raise ValueError(f"DenoisedPrior reads {sorted(self.reads)} do not name the parts {list(layout.parts)}")
+        self.detach_context = detach_context
         sizes = dict(hidden_dim=hidden_dim, rnn_hidden_dim=layout.rnn_hidden_dim,
                      num_categoricals=layout.num_categoricals, num_classes=layout.num_classes, unimix=unimix,
                      recurrent_model=recurrent_model, num_blocks=num_blocks, norm_eps=norm_eps)
-        context = 2 * (layout.part_state_dim + layout.rnn_hidden_dim)  # [s_x, h_x, s_y, h_y]
-        inputs = {"x": action_dim, "y": 1, "z": action_dim + context}
+        part_dim = layout.part_state_dim + layout.rnn_hidden_dim
+        inputs = {part: (action_dim if acts else 0) + len(context) * part_dim or 1  # width 1: y's constant zero
+                  for part, (context, acts) in self.reads.items()}
         self.priors = nn.ModuleDict({
             part: RSSMPriorV3(action_shape=torch.Size([inputs[part]]), action_dim=inputs[part], **sizes)
-            for part in PARTS})
-        self.num_categoricals = len(PARTS) * layout.num_categoricals
+            for part in layout.parts})
+        self.num_categoricals = len(layout.parts) * layout.num_categoricals
         self.num_classes, self.unimix = layout.num_classes, unimix
         self.rnn_hidden_dim = layout.belief_dim
         self.action_shape = torch.Size([action_dim])
 
     def _inputs(self, state, belief, action) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         split = self.layout.split(state, belief)
-        (s_x, h_x), (s_y, h_y), (s_z, h_z) = (split[p] for p in PARTS)
         action = action.to(belief.dtype) if not action.is_floating_point() else action
-        context = torch.cat([action, s_x, h_x, s_y, h_y], -1)
-        return {"x": (s_x, h_x, action), "y": (s_y, h_y, belief.new_zeros(*belief.shape[:-1], 1)),
-                "z": (s_z, h_z, context)}
+        out = {}
+        for part, (context, acts) in self.reads.items():
+            read = [action] if acts else []
+            for other in context:
+                s, h = split[other]
+                read += [s.detach(), h.detach()] if self.detach_context else [s, h]
+            out[part] = (*split[part], torch.cat(read, -1) if read else belief.new_zeros(*belief.shape[:-1], 1))
+        return out
 
     def _belief_and_logits(self, state, belief, action) -> tuple[torch.Tensor, torch.Tensor]:
         """``(prior logits, next belief)`` without sampling (what ``RSSMRolloutV3``'s tensor path calls)."""
@@ -208,17 +225,17 @@ class DenoisedPosterior(nn.Module):
             part: RSSMPosteriorV3(hidden_dim=hidden_dim, num_categoricals=layout.num_categoricals,
                                   num_classes=layout.num_classes, rnn_hidden_dim=layout.rnn_hidden_dim,
                                   obs_embed_dim=obs_embed_dim, use_rms_norm=True, norm_eps=norm_eps, unimix=unimix)
-            for part in PARTS})
-        self.num_categoricals = len(PARTS) * layout.num_categoricals
+            for part in layout.parts})
+        self.num_categoricals = len(layout.parts) * layout.num_categoricals
         self.num_classes, self.unimix = layout.num_classes, unimix
 
     def _logits(self, belief: torch.Tensor, obs_embedding: torch.Tensor) -> torch.Tensor:
         beliefs = belief.split(self.layout.rnn_hidden_dim, -1)
-        return torch.cat([self.posteriors[p]._logits(h, obs_embedding) for p, h in zip(PARTS, beliefs)], -2)
+        return torch.cat([self.posteriors[p]._logits(h, obs_embedding) for p, h in zip(self.layout.parts, beliefs)], -2)
 
     def forward(self, belief: torch.Tensor, obs_embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         beliefs = belief.split(self.layout.rnn_hidden_dim, -1)
-        outs = [self.posteriors[p](h, obs_embedding) for p, h in zip(PARTS, beliefs)]
+        outs = [self.posteriors[p](h, obs_embedding) for p, h in zip(self.layout.parts, beliefs)]
         return torch.cat([o[0] for o in outs], -2), torch.cat([o[1] for o in outs], -1)
 
 
@@ -288,24 +305,31 @@ class PartedDreamerV3ModelLoss(DreamerV3ModelLoss):
 
     Keyword Args:
         layout: the latent's :class:`DenoisedLayout`.
-        beta: weight of the ``y`` and ``z`` KL.
+        beta: weight of the ``y`` and ``z`` KL (``x``'s is 1); or ``part_weights``: part name -> weight.
         free_nats: part name -> free nats.
         detach_output: as TorchRL's (the world model's output is returned detached); the stock KL is computed from
             a live output, so the flag is applied here, after the per-part KL.
         The rest go to ``DreamerV3ModelLoss`` (``kl_mode`` must be ``"separate"``; ``free_bits`` is unused).
     """
 
-    def __init__(self, world_model, *, layout: DenoisedLayout, beta: float, free_nats: dict[str, float],
-                 detach_output: bool = True, **kwargs):
+    def __init__(self, world_model, *, layout: DenoisedLayout, free_nats: dict[str, float], beta: float | None = None,
+                 part_weights: dict[str, float] | None = None, detach_output: bool = True, **kwargs):
         if kwargs.get("kl_mode", "separate") != "separate":
             raise ValueError(f"PartedDreamerV3ModelLoss prices DreamerV3's separate KL terms; kl_mode="
                              f"{kwargs['kl_mode']!r} is not supported (valid: 'separate')")
         kwargs.update(kl_mode="separate", free_bits=0.0)
         super().__init__(world_model, detach_output=False, **kwargs)
         self.layout = layout
-        self.part_weights = {"x": 1.0, "y": float(beta), "z": float(beta)}
-        self.free_nats = {part: float(free_nats[part]) for part in PARTS}
+        if (beta is None) == (part_weights is None):
+            raise ValueError("PartedDreamerV3ModelLoss takes one of beta (Denoised MDP's pricing) or part_weights")
+        weights = {"x": 1.0, "y": beta, "z": beta} if part_weights is None else part_weights
+        self.part_weights = {part: float(weights[part]) for part in layout.parts}
+        self.free_nats = {part: float(free_nats[part]) for part in layout.parts}
         self.detach_parts_output = detach_output
+
+    def part_weight(self, part: str) -> float | torch.Tensor:
+        """The weight of ``part``'s KL terms in this update."""
+        return self.part_weights[part]
 
     def forward(self, tensordict: TensorDictBase):
         td_out, out = super().forward(tensordict)
@@ -313,11 +337,12 @@ class PartedDreamerV3ModelLoss(DreamerV3ModelLoss):
         posterior = out.get(("next", self.tensor_keys.posterior_logits))
         c = self.layout.num_categoricals
         dynamic, representation = 0.0, 0.0
-        for i, part in enumerate(PARTS):
+        for i, part in enumerate(self.layout.parts):
             post_p, prior_p = posterior[..., i * c:(i + 1) * c, :], prior[..., i * c:(i + 1) * c, :]
             dyn, rep = categorical_kl_terms(post_p, prior_p, free_nats=self.free_nats[part], unimix=self.unimix)
-            dynamic = dynamic + self.part_weights[part] * dyn
-            representation = representation + self.part_weights[part] * rep
+            weight = self.part_weight(part)
+            dynamic = dynamic + weight * dyn
+            representation = representation + weight * rep
             with torch.no_grad():
                 _, raw = categorical_kl_terms(post_p, prior_p, free_nats=0.0, unimix=self.unimix)
             td_out.set(f"kl_{part}", raw.detach())
@@ -343,38 +368,22 @@ def make_denoised_rssm(*, layout: DenoisedLayout, action_dim: int, obs_embed_dim
     return prior, posterior, reward, continuation
 
 
+def part_view(layout: DenoisedLayout, parts: str) -> dict:
+    """What :func:`~mist_torchrl.world_model.dreamer.make_actor_value` takes to read the parts ``parts`` of the
+    latent: their sizes, the :class:`LatentView` and the whole latent's sizes."""
+    return dict(state_dim=len(parts) * layout.part_state_dim, belief_dim=len(parts) * layout.rnn_hidden_dim,
+                view=LatentView(layout, parts=parts), latent_dims=(layout.state_dim, layout.belief_dim))
+
+
 def denoised_wiring(layout, options: dict | None, reward_net: nn.Module, *, state_dim: int,
                      belief_dim: int) -> tuple[dict, KeyedModule | None, dict | None]:
     """What a denoised latent hands :func:`~mist_torchrl.world_model.dreamer.make_actor_value` (the part view and sizes), :func:`~mist_torchrl.world_model.dreamer.make_imagination_env`
-    (``r_x`` alone as the reward) and :func:`~mist_torchrl.world_model.dreamer.make_losses` (the per-part KL pricing); on the stock latent
+    (``r_x`` alone as the reward) and the model loss (the per-part KL pricing); on the stock latent
     (``layout=None``) the whole latent's sizes and ``None`` for the other two."""
     if layout is None:
         return dict(state_dim=state_dim, belief_dim=belief_dim), None, None
 
     read = options["actor_input"]
-    view = dict(state_dim=len(read) * layout.part_state_dim, belief_dim=len(read) * layout.rnn_hidden_dim,
-                view=LatentView(layout, parts=read), latent_dims=(layout.state_dim, layout.belief_dim))
     reward = KeyedModule(PartReward(reward_net, part="x"), in_keys=[keys.STATE, keys.BELIEF], out_keys=[keys.REWARD])
     pricing = dict(layout=layout, beta=options["beta"], free_nats=options["free_nats"], actor_parts=read)
-    return view, reward, pricing
-
-
-def denoised_setup(*, latent: str, denoised: dict | None, obs_shape: tuple[int, ...], free_bits: float,
-                    independent_blocks: bool, num_categoricals: int, num_classes: int, rnn_hidden_dim: int):
-    """``(layout, options)`` of ``latent="denoised"`` (``(None, None)`` for ``"stock"``), every unsupported
-    combination refused before anything is built."""
-    check_latent(latent)
-    if latent == "stock":
-        if denoised:
-            raise ValueError(f"denoised options {sorted(denoised)} were given with latent='stock'; they apply to "
-                             "latent='denoised' only")
-        return None, None
-    if len(obs_shape) == 3:
-        raise ValueError(f"latent='denoised' supports vector observations only; got pixels of shape "
-                         f"{tuple(obs_shape)} (use latent='stock', or a vector observation)")
-    if independent_blocks:
-        raise ValueError("latent='denoised' does not support independent_blocks=True (each part has its own "
-                         "block GRU already); use independent_blocks=False, or latent='stock'")
-    options = denoised_options(denoised, free_bits=free_bits)
-    return DenoisedLayout(num_categoricals=num_categoricals, num_classes=num_classes,
-                          rnn_hidden_dim=rnn_hidden_dim), options
+    return part_view(layout, read), reward, pricing

@@ -54,7 +54,7 @@ from torchrl.objectives.utils import SoftUpdate, ValueEstimators
 
 from mist_torchrl import keys
 from mist_torchrl.world_model.blocks import latent_blocks, make_independent_blocks
-from mist_torchrl.world_model.denoised import denoised_setup, denoised_wiring, make_denoised_rssm
+from mist_torchrl.world_model.latents import latent_networks, latent_setup, latent_wiring
 from mist_torchrl.world_model.networks import DreamerActorNet, KeyedModule, VectorDecoder, VectorEncoder
 
 __all__ = ["DreamerActorNet", "DreamerCollectionPolicy", "DreamerV3Parts", "FirstObservationPosterior", "ImaginationEnv",
@@ -191,12 +191,12 @@ class DreamerV3Parts:
     posterior_net: RSSMPosteriorV3 | None = None
     prior_net: RSSMPriorV3 | None = None  # (state, belief, action) -> (prior logits, prior state, next belief)
     spec: dict | None = None  # the agent spec it was built from (mist_torchrl.agent.make_agent)
-    latent_layout: object = None  # DenoisedLayout of latent="denoised" (world_model/denoised.py); None: stock
-    actor_parts: str | None = None  # latent="denoised": the parts the actor and value read ("x" or "xy")
+    latent_layout: object = None  # DenoisedLayout of latent="denoised" / "repo" (world_model/latents.py); None: stock
+    actor_parts: str | None = None  # a parted latent: the parts the actor and value read ("x" or "xy")
 
     def actor_view(self, state: torch.Tensor, belief: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The part of ``(state, belief)`` the actor, the value and the MIST structure read: all of it on the stock
-        latent, the ``actor_parts`` of a denoised one."""
+        latent, the ``actor_parts`` of a parted one."""
         if self.latent_layout is None:
             return state, belief
         return self.latent_layout.view(state, belief, self.actor_parts)
@@ -390,19 +390,20 @@ def make_actor_value(
 def make_imagination_env(
     *, prior_net: RSSMPriorV3, reward_net: nn.Module, reward_decoder: nn.Module, state_dim: int, belief_dim: int,
     action_low: torch.Tensor, action_high: torch.Tensor, device: torch.device | str = "cpu",
-    reward_model: TensorDictModuleBase | None = None,
+    reward_model: TensorDictModuleBase | None = None, transition: nn.Module | None = None,
 ) -> ImaginationEnv:
     """The imagination env: the prior's transition and the world model's own reward head, in TorchRL's
     ``WorldModelWrapper`` (:class:`ImaginationEnv`, a ``DreamerEnv``), with its ``state`` / ``belief``,
     action and reward specs. ``reward_model`` (``latent="denoised"``: ``r_x`` alone) replaces the reward head
-    ``reward_decoder(reward_net(state, belief))``."""
+    ``reward_decoder(reward_net(state, belief))``; ``transition`` (``latent="repo"``: ``x`` alone) the prior."""
     if reward_model is None:
         reward_model = TensorDictSequential(
             KeyedModule(reward_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["reward_logits"]),
             KeyedModule(reward_decoder, in_keys=["reward_logits"], out_keys=[keys.REWARD]),
         )
     imagination = WorldModelWrapper(
-        KeyedModule(prior_net, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION], out_keys=["_", keys.STATE, keys.BELIEF]),
+        KeyedModule(prior_net if transition is None else transition, in_keys=[keys.STATE, keys.BELIEF, keys.ACTION],
+                    out_keys=["_", keys.STATE, keys.BELIEF]),
         reward_model,
     )
     env = ImaginationEnv(imagination, prior_shape=torch.Size([state_dim]), belief_shape=torch.Size([belief_dim]),
@@ -421,27 +422,25 @@ def make_losses(
     dynamic_loss_weight: float, representation_loss_weight: float, continuation_horizon: float,
     imagination_horizon: int, entropy_bonus: float, use_reinforce: bool, gamma: float, lmbda: float,
     replay_value_loss_weight: float, slow_critic_tau: float, device: torch.device | str = "cpu",
-    denoised: dict | None = None,
+    parted: dict | None = None,
 ) -> tuple[DreamerV3Loss, SoftUpdate]:
     """``(loss, target_updater)``: TorchRL's ``DreamerV3ModelLoss`` / ``DreamerV3ActorLoss`` (TD(lambda) returns)
     / ``DreamerV3ValueLoss`` under one ``DreamerV3Loss`` (a :class:`~mist_torchrl.structure.MistDreamerV3Loss`
     with the structure terms when ``structure_loss`` is given), on ``device``, and the slow critic's
     ``SoftUpdate``. The continuation model of imagination is ``sigmoid(continuation_net)``.
 
-    ``denoised`` (``latent="denoised"``): ``{"layout", "beta", "free_nats", "actor_parts"}``: the model loss is a
-    :class:`~mist_torchrl.world_model.denoised.PartedDreamerV3ModelLoss` (KL priced by part, the additive reward
-    fitted by symlog squared error), and the structure reads the ``actor_parts`` of the posterior."""
+    ``parted`` (a parted latent, :func:`~mist_torchrl.world_model.latents.latent_wiring`): ``{"model_loss",
+    "layout", "actor_parts", ..}``: the model loss is ``model_loss(world_model, **DreamerV3's loss keywords)`` (a
+    :class:`~mist_torchrl.world_model.denoised.PartedDreamerV3ModelLoss`: KL priced by part), and the structure
+    reads the ``actor_parts`` of the posterior."""
     common = dict(num_reward_bins=num_reward_bins, kl_mode="separate", lambda_dynamic=dynamic_loss_weight,
                   lambda_representation=representation_loss_weight, unimix=unimix, lambda_continue=1.0,
                   continue_target_scale=1.0 - 1.0 / continuation_horizon, reco_symlog=not pixels,
                   detach_output=replay_value_loss_weight == 0)
-    if denoised is None:
+    if parted is None:
         model_loss = DreamerV3ModelLoss(world_model, free_bits=free_bits, **common)
     else:
-        from mist_torchrl.world_model.denoised import PartedDreamerV3ModelLoss
-
-        model_loss = PartedDreamerV3ModelLoss(world_model, layout=denoised["layout"], beta=denoised["beta"],
-                                              free_nats=denoised["free_nats"], reward_two_hot=False, **common)
+        model_loss = parted["model_loss"](world_model, **common)
     model_loss.set_keys(pixels=obs_key, reco_pixels="reco_" + obs_key)
     continuation = TensorDictSequential(
         KeyedModule(continuation_net, in_keys=[keys.STATE, keys.BELIEF], out_keys=["continue_logits"]),
@@ -461,7 +460,7 @@ def make_losses(
     else:
         from mist_torchrl.structure.loss import MistDreamerV3Loss
 
-        view = None if denoised is None else functools.partial(denoised["layout"].view, parts=denoised["actor_parts"])
+        view = None if parted is None else functools.partial(parted["layout"].view, parts=parted["actor_parts"])
         loss = MistDreamerV3Loss(model_loss, actor_loss, value_loss, structure_loss, latent_view=view, **loss_kwargs)
     loss = loss.to(device)
     return loss, SoftUpdate(value_loss, tau=slow_critic_tau)
@@ -477,7 +476,8 @@ def make_dreamer_v3(
     free_bits: float = 1.0, dynamic_loss_weight: float = 1.0, representation_loss_weight: float = 0.1,
     continuation_horizon: float = 333.0, entropy_bonus: float = 3e-4, use_reinforce: bool = False,
     replay_value_loss_weight: float = 0.3, slow_critic_tau: float = 0.02, independent_blocks: bool = False,
-    structure_loss=None, latent: str = "stock", denoised: dict | None = None, device: torch.device | str = "cpu",
+    structure_loss=None, latent: str = "stock", denoised: dict | None = None, repo: dict | None = None,
+    device: torch.device | str = "cpu",
 ) -> DreamerV3Parts:
     """Build a DreamerV3 agent from TorchRL modules and losses.
 
@@ -498,8 +498,11 @@ def make_dreamer_v3(
             (:func:`~mist_torchrl.world_model.blocks.make_independent_blocks`), so that
             latent coordinates can align with independent factors of the world.
         latent: ``"stock"`` (default, the paper's path): one RSSM. ``"denoised"``: three latent parts with
-            their own RSSMs, the KL priced by part (:mod:`mist_torchrl.world_model.denoised`); vectors only.
-        denoised: its options (:func:`~mist_torchrl.world_model.denoised.denoised_options`).
+            their own RSSMs, the KL priced by part (:mod:`mist_torchrl.world_model.denoised`); ``"repo"``: a task
+            part ``x`` not trained by the decoder, its KL held under a budget (:mod:`mist_torchrl.world_model.repo`);
+            vectors only.
+        denoised, repo: their options (:func:`~mist_torchrl.world_model.denoised.denoised_options`,
+            :func:`~mist_torchrl.world_model.repo.repo_options`).
         The rest are DreamerV3 sizes and loss hyperparameters (DreamerV3 paper
         names); ``mlp_layers`` is the depth of every MLP head.
 
@@ -517,9 +520,10 @@ def make_dreamer_v3(
     """
     action_dim = int(action_spec.shape[-1])
     low, high = (bound.reshape(-1, action_dim)[0].to(device) for bound in (action_spec.space.low, action_spec.space.high))
-    layout, options = denoised_setup(latent=latent, denoised=denoised, obs_shape=obs_shape, free_bits=free_bits,
-                                      independent_blocks=independent_blocks, num_categoricals=num_categoricals,
-                                      num_classes=num_classes, rnn_hidden_dim=rnn_hidden_dim)
+    layout, options = latent_setup(latent=latent, denoised=denoised, repo=repo, obs_shape=obs_shape,
+                                   free_bits=free_bits, independent_blocks=independent_blocks,
+                                   num_categoricals=num_categoricals, num_classes=num_classes,
+                                   rnn_hidden_dim=rnn_hidden_dim)
     state_dim, belief_dim = ((num_categoricals * num_classes, rnn_hidden_dim) if layout is None
                              else (layout.state_dim, layout.belief_dim))
     feat_dim = state_dim + belief_dim
@@ -534,14 +538,15 @@ def make_dreamer_v3(
         reward_net, reward_decoder, continuation_net = make_reward_continue_heads(
             feat_dim=feat_dim, num_reward_bins=num_reward_bins, **sizes)
     else:
-        (prior_net, posterior_net, reward_net, continuation_net), reward_decoder = make_denoised_rssm(
-            layout=layout, **rssm), None
+        decoder, prior_net, posterior_net, reward_net, reward_decoder, continuation_net = latent_networks(
+            latent, layout, decoder=decoder, num_reward_bins=num_reward_bins, **rssm)
     world_model = make_world_model(encoder=encoder, decoder=decoder, prior_net=prior_net, posterior_net=posterior_net,
                                    reward_net=reward_net, reward_decoder=reward_decoder,
                                    continuation_net=continuation_net, obs_key=obs_key)
     structure = structure_loss.structure if structure_loss is not None else None
-    view, imagination_reward, loss_denoised = denoised_wiring(layout, options, reward_net, state_dim=state_dim,
-                                                               belief_dim=belief_dim)
+    view, imagination_reward, imagination_prior, parted = latent_wiring(
+        latent, layout, options, reward_net=reward_net, prior_net=prior_net, state_dim=state_dim,
+        belief_dim=belief_dim, free_bits=free_bits)
     actor, acting_actor, value = make_actor_value(
         action_low=low, action_high=high, structure=structure, num_value_bins=num_value_bins, mlp_layers=mlp_layers,
         policy_min_std=policy_min_std, policy_max_std=policy_max_std, **view, **sizes)
@@ -549,7 +554,8 @@ def make_dreamer_v3(
                                      obs_key=obs_key)
     imagination_env = make_imagination_env(prior_net=prior_net, reward_net=reward_net, reward_decoder=reward_decoder,
                                            state_dim=state_dim, belief_dim=belief_dim, action_low=low,
-                                           action_high=high, device=device, reward_model=imagination_reward)
+                                           action_high=high, device=device, reward_model=imagination_reward,
+                                           transition=imagination_prior)
     loss, target_updater = make_losses(
         world_model=world_model, actor=actor, value=value, imagination_env=imagination_env,
         continuation_net=continuation_net, obs_key=obs_key, pixels=len(obs_shape) == 3, structure_loss=structure_loss,
@@ -558,7 +564,7 @@ def make_dreamer_v3(
         continuation_horizon=continuation_horizon, imagination_horizon=imagination_horizon,
         entropy_bonus=entropy_bonus, use_reinforce=use_reinforce, gamma=gamma, lmbda=lmbda,
         replay_value_loss_weight=replay_value_loss_weight, slow_critic_tau=slow_critic_tau, device=device,
-        denoised=loss_denoised)
+        parted=parted)
     return DreamerV3Parts(
         world_model=world_model, policy=policy.to(device), actor=actor, value=value, imagination_env=imagination_env,
         loss=loss, target_updater=target_updater, state_dim=state_dim, belief_dim=belief_dim, obs_key=obs_key,
