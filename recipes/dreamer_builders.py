@@ -45,10 +45,10 @@ def env_factory(cfg: DictConfig) -> EnvFactory:
     if e.name == "factored":
         return EnvFactory(suite="factored", task=e.task, spec=None if e.spec is None else str(e.spec),
                           distractors=distractors)
-    env_kwargs = dict(from_pixels=e.from_pixels, action_repeat=e.action_repeat, render=OmegaConf.to_container(e.render),
-                      max_episode_steps=e.max_episode_steps, parallel=e.parallel,
-                      batched=e.get("batched", False) and not e.parallel,
-                      suite_kwargs={k: v for k, v in OmegaConf.to_container(e).items() if k not in _COMMON_ENV_KEYS})
+    env_kwargs = {"from_pixels": e.from_pixels, "action_repeat": e.action_repeat, "render": OmegaConf.to_container(e.render),
+                      "max_episode_steps": e.max_episode_steps, "parallel": e.parallel,
+                      "batched": e.get("batched", False) and not e.parallel,
+                      "suite_kwargs": {k: v for k, v in OmegaConf.to_container(e).items() if k not in _COMMON_ENV_KEYS}}
     return EnvFactory(suite=e.name, task=e.task, env_kwargs=env_kwargs, distractors=distractors,
                       task_descriptor=e.task_descriptor)
 
@@ -77,11 +77,11 @@ def agent_spec(cfg: DictConfig, env) -> dict:
     dreamer.update(latent_spec(latent, OmegaConf.to_container(m[latent]) if m.get(latent) else {}))
     if not m.enabled:
         return make_agent_spec(env, dreamer=dreamer)
-    structure = dict(cover=m.cover, use_mask=m.mask, mine_hidden=m.mine_hidden, gate=m.gate,
-                     masked_dynamics=m.sufficiency_horizon > 1)
-    loss = dict(use_task=task_descriptor_in_use(cfg), lambda_sufficiency=m.sufficiency, mi_weight_end=m.mi_weight,
-                sparsity_end=m.sparsity, schedule_start=m.schedule_start, schedule_end=m.schedule_end,
-                sufficiency_horizon=m.sufficiency_horizon)
+    structure = {"cover": m.cover, "use_mask": m.mask, "mine_hidden": m.mine_hidden, "gate": m.gate,
+                     "masked_dynamics": m.sufficiency_horizon > 1}
+    loss = {"use_task": task_descriptor_in_use(cfg), "lambda_sufficiency": m.sufficiency, "mi_weight_end": m.mi_weight,
+                "sparsity_end": m.sparsity, "schedule_start": m.schedule_start, "schedule_end": m.schedule_end,
+                "sufficiency_horizon": m.sufficiency_horizon}
     return make_agent_spec(env, dreamer=dreamer, structure=structure, structure_loss=loss)
 
 
@@ -145,9 +145,9 @@ def build_collector(cfg: DictConfig, env, policy, device: torch.device, *, frame
     remaining = c.total_frames - frames_done
     workers = {}
     if distributed_collection(cfg):
-        workers = dict(factory=env_factory(cfg), num_envs=c.num_envs, workers=c.workers, backend=c.backend,
-                       ray_address=c.ray_address, seed=cfg.seed + frames_done if frames_done else cfg.seed,
-                       state_dim=parts.state_dim, belief_dim=parts.belief_dim)
+        workers = {"factory": env_factory(cfg), "num_envs": c.num_envs, "workers": c.workers, "backend": c.backend,
+                       "ray_address": c.ray_address, "seed": cfg.seed + frames_done if frames_done else cfg.seed,
+                       "state_dim": parts.state_dim, "belief_dim": parts.belief_dim}
     return make_collector(policy, device=device, env=env, frames_per_batch=c.frames_per_batch,
                           total_frames=max(remaining, c.frames_per_batch),
                           init_random_frames=max(0, c.init_random_frames - frames_done),

@@ -206,9 +206,8 @@ def validate_config(cfg: DictConfig) -> None:
         out = None
     if out is not None:
         check_writable_file(str(out))
-    if cfg.resume is not None:
-        if not Path(str(cfg.resume)).exists():
-            raise ConfigError(f"resume={str(cfg.resume)!r}: no such checkpoint folder")
+    if cfg.resume is not None and not Path(str(cfg.resume)).exists():
+        raise ConfigError(f"resume={str(cfg.resume)!r}: no such checkpoint folder")
 
 
 COLLECTOR_BACKENDS = BACKENDS

@@ -172,9 +172,9 @@ class DenoisedPrior(nn.Module):
         if set(self.reads) != set(layout.parts):
             raise ValueError(f"DenoisedPrior reads {sorted(self.reads)} do not name the parts {list(layout.parts)}")
         self.detach_context = detach_context
-        sizes = dict(hidden_dim=hidden_dim, rnn_hidden_dim=layout.rnn_hidden_dim,
-                     num_categoricals=layout.num_categoricals, num_classes=layout.num_classes, unimix=unimix,
-                     recurrent_model=recurrent_model, num_blocks=num_blocks, norm_eps=norm_eps)
+        sizes = {"hidden_dim": hidden_dim, "rnn_hidden_dim": layout.rnn_hidden_dim,
+                     "num_categoricals": layout.num_categoricals, "num_classes": layout.num_classes, "unimix": unimix,
+                     "recurrent_model": recurrent_model, "num_blocks": num_blocks, "norm_eps": norm_eps}
         part_dim = layout.part_state_dim + layout.rnn_hidden_dim
         inputs = {part: (action_dim if acts else 0) + len(context) * part_dim or 1  # width 1: y's constant zero
                   for part, (context, acts) in self.reads.items()}
@@ -371,8 +371,8 @@ def make_denoised_rssm(*, layout: DenoisedLayout, action_dim: int, obs_embed_dim
 def part_view(layout: DenoisedLayout, parts: str) -> dict:
     """What :func:`~mist_torchrl.world_model.dreamer.make_actor_value` takes to read the parts ``parts`` of the
     latent: their sizes, the :class:`LatentView` and the whole latent's sizes."""
-    return dict(state_dim=len(parts) * layout.part_state_dim, belief_dim=len(parts) * layout.rnn_hidden_dim,
-                view=LatentView(layout, parts=parts), latent_dims=(layout.state_dim, layout.belief_dim))
+    return {"state_dim": len(parts) * layout.part_state_dim, "belief_dim": len(parts) * layout.rnn_hidden_dim,
+                "view": LatentView(layout, parts=parts), "latent_dims": (layout.state_dim, layout.belief_dim)}
 
 
 def denoised_wiring(layout, options: dict | None, reward_net: nn.Module, *, state_dim: int,
@@ -381,9 +381,9 @@ def denoised_wiring(layout, options: dict | None, reward_net: nn.Module, *, stat
     (``r_x`` alone as the reward) and the model loss (the per-part KL pricing); on the stock latent
     (``layout=None``) the whole latent's sizes and ``None`` for the other two."""
     if layout is None:
-        return dict(state_dim=state_dim, belief_dim=belief_dim), None, None
+        return {"state_dim": state_dim, "belief_dim": belief_dim}, None, None
 
     read = options["actor_input"]
     reward = KeyedModule(PartReward(reward_net, part="x"), in_keys=[keys.STATE, keys.BELIEF], out_keys=[keys.REWARD])
-    pricing = dict(layout=layout, beta=options["beta"], free_nats=options["free_nats"], actor_parts=read)
+    pricing = {"layout": layout, "beta": options["beta"], "free_nats": options["free_nats"], "actor_parts": read}
     return part_view(layout, read), reward, pricing

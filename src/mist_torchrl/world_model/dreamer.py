@@ -239,7 +239,7 @@ def make_observation_codec(
             feat_dim, image_shape=tuple(obs_shape), depth=cnn_depth, mults=tuple(cnn_mults), norm_eps=norm_eps
         )
         return encoder, decoder
-    mlp = dict(depth=mlp_layers, num_cells=hidden_dim, norm_eps=norm_eps)
+    mlp = {"depth": mlp_layers, "num_cells": hidden_dim, "norm_eps": norm_eps}
     return VectorEncoder(obs_shape[-1], obs_embed_dim, **mlp), VectorDecoder(feat_dim, obs_shape[-1], **mlp)
 
 
@@ -253,8 +253,8 @@ def make_rssm(
     ``independent_blocks``: factorise both into ``num_blocks`` independent blocks, in place
     (:func:`~mist_torchrl.world_model.blocks.make_independent_blocks`).
     """
-    sizes = dict(hidden_dim=hidden_dim, rnn_hidden_dim=rnn_hidden_dim, num_categoricals=num_categoricals,
-                 num_classes=num_classes, unimix=unimix, norm_eps=norm_eps)
+    sizes = {"hidden_dim": hidden_dim, "rnn_hidden_dim": rnn_hidden_dim, "num_categoricals": num_categoricals,
+                 "num_classes": num_classes, "unimix": unimix, "norm_eps": norm_eps}
     prior_net = RSSMPriorV3(action_shape=torch.Size([action_dim]), action_dim=action_dim,
                             recurrent_model=recurrent_model, num_blocks=num_blocks, **sizes)
     posterior_net = RSSMPosteriorV3(obs_embed_dim=obs_embed_dim, use_rms_norm=True, **sizes)
@@ -269,7 +269,7 @@ def make_reward_continue_heads(
     """``(reward_net, reward_decoder, continuation_net)``: one-layer ``DreamerV3MLP`` heads on the
     ``(state, belief)`` features (reward logits over ``num_reward_bins`` two-hot bins, created first, and one
     continuation logit), and the ``SymExpTwoHot`` decoding of the reward logits."""
-    mlp = dict(depth=1, num_cells=hidden_dim, norm_eps=norm_eps)
+    mlp = {"depth": 1, "num_cells": hidden_dim, "norm_eps": norm_eps}
     reward_net = DreamerV3MLP(feat_dim, num_reward_bins, outscale=0.0, **mlp)
     return reward_net, SymExpTwoHot(num_reward_bins), DreamerV3MLP(feat_dim, 1, **mlp)
 
@@ -333,7 +333,7 @@ def make_actor_value(
     if (view is None) != (latent_dims is None):
         raise ValueError("make_actor_value: view and latent_dims go together (a denoised latent's part view)")
     view_prefix = [] if view is None else [view]
-    view_keys = {} if view is None else dict(state_key=view.out_keys[0], belief_key=view.out_keys[1])
+    view_keys = {} if view is None else {"state_key": view.out_keys[0], "belief_key": view.out_keys[1]}
     if structure is not None:
         from mist_torchrl.structure.mask import MASKED_BELIEF, MASKED_STATE
         from mist_torchrl.structure.networks import masked_features_module
@@ -351,7 +351,7 @@ def make_actor_value(
     else:
         head_keys, actor_prefix, value_prefix = [keys.STATE, keys.BELIEF], [], []
     feat_dim = state_dim + belief_dim
-    mlp = dict(depth=mlp_layers, num_cells=hidden_dim, norm_eps=norm_eps)
+    mlp = {"depth": mlp_layers, "num_cells": hidden_dim, "norm_eps": norm_eps}
     actor_params = KeyedModule(
         DreamerActorNet(feat_dim, action_dim, min_std=policy_min_std, max_std=policy_max_std, **mlp),
         in_keys=head_keys,
@@ -433,10 +433,10 @@ def make_losses(
     "layout", "actor_parts", ..}``: the model loss is ``model_loss(world_model, **DreamerV3's loss keywords)`` (a
     :class:`~mist_torchrl.world_model.denoised.PartedDreamerV3ModelLoss`: KL priced by part), and the structure
     reads the ``actor_parts`` of the posterior."""
-    common = dict(num_reward_bins=num_reward_bins, kl_mode="separate", lambda_dynamic=dynamic_loss_weight,
-                  lambda_representation=representation_loss_weight, unimix=unimix, lambda_continue=1.0,
-                  continue_target_scale=1.0 - 1.0 / continuation_horizon, reco_symlog=not pixels,
-                  detach_output=replay_value_loss_weight == 0)
+    common = {"num_reward_bins": num_reward_bins, "kl_mode": "separate", "lambda_dynamic": dynamic_loss_weight,
+                  "lambda_representation": representation_loss_weight, "unimix": unimix, "lambda_continue": 1.0,
+                  "continue_target_scale": 1.0 - 1.0 / continuation_horizon, "reco_symlog": not pixels,
+                  "detach_output": replay_value_loss_weight == 0}
     if parted is None:
         model_loss = DreamerV3ModelLoss(world_model, free_bits=free_bits, **common)
     else:
@@ -453,8 +453,8 @@ def make_losses(
     value_loss = DreamerV3ValueLoss(
         value, value_loss="two_hot", num_value_bins=num_value_bins, actor_loss=actor_loss, slow_critic_regularization=1.0
     )
-    loss_kwargs = dict(replay_value_loss_weight=replay_value_loss_weight, continuation_horizon=continuation_horizon,
-                       lmbda=lmbda)
+    loss_kwargs = {"replay_value_loss_weight": replay_value_loss_weight, "continuation_horizon": continuation_horizon,
+                       "lmbda": lmbda}
     if structure_loss is None:
         loss = DreamerV3Loss(model_loss, actor_loss, value_loss, **loss_kwargs)
     else:
@@ -527,7 +527,7 @@ def make_dreamer_v3(
     state_dim, belief_dim = ((num_categoricals * num_classes, rnn_hidden_dim) if layout is None
                              else (layout.state_dim, layout.belief_dim))
     feat_dim = state_dim + belief_dim
-    sizes = dict(hidden_dim=hidden_dim, norm_eps=norm_eps)
+    sizes = {"hidden_dim": hidden_dim, "norm_eps": norm_eps}
     encoder, decoder = make_observation_codec(obs_shape=obs_shape, feat_dim=feat_dim, obs_embed_dim=obs_embed_dim,
                                               mlp_layers=mlp_layers, cnn_depth=cnn_depth, cnn_mults=cnn_mults, **sizes)
     rssm = dict(action_dim=action_dim, obs_embed_dim=obs_embed_dim, unimix=unimix, recurrent_model=recurrent_model,

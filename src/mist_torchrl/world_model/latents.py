@@ -59,7 +59,7 @@ def latent_setup(*, latent: str, denoised: dict | None, repo: dict | None, obs_s
     if independent_blocks:
         raise ValueError(f"latent={latent!r} does not support independent_blocks=True (each part has its own "
                          "block GRU already); use independent_blocks=False, or latent='stock'")
-    sizes = dict(num_categoricals=num_categoricals, num_classes=num_classes, rnn_hidden_dim=rnn_hidden_dim)
+    sizes = {"num_categoricals": num_categoricals, "num_classes": num_classes, "rnn_hidden_dim": rnn_hidden_dim}
     if latent == "denoised":
         return DenoisedLayout(**sizes), denoised_options(denoised, free_bits=free_bits)
     return DenoisedLayout(**sizes, parts=REPO_PARTS), {**repo_options(repo), "actor_input": "x"}

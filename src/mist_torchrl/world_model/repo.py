@@ -187,7 +187,7 @@ def make_repo_rssm(*, layout: DenoisedLayout, action_dim: int, obs_embed_dim: in
     posterior = DenoisedPosterior(layout=layout, obs_embed_dim=obs_embed_dim, hidden_dim=hidden_dim, unimix=unimix,
                                   norm_eps=norm_eps)
     feat = layout.part_state_dim + layout.rnn_hidden_dim
-    mlp = dict(depth=1, num_cells=hidden_dim, norm_eps=norm_eps)
+    mlp = {"depth": 1, "num_cells": hidden_dim, "norm_eps": norm_eps}
     reward = PartHead(DreamerV3MLP(feat, num_reward_bins, outscale=0.0, **mlp), layout)
     continuation = PartHead(DreamerV3MLP(feat, 1, **mlp), layout)
     return prior, posterior, reward, SymExpTwoHot(num_reward_bins), continuation
