@@ -25,7 +25,8 @@ def plain(tmp_path_factory):
     return run_json(tmp_path_factory.mktemp("plain"))
 
 
-@pytest.mark.parametrize("method, skill_input", [("metra", "observation"), ("random", "observation"),
+@pytest.mark.parametrize("method, skill_input", [("metra", "observation"),
+                                                  pytest.param("random", "observation", marks=pytest.mark.slow),
                                                   ("mist", "observation"), ("mist", "latent")])
 def test_probing_phase_fills_the_replay_buffer_and_trains_to_the_end(tmp_path, plain, method, skill_input):
     result = run_json(tmp_path, f"exploration.method={method}", "exploration.fraction=0.5",
