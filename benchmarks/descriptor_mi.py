@@ -1,8 +1,8 @@
 """What MINE's MI term does to the mask when the task descriptor ``g`` varies across the data (issue 30).
 
 In one task the descriptor is constant, so ``MI(m * s, g)`` with ``g = [task, symlog reward]`` is the MI with the
-reward. Pooled over a task sequence, ``g`` names the task, and the MI term pays the mask for keeping whatever tells
-the tasks apart, whether or not a reward reads it. This study fits the recipe's structure objective
+reward. Pooled over a task sequence, ``g`` names the task, and the MI term could pay the mask for keeping whatever
+tells the tasks apart, whether or not a reward reads it. This study fits the recipe's structure objective
 (:class:`~mist_torchrl.structure.MistStructureLoss` at the recipe's weights: sufficiency 1, MI 0.1, sparsity 1,
 cosine schedules from 10% of training) on a latent that *is* the ground truth: each coordinate one factor of the
 sequence (the union of the tasks' factors, 0 where a task does not have the factor, standardised over the pooled
