@@ -29,7 +29,7 @@ def run_recipe(tmp_path, *overrides, timeout=300, forked=False):
                           cwd=tmp_path, env=env)
 
 
-@pytest.mark.parametrize("backend", ["csv", "none"])
+@pytest.mark.parametrize("backend", ["csv", pytest.param("none", marks=pytest.mark.slow)])
 def test_debug_smoke_writes_result(tmp_path, backend, debug_run):
     """The result JSON and plots of a debug run: MIST-WM with the csv logger (the shared ``debug_run``) and plain
     DreamerV3 without a logger (its own run). The other logger backends: the next test."""

@@ -121,13 +121,14 @@ def test_recipe_pixel_run_is_unchanged_and_writes_memmap_files_in_its_folder(tmp
                         ("once", ["replay_buffer.pixels_once=true", "replay_buffer.memmap=true"])):
         out = tmp_path / f"{name}.json"
         proc = subprocess.run(
-            [sys.executable, str(recipe), "preset=debug", "env.task=pixels", "collector.total_frames=800",
+            [sys.executable, str(recipe), "preset=debug", "env.task=pixels", "collector.total_frames=600",
              "eval.every=0", "eval.probe_episodes=0", "checkpoint.every=400", "logger.backend=none",
              "logger.progress=false", f"hydra.run.dir={tmp_path / name}", f"eval.out={out}", *extra],
             capture_output=True, text=True, timeout=400, cwd=tmp_path, env=dict(os.environ, WANDB_MODE="offline"),
             check=False)
         assert proc.returncode == 0, proc.stderr[-3000:]
         results[name] = json.loads(out.read_text())
+    assert results["plain"]["updates"] > 0 and results["plain"]["final_losses"]  # the learner read the stored frames
     for key in ("final_losses", "eval_return", "loss_curve", "updates"):
         assert results["plain"][key] == results["once"][key], key
     assert not (tmp_path / "plain" / "replay_memmap").exists()
