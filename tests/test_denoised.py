@@ -21,8 +21,9 @@ def env():
     env.close()
 
 
-def _agent(env, *, mist: bool = True, **denoised):
-    dreamer = {**DEBUG_DREAMER, "latent": "denoised", "denoised": denoised}
+def _agent(env, *, mist: bool = True, latent: str = "denoised", **options):
+    """A debug agent on ``latent`` (its options ``options``), with the MIST structure or (``mist=False``) without."""
+    dreamer = {**DEBUG_DREAMER, "latent": latent, latent: options}
     if not mist:
         return make_agent(agent_spec(env, dreamer=dreamer))
     return make_agent(agent_spec(env, dreamer=dreamer, structure=dict(MIST_STRUCTURE),

@@ -9,8 +9,9 @@ import math
 
 import pytest
 import torch
-from agents import DEBUG_DREAMER, MIST_LOSS, MIST_STRUCTURE
+from agents import DEBUG_DREAMER
 from tensordict import TensorDict
+from test_denoised import _agent as _parted_agent
 from test_denoised import _latent, _loc_scale, _sample
 from torchrl.objectives import categorical_kl_terms
 
@@ -28,11 +29,7 @@ def env():
 
 
 def _agent(env, *, mist: bool = True, **repo):
-    dreamer = {**DEBUG_DREAMER, "latent": "repo", "repo": repo}
-    if not mist:
-        return make_agent(agent_spec(env, dreamer=dreamer))
-    return make_agent(agent_spec(env, dreamer=dreamer, structure=dict(MIST_STRUCTURE),
-                                 structure_loss={**MIST_LOSS, "total_steps": 100}))
+    return _parted_agent(env, mist=mist, latent="repo", **repo)
 
 
 def _grads(module: torch.nn.Module, loss: torch.Tensor) -> list[torch.Tensor]:
