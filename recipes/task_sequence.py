@@ -22,7 +22,7 @@ import yaml
 from config_checks import CONFIG_DIR, ConfigError
 from omegaconf import DictConfig, OmegaConf
 
-from mist_torchrl.curriculum import CARRY, carry_agent, choose_task, score_candidates
+from mist_torchrl.curriculum import CARRY, carry_agent, choose_task, score_candidates, world_model_error
 from mist_torchrl.envs import SUITES, MissingDependencyError, SpecError, builtin_specs, canonical_task, suite_tasks
 from mist_torchrl.evaluation import write_json
 from mist_torchrl.training import replay_keys, rng_state, set_rng_state
@@ -96,6 +96,10 @@ def check_sequence(cfg: DictConfig) -> None:
                                       or target_frames < low):
         raise ConfigError(f"sequence.target_frames={target_frames!r} is out of range: null (collector.total_frames) "
                           f"or an integer >= num_envs * seq_len = {low}")
+    error_steps = s.get("error_steps", 0)
+    if isinstance(error_steps, bool) or not isinstance(error_steps, int) or error_steps < 0:
+        raise ConfigError(f"sequence.error_steps={error_steps!r} is out of range: an integer >= 0 (0: the world-model "
+                          "error per task is not measured)")
     for key in ("score_steps", "ensemble_updates", "members"):
         if isinstance(s[key], bool) or not isinstance(s[key], int) or s[key] < (2 if key == "members" else 1):
             raise ConfigError(f"sequence.{key}={s[key]!r} is out of range: an integer >= "
@@ -193,6 +197,39 @@ def score_tasks(cfg: DictConfig, candidates: list[tuple[str, DictConfig]], *, pa
     return score_candidates(parts, fit, batches, members=s.members, updates=s.ensemble_updates, seed=seed)
 
 
+#: Offset of the seed of the random-policy batches the world-model error is measured on (one fixed batch per task).
+ERROR_SEED_OFFSET = 7919
+
+
+def error_batches(cfg: DictConfig, configs, *, parts, build_env, device) -> list:
+    """One ``[num_envs, sequence.error_steps]`` batch of random-policy steps per task of ``configs``, the keys the
+    loss reads: the same data however the sequence went (its own random stream, seeded by ``seed`` and the task's
+    position; the global stream untouched), so the errors of different runs and stages compare."""
+    keep = [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
+    batches = []
+    for i, (_, task_cfg) in enumerate(configs):
+        seed = cfg.seed + ERROR_SEED_OFFSET + i
+        with torch.random.fork_rng(devices=[]), contextlib.closing(
+                build_env(task_cfg, num_envs=cfg.collector.num_envs, seed=seed, parts=parts)) as env:
+            torch.manual_seed(seed)
+            batch = env.rollout(cfg.sequence.error_steps, break_when_any_done=False)
+        batches.append(batch.select(*keep, strict=False).to(device))
+    return batches
+
+
+def error_entry(configs, batches, *, parts, stage: int, frames: int) -> dict:
+    """``world_model_error`` entry after stage ``stage`` (``frames`` env steps in all so far): each task's world-model
+    loss terms (:func:`~mist_torchrl.curriculum.world_model_error`) on its fixed batch, and ``max`` / ``argmax``:
+    the largest ``total`` over the tasks and whose it is (the paper's min-max target)."""
+    per_task = {}
+    with torch.random.fork_rng(devices=[]):  # the model's sampled posterior draws leave the global stream alone
+        for (name, _), batch in zip(configs, batches):
+            keep = [k for k in replay_keys(parts.loss) if k in batch.keys(True)]
+            per_task[name] = {k: round(v, 6) for k, v in world_model_error(parts, batch.select(*keep)).items()}
+    worst = max(per_task, key=lambda n: per_task[n]["total"])
+    return {"stage": stage, "frames": frames, "tasks": per_task, "max": per_task[worst]["total"], "argmax": worst}
+
+
 def next_task(cfg: DictConfig, left: list[int], configs, *, trained, generator, build_env, device, seed) -> dict:
     """The curriculum's pick among ``left`` (indices of ``configs``): a log entry with the candidates, their
     scores and probabilities, the task chosen and how."""
@@ -254,10 +291,12 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
     root = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"
     generator = torch.Generator().manual_seed(cfg.seed)
     results, order, picks, carried, in_task_root, pick = [], [], [], None, None, None
+    errors, batches = [], None
     if cfg.resume is not None:
         state, in_task_root = _resume_point(cfg.resume)
         if state is not None:
             results, order, picks, pick = state["results"], state["order"], state["picks"], state["pick"]
+            errors = state.get("errors", [])
             generator.set_state(state["generator"])
             set_rng_state(state["rng"])
             parts = make_agent(state["agent"], device=device)
@@ -286,7 +325,12 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
             result = train_task(task_cfg, task_envs, task_dir, start=start, handoff=handoff)
         results.append({"name": entry, "position": k, "run_dir": str(task_dir), **result})
         order.append(k)
-        write_sequence_result(cfg, run_dir, results, picks)
+        if s.get("error_steps", 0):
+            if batches is None:
+                batches = error_batches(cfg, configs, parts=handoff["parts"], build_env=build_env, device=device)
+            errors.append(error_entry(configs, batches, parts=handoff["parts"], stage=len(order) - 1,
+                                      frames=sum(int(r.get("frames", 0)) for r in results)))
+        write_sequence_result(cfg, run_dir, results, picks, errors)
         left = [i for i in range(len(configs)) if i not in order]
         if not left:
             break
@@ -295,8 +339,8 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
         carried = (handoff["parts"], handoff["optimizer"])
         if cfg.checkpoint.every:
             save_boundary(root / f"boundary_{len(order):03d}", results=results, order=order, picks=picks, pick=pick,
-                          generator=generator, parts=carried[0], optimizer=carried[1])
-    return write_sequence_result(cfg, run_dir, results, picks)
+                          generator=generator, parts=carried[0], optimizer=carried[1], errors=errors)
+    return write_sequence_result(cfg, run_dir, results, picks, errors)
 
 
 def preflight(configs, build_env) -> None:
@@ -314,24 +358,28 @@ def preflight(configs, build_env) -> None:
                               f"{first[1]} and {first[2]}: the tasks of a sequence share one agent")
 
 
-def save_boundary(folder: Path, *, results, order, picks, pick, generator, parts, optimizer) -> None:
+def save_boundary(folder: Path, *, results, order, picks, pick, generator, parts, optimizer, errors=()) -> None:
     """``<folder>/sequence.pt``, atomically: the results so far, the order, the picks and the next one, the
-    curriculum's and the global random streams, and the last trained agent (spec, weights, optimizer state)."""
+    curriculum's and the global random streams, the last trained agent (spec, weights, optimizer state) and the
+    world-model errors so far."""
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / (SEQUENCE_STATE + ".tmp")
     torch.save({"results": results, "order": order, "picks": picks, "pick": pick, "generator": generator.get_state(),
                 "rng": rng_state(), "agent": parts.spec, "loss": parts.loss.state_dict(),
-                "optimizer": optimizer.state_dict()}, tmp)
+                "optimizer": optimizer.state_dict(), "errors": list(errors)}, tmp)
     tmp.replace(folder / SEQUENCE_STATE)
 
 
-def write_sequence_result(cfg: DictConfig, run_dir: Path, results: list, picks: list) -> dict:
+def write_sequence_result(cfg: DictConfig, run_dir: Path, results: list, picks: list, errors: list = ()) -> dict:
     """The sequence's result (``eval.out``, and ``<run_dir>/sequence.json``): the switches, ``tasks`` in training
-    order, ``curriculum``; and ``sequence.png`` (each task's eval curve, and the curriculum's scores at each pick)."""
+    order, ``curriculum``, ``world_model_error`` (after each task, every task's; empty with
+    ``sequence.error_steps=0``); and ``sequence.png`` (each task's eval curve, the world-model errors, and the
+    curriculum's scores at each pick)."""
     from mist_torchrl.evaluation.transfer import plot_sequence
 
     result = {"sequence": OmegaConf.to_container(cfg.sequence, resolve=True), "seed": cfg.seed,
               "tasks": results, "curriculum": {"mode": cfg.sequence.curriculum, "picks": picks},
+              "world_model_error": list(errors),
               "wall_time_s": round(sum(r.get("wall_time_s", 0.0) for r in results), 2)}
     if cfg.eval.out:
         write_json(cfg.eval.out, result)

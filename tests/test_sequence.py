@@ -106,10 +106,35 @@ def test_the_sequence_plot_names_the_task_each_scored_pick_entered(tmp_path, mon
                    "stage": 0},
                   {"candidates": ["b", "c"], "scores": [2.0, 1.0], "probs": [0.99, 0.01], "chosen": "c",
                    "how": "random", "stage": 1},
-                  {"candidates": ["b"], "scores": None, "probs": None, "chosen": "b", "how": "last", "stage": 2}]}}
+                  {"candidates": ["b"], "scores": None, "probs": None, "chosen": "b", "how": "last", "stage": 2}]},
+              "world_model_error": [{"stage": i, "frames": 10 * (i + 1), "tasks": {n: {"total": 1.0 + i} for n in "abc"},
+                                     "max": 1.0 + i, "argmax": "a"} for i in range(3)]}
     plot_sequence(tmp_path / "s.png", result)
     assert (tmp_path / "s.png").stat().st_size > 0
     assert ticks == [([1], ["pick 1\nc (uniform)"])]  # one scored pick; the uniform one's choice, not the argmax
+
+
+def test_the_curriculum_summary_compares_the_final_max_error_and_returns_by_curriculum(tmp_path):
+    from mist_torchrl.evaluation.curriculum import curriculum_summary, main
+
+    def run(mode, seed, maxima, returns):
+        return {"curriculum": {"mode": mode}, "seed": seed,
+                "tasks": [{"name": n, "normalized_return": r} for n, r in zip("abc", returns)],
+                "world_model_error": [{"stage": i, "frames": 10 * (i + 1), "max": m, "argmax": "a", "tasks": {}}
+                                      for i, m in enumerate(maxima)]}
+
+    summary = curriculum_summary([run("random", 0, [3.0, 2.0], [0.2, 0.4, 0.6]),
+                                  run("random", 1, [3.0, 1.0], [0.0, 0.0, 0.3]),
+                                  run("disagreement", 0, [4.0, 0.5], [1.0, 1.0, 1.0])])
+    assert summary["by_curriculum"]["random"]["final_max_error"] == [2.0, 1.0]
+    assert summary["by_curriculum"]["random"]["mean_final_max_error"] == 1.5
+    assert summary["by_curriculum"]["random"]["mean_of_mean_normalized_return"] == pytest.approx(0.25)
+    assert summary["by_curriculum"]["disagreement"]["mean_final_max_error"] == 0.5
+    assert summary["runs"][0]["order"] == ["a", "b", "c"]
+    bare = tmp_path / "bare.json"
+    bare.write_text(json.dumps({"tasks": [], "curriculum": {"mode": "fixed"}}))
+    with pytest.raises(SystemExit):
+        main([str(bare)])
 
 
 @pytest.mark.parametrize("overrides, message", [
@@ -117,6 +142,7 @@ def test_the_sequence_plot_names_the_task_each_scored_pick_entered(tmp_path, mon
     (["sequence.tasks=[pair_reach]"], r"needs at least 2 tasks"),
     (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.grow=6"], r"sequence.grow=6 .* multiple of networks"),
     (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.curriculum=greedy"], r"sequence.curriculum='greedy'; valid"),
+    (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.error_steps=-1"], r"sequence.error_steps=-1 is out of range"),
     (["sequence.tasks=[pair_reach,missing.yaml]"], r"'missing.yaml': no such spec file"),
     (["sequence.tasks=[metaworld/door-unlock,metaworld/door-shut]"], r"'metaworld/door-shut': unknown metaworld task"),
 ])
@@ -164,6 +190,14 @@ def test_a_sequence_run_resumes_across_a_task_boundary(tmp_path):
     assert second["mist_factors"] == ["lamp", "heat"] and first["frames"] == second["frames"] == 400
     assert [p["how"] for p in result["curriculum"]["picks"]] == ["fixed", "last"]
     assert (full / "run" / "sequence.png").stat().st_size > 0
+    errors = result["world_model_error"]  # after each task, every task of the set on its fixed batch
+    assert [(e["stage"], e["frames"], sorted(e["tasks"])) for e in errors] == [
+        (0, 400, ["pair_lamp", "pair_reach"]), (1, 800, ["pair_lamp", "pair_reach"])]
+    for e in errors:
+        totals = {name: terms["total"] for name, terms in e["tasks"].items()}
+        assert e["max"] == max(totals.values()) and totals[e["argmax"]] == e["max"]
+        assert all(t["loss_model_reco"] > 0 and t["loss_model_reward"] >= 0 for t in e["tasks"].values())
+    assert errors[0]["tasks"] != errors[1]["tasks"]  # the second task's training moved the world model
 
     proc = run_recipe(again, *TINY, seq, f"resume={full / 'run' / 'checkpoints' / 'boundary_001'}",
                       f"eval.out={again / 'r.json'}")
@@ -173,3 +207,5 @@ def test_a_sequence_run_resumes_across_a_task_boundary(tmp_path):
     assert resumed["tasks"][0] == first
     assert resumed["tasks"][1]["eval_curve"] == second["eval_curve"]
     assert not (again / "run" / "tasks" / "0-pair_reach").exists()  # the first task was not trained again
+    # the first entry comes back from the boundary, the second is measured again on the same fixed batches
+    assert resumed["world_model_error"] == errors

@@ -57,6 +57,8 @@ sequence:               # a task sequence (README "Task sequences"); tasks empty
   members: 5            # disagreement: ensemble members M
   ensemble_updates: 200 # disagreement: the ensemble's updates on the last task's latent transitions
   score_steps: 64       # disagreement: random-policy steps per env (collector.num_envs envs) scored per candidate
+  error_steps: 64       # after each task, the world model's loss on every task of the set, each on one fixed batch of
+                        # this many random-policy steps per env (the min-max target's world-model error); 0: off
 
 collector:
   total_frames: 40000   # env steps, summed over the parallel envs

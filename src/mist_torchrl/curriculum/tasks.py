@@ -17,7 +17,7 @@ from tensordict import TensorDictBase
 from mist_torchrl.curriculum.scheduler import ensemble_disagreement
 from mist_torchrl.exploration.ensemble import EnsembleMLP
 
-__all__ = ["CARRY", "TaskScorer", "carry_agent", "latent_transitions", "score_candidates"]
+__all__ = ["CARRY", "TaskScorer", "carry_agent", "latent_transitions", "score_candidates", "world_model_error"]
 
 #: What :func:`carry_agent` keeps of the trained agent: ``all`` (every weight, widened: the paper's appendix
 #: widens decoders, reward, continuation, MINE and mask heads with their old weights), ``world_model`` (the task's
@@ -47,6 +47,19 @@ def latent_transitions(parts, sample: TensorDictBase) -> dict[str, torch.Tensor]
     return {"x": x.reshape(-1, x.shape[-1]), "action": td.get("action")[:, 1:].reshape(B * (T - 1), -1),
             "target": probs[:, 1:].reshape(B * (T - 1), -1),
             "reward_loss": losses.get("loss_model_reward").detach().float().mean()}
+
+
+@torch.no_grad()
+def world_model_error(parts, batch: TensorDictBase) -> dict[str, float]:
+    """The world model's loss terms on a ``[B, T]`` ``batch`` of one task's steps (the keys the loss reads): each
+    ``loss_model_*`` term of the model loss (batch mean, the weights of training), and ``total``, their sum (the
+    world-model error of the paper's min-max curriculum target). No gradient, no update: the model is unchanged."""
+    B, T = batch.shape
+    td = batch.clone()
+    td.update(parts.sample_template(B, T, batch.device))
+    losses, _ = parts.loss.model_loss(td)
+    terms = {k: float(losses.get(k).float().mean()) for k in sorted(losses.keys()) if k.startswith("loss_model_")}
+    return {**terms, "total": sum(terms.values())}
 
 
 class TaskScorer:

@@ -70,7 +70,9 @@ def plot_sequence(path: Path, result: dict) -> None:
     import matplotlib.pyplot as plt
 
     picks = [p for p in result["curriculum"]["picks"] if p.get("scores")]
-    fig, axes = plt.subplots(1, 2 if picks else 1, figsize=(11 if picks else 6, 4), squeeze=False)
+    errors = result.get("world_model_error") or []
+    panels = 1 + bool(errors) + bool(picks)
+    fig, axes = plt.subplots(1, panels, figsize=(5.5 * panels, 4), squeeze=False)
     ax = axes[0][0]
     for i, task in enumerate(result["tasks"]):
         curve = task["eval_curve"]
@@ -80,8 +82,19 @@ def plot_sequence(path: Path, result: dict) -> None:
     ax.set_title("prior" if result["sequence"]["prior"] else "from scratch")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    if picks:
+    if errors:
         ax = axes[0][1]
+        frames = [e["frames"] for e in errors]
+        for c, name in enumerate(errors[0]["tasks"]):
+            ax.plot(frames, [e["tasks"][name]["total"] for e in errors], marker="o", color=f"C{c}", label=name)
+        ax.plot(frames, [e["max"] for e in errors], color="black", lw=2.5, ls="--", label="max over tasks")
+        ax.set_xlabel("env steps of the sequence (after each task)")
+        ax.set_ylabel("world-model loss on the task's random-policy batch")
+        ax.set_title(f"world-model error ({result['curriculum'].get('mode', '?')} order)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if picks:
+        ax = axes[0][-1]
         width = 0.8 / max(len(p["candidates"]) for p in picks)
         centres, labels = [], []
         for p in picks:
