@@ -321,3 +321,59 @@ def test_recipe_debug_run_writes_the_parts_and_resumes_the_dual(tmp_path):
     assert float(got["model_loss.dual_step"]) == float(want["model_loss.dual_step"]) > float(half["model_loss.dual_step"])
     for key, value in want.items():
         assert torch.equal(value, got[key]), key
+
+
+def test_a_one_part_parted_latent_is_the_stock_model(env):
+    """The parted machinery with one part holding the whole latent, on the stock agent's own weights, computes what
+    the stock agent computes: the prior's steps (DenoisedPrior), imagination's transition (PartImaginationPrior),
+    the heads on a part (PartHead), the per-part KL (PartedDreamerV3ModelLoss) and the part view. A wiring fault in
+    any of them (a split, a concatenation, a weight, a free-nats rule) breaks the equality. (At the default spec and
+    budget a one-part latent built this way trained like stock: RESULTS.md, issue 31.)"""
+    from torchrl.objectives import DreamerV3ModelLoss
+
+    from mist_torchrl.world_model.denoised import DenoisedLayout, DenoisedPrior, LatentView, PartedDreamerV3ModelLoss
+    from mist_torchrl.world_model.repo import PartHead, PartImaginationPrior
+
+    torch.manual_seed(0)
+    stock = make_agent(agent_spec(env, dreamer=dict(DEBUG_DREAMER)))
+    prior = stock.prior_net
+    layout = DenoisedLayout(num_categoricals=prior.num_categoricals, num_classes=prior.num_classes,
+                            rnn_hidden_dim=prior.rnn_hidden_dim, parts=("x",))
+    sizes = {"hidden_dim": DEBUG_DREAMER["hidden_dim"], "unimix": prior.unimix,
+             "recurrent_model": DEBUG_DREAMER.get("recurrent_model", "block_gru"),
+             "num_blocks": DEBUG_DREAMER.get("num_blocks", 8), "norm_eps": DEBUG_DREAMER.get("norm_eps", 1e-4)}
+    one = DenoisedPrior(layout=layout, action_dim=int(prior.action_shape[-1]), reads={"x": ((), True)}, **sizes)
+    one.priors["x"].load_state_dict(prior.state_dict())
+    state, belief = torch.rand(4, stock.state_dim), torch.randn(4, stock.belief_dim)
+    action = torch.rand(4, int(prior.action_shape[-1])) * 2 - 1
+    torch.testing.assert_close(one._update_belief(state, belief, action), prior._update_belief(state, belief, action))
+    for ours, theirs in zip(one._belief_and_logits(state, belief, action), prior._belief_and_logits(state, belief, action)):
+        torch.testing.assert_close(ours, theirs)
+    torch.manual_seed(1)
+    imagined = PartImaginationPrior(one, part="x")(state, belief, action)
+    torch.manual_seed(1)
+    for ours, theirs in zip(imagined, prior(state, belief, action)):  # the same draw of the next state
+        torch.testing.assert_close(ours, theirs)
+    reward_net = stock.loss.model_loss.world_model.module[4].module
+    torch.testing.assert_close(PartHead(reward_net, layout)(state, belief), reward_net(state, belief))
+    view = LatentView(layout, parts="x")(TensorDict({keys.STATE: state, keys.BELIEF: belief}, [4]))
+    assert torch.equal(view["actor_state"], state) and torch.equal(view["actor_belief"], belief)
+
+    stock_loss = stock.loss.model_loss
+    common = {k: getattr(stock_loss, k) for k in (
+        "lambda_kl", "lambda_reco", "lambda_reward", "lambda_continue", "lambda_dynamic", "lambda_representation",
+        "unimix", "continue_target_scale", "reco_loss", "reco_symlog", "reward_two_hot", "num_reward_bins")}
+    sample = _sample(stock, env)
+    for free in (0.0, 1.0):
+        losses = []
+        for make in (lambda: DreamerV3ModelLoss(stock_loss.world_model, kl_mode="separate", free_bits=free, **common),
+                     lambda: PartedDreamerV3ModelLoss(stock_loss.world_model, layout=layout, part_weights={"x": 1.0},
+                                                      free_nats={"x": free}, kl_mode="separate", **common)):
+            loss = make()
+            loss.set_keys(pixels=stock.obs_key, reco_pixels="reco_" + stock.obs_key)
+            torch.manual_seed(2)
+            losses.append(loss(sample.clone())[0])
+        theirs, ours = losses
+        for key in ("loss_model_dynamic", "loss_model_representation", "loss_model_reward", "loss_model_reco"):
+            torch.testing.assert_close(ours.get(key), theirs.get(key))
+        assert float(theirs.get("loss_model_dynamic")) >= free  # the free nats bind where the KL is under them
