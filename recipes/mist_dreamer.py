@@ -86,8 +86,20 @@ def train(cfg: DictConfig, run_dir: Path | None = None) -> dict:
     if cfg.sequence.tasks:
         return in_run_folder(cfg, run_dir, lambda c, envs, d: train_sequence(
             c, envs, d, train_task=_train, build_optimizer=build_optimizer, build_env=build_env,
-            device=resolve_device(c)))
+            probe_task=_probe_task, device=resolve_device(c)))
     return in_run_folder(cfg, run_dir, _train)
+
+
+def _probe_task(cfg: DictConfig, parts, run_dir: Path) -> dict:
+    """The structure report of ``parts`` on task ``cfg``'s env, on the probe episodes of that task's own report
+    (the same seed), its R^2 plot in ``run_dir``: what a sequence reads an earlier task's mask with."""
+    with contextlib.ExitStack() as envs:
+        def env(num_envs: int, seed: int):
+            return envs.enter_context(closing_env(build_env(cfg, num_envs=num_envs, seed=seed, parts=parts)))
+
+        info = env(1, cfg.seed).suite_info
+        return probe_structure(cfg, parts, lambda n: env(n, cfg.seed + EVAL_SEED_OFFSET + 1), info=info,
+                               run_dir=run_dir, device=resolve_device(cfg))
 
 
 def _train(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *, start=None, handoff=None) -> dict:

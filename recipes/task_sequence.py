@@ -26,6 +26,7 @@ from mist_torchrl.curriculum import CARRY, carry_agent, choose_task, score_candi
 from mist_torchrl.envs import SUITES, MissingDependencyError, SpecError, builtin_specs, canonical_task, suite_tasks
 from mist_torchrl.evaluation import write_json
 from mist_torchrl.training import replay_keys, rng_state, set_rng_state
+from mist_torchrl.world_model import earlier_mask_state
 
 CURRICULA = ("fixed", "random", "disagreement")
 SEQUENCE_STATE = "sequence.pt"
@@ -279,10 +280,49 @@ def _resume_point(path) -> tuple[dict | None, Path | None]:
     return (torch.load(boundaries[-1], weights_only=False) if boundaries else None), path
 
 
+def mask_snapshot(parts) -> dict | None:
+    """The task's mask as training left it (``None`` without one, or a ``gate="block"`` mask): its state and the
+    state size it covers."""
+    structure = parts.structure
+    if structure is None or structure.mask.gate == "block":
+        return None
+    return {"mask": {k: v.detach().clone() for k, v in structure.mask.state_dict().items()},
+            "state_dim": int(parts.state_dim)}
+
+
+#: What an earlier task's mask on the final latent reports (``mask_on_final_latent``).
+EARLIER_MASK_KEYS = ("factor_r2_masked", "kept_factors", "mask_f1", "mask_active_dims", "statistic_r2")
+
+
+def earlier_masks(cfg: DictConfig, configs, order: list[int], results: list, snapshots: list, *, parts, probe_task,
+                  run_dir: Path) -> None:
+    """Each earlier task's mask on the latent the last task left (:func:`~mist_torchrl.world_model.
+    earlier_mask_state`: its own selection, the coordinates added since closed), probed on that task's env
+    (``probe_task``): ``results[i]["mask_on_final_latent"]``. The final mask is restored afterwards."""
+    mask = parts.structure.mask
+    final = {k: v.detach().clone() for k, v in mask.state_dict().items()}
+    for i, snapshot in enumerate(snapshots[:-1]):
+        if snapshot is None:
+            continue
+        folder = Path(results[i]["run_dir"]) / "mask_on_final_latent"
+        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            mask.load_state_dict(earlier_mask_state(snapshot["mask"], state_dim=snapshot["state_dim"],
+                                                    new_state_dim=parts.state_dim))
+            report = probe_task(configs[order[i]][1], parts, folder)
+        finally:
+            mask.load_state_dict(final)
+        if report:
+            results[i]["mask_on_final_latent"] = {"latent_dims": int(parts.state_dim + parts.belief_dim),
+                                                  **{k: report.get(k) for k in EARLIER_MASK_KEYS}}
+
+
 def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *, train_task, build_optimizer,
-                   build_env, device) -> dict:
+                   build_env, device, probe_task=None) -> dict:
     """Every task of ``sequence.tasks`` (module docstring); the result holds ``tasks`` (each task's result, in
-    training order) and ``curriculum`` (each pick's candidates, scores, probabilities)."""
+    training order) and ``curriculum`` (each pick's candidates, scores, probabilities). ``probe_task``
+    (``(task_cfg, parts, folder) -> structure report``): with the prior and a mask, each earlier task's mask is
+    probed on the final latent at the end (:func:`earlier_masks`)."""
     from mist_torchrl.agent import make_agent
 
     configs = task_configs(cfg, run_dir)
@@ -291,12 +331,12 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
     root = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"
     generator = torch.Generator().manual_seed(cfg.seed)
     results, order, picks, carried, in_task_root, pick = [], [], [], None, None, None
-    errors, batches = [], None
+    errors, batches, snapshots = [], None, []
     if cfg.resume is not None:
         state, in_task_root = _resume_point(cfg.resume)
         if state is not None:
             results, order, picks, pick = state["results"], state["order"], state["picks"], state["pick"]
-            errors = state.get("errors", [])
+            errors, snapshots = state.get("errors", []), state.get("masks", [])
             generator.set_state(state["generator"])
             set_rng_state(state["rng"])
             parts = make_agent(state["agent"], device=device)
@@ -325,6 +365,7 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
             result = train_task(task_cfg, task_envs, task_dir, start=start, handoff=handoff)
         results.append({"name": entry, "position": k, "run_dir": str(task_dir), **result})
         order.append(k)
+        snapshots.append(mask_snapshot(handoff["parts"]))
         if s.get("error_steps", 0):
             if batches is None:
                 batches = error_batches(cfg, configs, parts=handoff["parts"], build_env=build_env, device=device)
@@ -333,13 +374,17 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
         write_sequence_result(cfg, run_dir, results, picks, errors)
         left = [i for i in range(len(configs)) if i not in order]
         if not left:
+            if s.prior and probe_task is not None and handoff["parts"].structure is not None:
+                earlier_masks(cfg, configs, order, results, snapshots, parts=handoff["parts"], probe_task=probe_task,
+                              run_dir=run_dir)
             break
         pick = pick_next(cfg, left, configs, trained=(handoff["parts"], handoff["replay_buffer"]),
                          generator=generator, build_env=build_env, device=device, seed=cfg.seed + 1000 * len(order))
         carried = (handoff["parts"], handoff["optimizer"])
         if cfg.checkpoint.every:
             save_boundary(root / f"boundary_{len(order):03d}", results=results, order=order, picks=picks, pick=pick,
-                          generator=generator, parts=carried[0], optimizer=carried[1], errors=errors)
+                          generator=generator, parts=carried[0], optimizer=carried[1], errors=errors,
+                          masks=snapshots)
     return write_sequence_result(cfg, run_dir, results, picks, errors)
 
 
@@ -358,15 +403,16 @@ def preflight(configs, build_env) -> None:
                               f"{first[1]} and {first[2]}: the tasks of a sequence share one agent")
 
 
-def save_boundary(folder: Path, *, results, order, picks, pick, generator, parts, optimizer, errors=()) -> None:
+def save_boundary(folder: Path, *, results, order, picks, pick, generator, parts, optimizer, errors=(),
+                  masks=()) -> None:
     """``<folder>/sequence.pt``, atomically: the results so far, the order, the picks and the next one, the
-    curriculum's and the global random streams, the last trained agent (spec, weights, optimizer state) and the
-    world-model errors so far."""
+    curriculum's and the global random streams, the last trained agent (spec, weights, optimizer state), the
+    world-model errors and each task's mask so far."""
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / (SEQUENCE_STATE + ".tmp")
     torch.save({"results": results, "order": order, "picks": picks, "pick": pick, "generator": generator.get_state(),
                 "rng": rng_state(), "agent": parts.spec, "loss": parts.loss.state_dict(),
-                "optimizer": optimizer.state_dict(), "errors": list(errors)}, tmp)
+                "optimizer": optimizer.state_dict(), "errors": list(errors), "masks": list(masks)}, tmp)
     tmp.replace(folder / SEQUENCE_STATE)
 
 

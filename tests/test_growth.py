@@ -313,3 +313,27 @@ def test_the_collection_policy_acts_as_before_on_the_old_task():
     for a, b in zip(*out):
         assert torch.allclose(a["action"], b["action"], atol=1e-6)
         assert torch.allclose(a["next", "belief"], b["next", "belief"], atol=1e-6)
+
+
+def test_an_earlier_mask_on_the_grown_latent_keeps_its_selection_and_closes_the_new_coordinates():
+    """The earlier task's mask, placed on the latent grown twice since (:func:`earlier_mask_state`), gates the old
+    coordinates as it gated them on the old latent and closes every added one; the grown mask itself would open
+    them (a fresh mask's entries), so the closing is the function's, not growth's."""
+    from mist_torchrl.world_model import earlier_mask_state
+
+    parts, optimizer, _ = _trained_agent(mist=True)
+    with torch.no_grad():  # a selection: some gates closed, some open
+        parts.structure.mask.b_gate.copy_(torch.linspace(-2.0, 2.0, parts.structure.mask.b_gate.numel()))
+    old_state = {k: v.clone() for k, v in parts.structure.mask.state_dict().items()}
+    grown = grow_latent(grow_latent(parts, grow=GROW, optimizer=optimizer, seed=1).parts, grow=GROW, seed=2).parts
+    S, H, new = parts.state_dim, parts.belief_dim, slice(parts.state_dim, parts.state_dim + 2 * GROW)
+    state, belief = torch.rand(64, grown.state_dim), torch.randn(64, H)
+    _, grown_gate = grown.structure.masked(state, belief)
+    assert grown_gate[:, new].all()  # growth opens the new coordinates
+    grown.structure.mask.load_state_dict(earlier_mask_state(old_state, state_dim=S, new_state_dim=grown.state_dim))
+    _, gate = grown.structure.masked(state, belief)
+    _, old_gate = parts.structure.masked(torch.cat([state[:, :S]], -1), belief)
+    assert not gate[:, new].any()
+    torch.testing.assert_close(torch.cat([gate[:, :S], gate[:, S + 2 * GROW:]], -1), old_gate)
+    with pytest.raises(ValueError, match="smaller than the mask's state_dim"):
+        earlier_mask_state(old_state, state_dim=S, new_state_dim=S - 4)

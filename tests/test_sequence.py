@@ -174,11 +174,11 @@ def test_tasks_whose_actions_differ_are_refused_before_training(tmp_path):
 def test_a_sequence_run_resumes_across_a_task_boundary(tmp_path):
     """A two-task run with the prior, and the same run resumed from the checkpoint at its task boundary: the second
     task's result is the same to the last digit, the latent grew on entering it, the first task was not run again."""
-    seq = "sequence.tasks=[pair_reach,pair_lamp]"
+    seq = ("sequence.tasks=[pair_reach,pair_lamp]", "eval.probe_episodes=8")
     full, again = tmp_path / "full", tmp_path / "again"
     full.mkdir()
     again.mkdir()
-    proc = run_recipe(full, *TINY, seq, "checkpoint.every=400", f"eval.out={full / 'r.json'}")
+    proc = run_recipe(full, *TINY, *seq, "checkpoint.every=400", f"eval.out={full / 'r.json'}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads((full / "r.json").read_text())
     first, second = result["tasks"]
@@ -198,13 +198,18 @@ def test_a_sequence_run_resumes_across_a_task_boundary(tmp_path):
         assert e["max"] == max(totals.values()) and totals[e["argmax"]] == e["max"]
         assert all(t["loss_model_reco"] > 0 and t["loss_model_reward"] >= 0 for t in e["tasks"].values())
     assert errors[0]["tasks"] != errors[1]["tasks"]  # the second task's training moved the world model
+    # the first task's mask read on the final latent: its own selection there, the 4 coordinates added since closed
+    earlier = first["mask_on_final_latent"]
+    assert earlier["latent_dims"] == second["latent_dims"] and set(earlier["factor_r2_masked"]) == set(
+        first["factor_r2_masked"]) and earlier["mask_active_dims"] <= first["latent_dims"]
+    assert "mask_on_final_latent" not in second
 
-    proc = run_recipe(again, *TINY, seq, f"resume={full / 'run' / 'checkpoints' / 'boundary_001'}",
+    proc = run_recipe(again, *TINY, *seq, f"resume={full / 'run' / 'checkpoints' / 'boundary_001'}",
                       f"eval.out={again / 'r.json'}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "resumed the sequence after 1 of 2 tasks" in proc.stdout
     resumed = json.loads((again / "r.json").read_text())
-    assert resumed["tasks"][0] == first
+    assert resumed["tasks"][0] == first  # its mask on the final latent read again from the boundary's snapshot
     assert resumed["tasks"][1]["eval_curve"] == second["eval_curve"]
     assert not (again / "run" / "tasks" / "0-pair_reach").exists()  # the first task was not trained again
     # the first entry comes back from the boundary, the second is measured again on the same fixed batches

@@ -32,7 +32,7 @@ import torch
 
 from mist_torchrl.world_model.dreamer import DreamerV3Parts, make_dreamer_v3
 
-__all__ = ["Growth", "grow_latent", "grown_spec"]
+__all__ = ["Growth", "earlier_mask_state", "grow_latent", "grown_spec"]
 
 
 class Growth(NamedTuple):
@@ -90,6 +90,33 @@ def grown_spec(spec: dict, *, grow: int) -> dict:
     out = {**spec, "dreamer": dreamer}
     if structure is not None:
         out["structure"] = {**structure, "state_dim": int(structure["state_dim"]) + grow}
+    return out
+
+
+#: ``b_gate`` of a coordinate :func:`earlier_mask_state` closes: ``|s| + b_gate`` stays below 0 for any latent value.
+CLOSED_GATE = -1e6
+
+
+def earlier_mask_state(mask_state: dict, *, state_dim: int, new_state_dim: int) -> dict:
+    """An earlier task's mask (a ``GatedMask`` state dict over ``[state, belief]``, ``state_dim`` state coordinates)
+    on the latent it has grown into (``new_state_dim``): that task's selection, with nothing added.
+
+    The old coordinates keep their entries (``b_gate``, ``r_mag``, ``b_mag``, ``active``); the state coordinates
+    added since, at ``[state_dim, new_state_dim)`` as :func:`grow_latent` places them, are covered and closed
+    (``b_gate`` :data:`CLOSED_GATE`: gate 0 under either gate rule, ``1(|s| + b_gate > 0)`` or ``1(b_gate > 0)``),
+    since that task never chose them. Load it into the grown agent's ``structure.mask`` to read what the earlier
+    task's MIST states hold on the later latent (:func:`~mist_torchrl.evaluation.structure_report`)."""
+    grow = new_state_dim - state_dim
+    if grow < 0:
+        raise ValueError(f"new_state_dim={new_state_dim} is smaller than the mask's state_dim={state_dim}")
+    fill = {"b_gate": CLOSED_GATE, "r_mag": 0.0, "b_mag": 0.0, "active": True}
+    if set(mask_state) != set(fill):
+        raise ValueError(f"not a coordinate mask's state (entries {sorted(mask_state)}; expected {sorted(fill)}): "
+                         "a gate='block' mask has no per-coordinate selection to carry")
+    out = {}
+    for key, value in mask_state.items():
+        new = torch.full((grow,), fill[key], dtype=value.dtype, device=value.device)
+        out[key] = torch.cat([value[:state_dim], new, value[state_dim:]])
     return out
 
 
