@@ -366,10 +366,9 @@ def test_a_one_part_parted_latent_is_the_stock_model(env):
     sample = _sample(stock, env)
     for free in (0.0, 1.0):
         losses = []
-        for make in (lambda: DreamerV3ModelLoss(stock_loss.world_model, kl_mode="separate", free_bits=free, **common),
-                     lambda: PartedDreamerV3ModelLoss(stock_loss.world_model, layout=layout, part_weights={"x": 1.0},
-                                                      free_nats={"x": free}, kl_mode="separate", **common)):
-            loss = make()
+        for loss in (DreamerV3ModelLoss(stock_loss.world_model, kl_mode="separate", free_bits=free, **common),
+                     PartedDreamerV3ModelLoss(stock_loss.world_model, layout=layout, part_weights={"x": 1.0},
+                                              free_nats={"x": free}, kl_mode="separate", **common)):
             loss.set_keys(pixels=stock.obs_key, reco_pixels="reco_" + stock.obs_key)
             torch.manual_seed(2)
             losses.append(loss(sample.clone())[0])
