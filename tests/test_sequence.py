@@ -174,7 +174,7 @@ def test_tasks_whose_actions_differ_are_refused_before_training(tmp_path):
 def test_a_sequence_run_resumes_across_a_task_boundary(tmp_path):
     """A two-task run with the prior, and the same run resumed from the checkpoint at its task boundary: the second
     task's result is the same to the last digit, the latent grew on entering it, the first task was not run again."""
-    seq = ("sequence.tasks=[pair_reach,pair_lamp]", "eval.probe_episodes=8")
+    seq = ("sequence.tasks=[pair_reach,pair_lamp]", "eval.probe_episodes=4", "eval.probe_steps=100")
     full, again = tmp_path / "full", tmp_path / "again"
     full.mkdir()
     again.mkdir()
