@@ -294,8 +294,7 @@ def mask_snapshot(parts) -> dict | None:
 EARLIER_MASK_KEYS = ("factor_r2_masked", "kept_factors", "mask_f1", "mask_active_dims", "statistic_r2")
 
 
-def earlier_masks(cfg: DictConfig, configs, order: list[int], results: list, snapshots: list, *, parts, probe_task,
-                  run_dir: Path) -> None:
+def earlier_masks(configs, order: list[int], results: list, snapshots: list, *, parts, probe_task) -> None:
     """Each earlier task's mask on the latent the last task left (:func:`~mist_torchrl.world_model.
     earlier_mask_state`: its own selection, the coordinates added since closed), probed on that task's env
     (``probe_task``): ``results[i]["mask_on_final_latent"]``. The final mask is restored afterwards."""
@@ -375,8 +374,7 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
         left = [i for i in range(len(configs)) if i not in order]
         if not left:
             if s.prior and probe_task is not None and handoff["parts"].structure is not None:
-                earlier_masks(cfg, configs, order, results, snapshots, parts=handoff["parts"], probe_task=probe_task,
-                              run_dir=run_dir)
+                earlier_masks(configs, order, results, snapshots, parts=handoff["parts"], probe_task=probe_task)
             break
         pick = pick_next(cfg, left, configs, trained=(handoff["parts"], handoff["replay_buffer"]),
                          generator=generator, build_env=build_env, device=device, seed=cfg.seed + 1000 * len(order))

@@ -93,7 +93,8 @@ def grown_spec(spec: dict, *, grow: int) -> dict:
     return out
 
 
-#: ``b_gate`` of a coordinate :func:`earlier_mask_state` closes: ``|s| + b_gate`` stays below 0 for any latent value.
+#: ``b_gate`` of a coordinate :func:`earlier_mask_state` closes: ``|s| + b_gate`` stays below 0 for any latent value
+#: below 1e6 in magnitude (a one-hot state, a belief of tanh-bounded GRU units).
 CLOSED_GATE = -1e6
 
 
