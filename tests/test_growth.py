@@ -332,7 +332,7 @@ def test_an_earlier_mask_on_the_grown_latent_keeps_its_selection_and_closes_the_
     assert grown_gate[:, new].all()  # growth opens the new coordinates
     grown.structure.mask.load_state_dict(earlier_mask_state(old_state, state_dim=S, new_state_dim=grown.state_dim))
     _, gate = grown.structure.masked(state, belief)
-    _, old_gate = parts.structure.masked(torch.cat([state[:, :S]], -1), belief)
+    _, old_gate = parts.structure.masked(state[:, :S], belief)
     assert not gate[:, new].any()
     torch.testing.assert_close(torch.cat([gate[:, :S], gate[:, S + 2 * GROW:]], -1), old_gate)
     with pytest.raises(ValueError, match="smaller than the mask's state_dim"):
