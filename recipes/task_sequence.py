@@ -177,8 +177,13 @@ def task_configs(cfg: DictConfig, run_dir: Path) -> list[tuple[str, DictConfig]]
 
 
 # --------------------------------------------------------------------------- curriculum
+def _loss_keys(parts) -> list:
+    """The keys the loss reads of a batch, less the collector's bookkeeping."""
+    return [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
+
+
 def _samples(replay_buffer, parts, *, count: int, batch_size: int, seq_len: int, device) -> list:
-    keep = [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
+    keep = _loss_keys(parts)
     return [replay_buffer.sample().reshape(batch_size, seq_len).select(*keep, strict=False).to(device)
             for _ in range(count)]
 
@@ -190,7 +195,7 @@ def score_tasks(cfg: DictConfig, candidates: list[tuple[str, DictConfig]], *, pa
     env in ``collector.num_envs`` envs."""
     s, rb = cfg.sequence, cfg.replay_buffer
     fit = _samples(replay_buffer, parts, count=16, batch_size=rb.batch_size, seq_len=rb.seq_len, device=device)
-    keep = [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
+    keep = _loss_keys(parts)
     batches = []
     for _, task_cfg in candidates:
         with contextlib.closing(build_env(task_cfg, num_envs=cfg.collector.num_envs, seed=seed, parts=parts)) as env:
@@ -206,7 +211,7 @@ def error_batches(cfg: DictConfig, configs, *, parts, build_env, device) -> list
     """One ``[num_envs, sequence.error_steps]`` batch of random-policy steps per task of ``configs``, the keys the
     loss reads: the same data however the sequence went (its own random stream, seeded by ``seed`` and the task's
     position; the global stream untouched), so the errors of different runs and stages compare."""
-    keep = [k for k in replay_keys(parts.loss) if not (isinstance(k, tuple) and k[0] == "collector")]
+    keep = _loss_keys(parts)
     batches = []
     for i, (_, task_cfg) in enumerate(configs):
         seed = cfg.seed + ERROR_SEED_OFFSET + i
@@ -225,8 +230,7 @@ def error_entry(configs, batches, *, parts, stage: int, frames: int) -> dict:
     per_task = {}
     with torch.random.fork_rng(devices=[]):  # the model's sampled posterior draws leave the global stream alone
         for (name, _), batch in zip(configs, batches):
-            keep = [k for k in replay_keys(parts.loss) if k in batch.keys(True)]
-            per_task[name] = {k: round(v, 6) for k, v in world_model_error(parts, batch.select(*keep)).items()}
+            per_task[name] = {k: round(v, 6) for k, v in world_model_error(parts, batch).items()}
     worst = max(per_task, key=lambda n: per_task[n]["total"])
     return {"stage": stage, "frames": frames, "tasks": per_task, "max": per_task[worst]["total"], "argmax": worst}
 

@@ -29,6 +29,15 @@ CARRY = ("all", "world_model")
 _TASK_HEADS = ("actor_loss.actor_model.", "actor_loss.retnorm", "value_loss.", "structure_loss.")
 
 
+def _model_loss(parts, sample: TensorDictBase):
+    """``(td, (losses, posterior))``: the world model's loss on a copy ``td`` of a ``[B, T]`` sample, its recurrent
+    state zeroed as every replayed slice starts."""
+    B, T = sample.shape
+    td = sample.clone()
+    td.update(parts.sample_template(B, T, sample.device))
+    return td, parts.loss.model_loss(td)
+
+
 @torch.no_grad()
 def latent_transitions(parts, sample: TensorDictBase) -> dict[str, torch.Tensor]:
     """The world model's latent transitions on a replayed ``[B, T]`` ``sample`` (the keys the loss reads).
@@ -38,9 +47,7 @@ def latent_transitions(parts, sample: TensorDictBase) -> dict[str, torch.Tensor]
     ``reward_loss`` (the world model's reward loss on ``sample``, a scalar: the second term of Eq. 6).
     """
     B, T = sample.shape
-    td = sample.clone()
-    td.update(parts.sample_template(B, T, sample.device))
-    losses, out = parts.loss.model_loss(td)
+    td, (losses, out) = _model_loss(parts, sample)
     state, belief = out.get(("next", "state")), out.get(("next", "belief"))
     probs = torch.softmax(out.get(("next", "posterior_logits")).float(), -1).flatten(-2)
     x = torch.cat([state, belief], -1)[:, :-1]
@@ -54,10 +61,7 @@ def world_model_error(parts, batch: TensorDictBase) -> dict[str, float]:
     """The world model's loss terms on a ``[B, T]`` ``batch`` of one task's steps (the keys the loss reads): each
     ``loss_model_*`` term of the model loss (batch mean, the weights of training), and ``total``, their sum (the
     world-model error of the paper's min-max curriculum target). No gradient, no update: the model is unchanged."""
-    B, T = batch.shape
-    td = batch.clone()
-    td.update(parts.sample_template(B, T, batch.device))
-    losses, _ = parts.loss.model_loss(td)
+    _, (losses, _) = _model_loss(parts, batch)
     terms = {k: float(losses.get(k).float().mean()) for k in sorted(losses.keys()) if k.startswith("loss_model_")}
     return {**terms, "total": sum(terms.values())}
 
