@@ -27,7 +27,8 @@ suites:
     world_model: []
     policy: []
 # Sequence settings: the factored sequence "move" at the default preset (3 seeds), and the paper's Meta-World
-# compositional setting with one target at 10,000 env steps a task (1 seed); far below the paper's steps.
+# compositional and unseen-task settings with one target each at 10,000 env steps a task (1 seed); far below the
+# paper's steps.
 sequences:
   move:
     sources: [seq_move_1, seq_move_2]
@@ -39,6 +40,14 @@ sequences:
   metaworld_compositional:
     sources: [metaworld/door-unlock, metaworld/drawer-open, metaworld/faucet-close, metaworld/handle-pull]
     targets: [metaworld/door-open]
+    curriculum: disagreement
+    frames: 10000
+    target_frames: 10000
+    seeds: [0]
+    world_model: [eval.every=5000]
+  metaworld_unseen:
+    sources: [metaworld/door-unlock, metaworld/drawer-open, metaworld/faucet-close, metaworld/handle-pull]
+    targets: [metaworld/coffee-push]
     curriculum: disagreement
     frames: 10000
     target_frames: 10000
