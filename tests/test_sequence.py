@@ -120,7 +120,9 @@ def test_the_curriculum_summary_compares_the_final_max_error_and_returns_by_curr
     def run(mode, seed, maxima, returns):
         return {"curriculum": {"mode": mode}, "seed": seed,
                 "tasks": [{"name": n, "normalized_return": r} for n, r in zip("abc", returns)],
-                "world_model_error": [{"stage": i, "frames": 10 * (i + 1), "max": m, "argmax": "a", "tasks": {}}
+                "world_model_error": [{"stage": i, "frames": 10 * (i + 1), "max": m, "argmax": "a", "tasks": {
+                    "a": {"loss_model_reco": 1.0, "loss_model_reward": m, "loss_model_continue": 0.5, "total": 0.0},
+                    "b": {"loss_model_reco": 2.0 + m, "loss_model_kl": 1.0, "loss_model_reward": 0.0}}}
                                       for i, m in enumerate(maxima)]}
 
     summary = curriculum_summary([run("random", 0, [3.0, 2.0], [0.2, 0.4, 0.6]),
@@ -131,6 +133,11 @@ def test_the_curriculum_summary_compares_the_final_max_error_and_returns_by_curr
     assert summary["by_curriculum"]["random"]["mean_of_mean_normalized_return"] == pytest.approx(0.25)
     assert summary["by_curriculum"]["disagreement"]["mean_final_max_error"] == 0.5
     assert summary["runs"][0]["order"] == ["a", "b", "c"]
+    # The parts: reward and continuation against the rest; "total" counted in neither.
+    assert summary["runs"][0]["final_max_by_part"] == {"observation": {"max": 5.0, "argmax": "b"},
+                                                       "reward": {"max": 2.5, "argmax": "a"}}
+    assert summary["by_curriculum"]["random"]["mean_final_max_observation"] == pytest.approx(4.5)
+    assert summary["by_curriculum"]["random"]["mean_final_max_reward"] == pytest.approx(2.0)
     bare = tmp_path / "bare.json"
     bare.write_text(json.dumps({"tasks": [], "curriculum": {"mode": "fixed"}}))
     with pytest.raises(SystemExit):

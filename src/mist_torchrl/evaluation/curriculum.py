@@ -12,36 +12,64 @@ from __future__ import annotations
 import statistics
 from pathlib import Path
 
-__all__ = ["curriculum_row", "curriculum_summary", "plot_curricula"]
+__all__ = ["TASK_TERMS", "curriculum_row", "curriculum_summary", "error_parts", "plot_curricula"]
+
+# The world-model loss terms that depend on the task's reward (the rest, reconstruction and the KL terms, model the
+# observations and the dynamics, which the tasks of a set share).
+TASK_TERMS = ("loss_model_reward", "loss_model_continue")
+
+
+def error_parts(terms: dict) -> dict:
+    """One task's world-model error split in two: ``reward`` (the :data:`TASK_TERMS`) and ``observation`` (the
+    other terms: reconstruction and KL). A reward head that does not know the task cannot fit two tasks' rewards on
+    the same observations, so the reward part measures that, and the observation part what the set can share."""
+    reward = sum(v for k, v in terms.items() if k in TASK_TERMS)
+    observation = sum(v for k, v in terms.items() if k != "total" and k not in TASK_TERMS)
+    return {"observation": observation, "reward": reward}
 
 
 def curriculum_row(result: dict) -> dict:
     """One run: its curriculum, seed, training order, the max error after each task (``frames``, ``max``,
-    ``argmax``), the final max, each task's normalized return and their mean."""
+    ``argmax``), the final max, the final max of each part (:func:`error_parts`: ``final_max_by_part``, with the
+    task at the max), each task's normalized return and their mean."""
     errors = result.get("world_model_error") or []
     if not errors:
         raise ValueError("the result has no world_model_error: run the sequence with sequence.error_steps > 0")
     returns = {t["name"]: t.get("normalized_return") for t in result["tasks"]}
     known = [v for v in returns.values() if v is not None]
+    parts = {name: error_parts(terms) for name, terms in errors[-1]["tasks"].items()}
+    by_part = {}
+    for part in ("observation", "reward"):
+        if parts:
+            worst = max(parts, key=lambda name: parts[name][part])
+            by_part[part] = {"max": parts[worst][part], "argmax": worst}
     return {"curriculum": result["curriculum"]["mode"], "seed": result.get("seed"),
             "order": [t["name"] for t in result["tasks"]],
             "max_error": [{"frames": e["frames"], "max": e["max"], "argmax": e["argmax"]} for e in errors],
-            "final_max_error": errors[-1]["max"], "normalized_return": returns,
+            "final_max_error": errors[-1]["max"], "final_max_by_part": by_part, "normalized_return": returns,
             "mean_normalized_return": statistics.fmean(known) if known else None}
 
 
 def curriculum_summary(results: list[dict]) -> dict:
-    """``runs`` (:func:`curriculum_row` of each) and ``by_curriculum``: per curriculum the runs' final max errors and
-    mean normalized returns, with their means (seeds paired by the caller's choice of runs)."""
+    """``runs`` (:func:`curriculum_row` of each) and ``by_curriculum``: per curriculum the runs' final max errors (of
+    the whole loss and of each part, :func:`error_parts`) and mean normalized returns, with their means (seeds
+    paired by the caller's choice of runs)."""
     rows = [curriculum_row(r) for r in results]
     by = {}
     for row in rows:
-        entry = by.setdefault(row["curriculum"], {"seeds": [], "final_max_error": [], "mean_normalized_return": []})
+        entry = by.setdefault(row["curriculum"], {"seeds": [], "final_max_error": [], "final_max_observation": [],
+                                                  "final_max_reward": [], "mean_normalized_return": []})
         entry["seeds"].append(row["seed"])
         entry["final_max_error"].append(row["final_max_error"])
+        for part in ("observation", "reward"):
+            if part in row["final_max_by_part"]:
+                entry[f"final_max_{part}"].append(row["final_max_by_part"][part]["max"])
         entry["mean_normalized_return"].append(row["mean_normalized_return"])
     for entry in by.values():
         entry["mean_final_max_error"] = statistics.fmean(entry["final_max_error"])
+        for part in ("observation", "reward"):
+            values = entry[f"final_max_{part}"]
+            entry[f"mean_final_max_{part}"] = statistics.fmean(values) if values else None
         returns = [v for v in entry["mean_normalized_return"] if v is not None]
         entry["mean_of_mean_normalized_return"] = statistics.fmean(returns) if returns else None
     return {"runs": rows, "by_curriculum": by}
