@@ -85,8 +85,22 @@ def check_overrides(argv: list[str], *, config_dir: Path = CONFIG_DIR, config_na
             for concrete in _concrete_override_sets(overrides)]
 
 
+def _compose(config_name: str, overrides: list[str]) -> DictConfig:
+    """hydra's ``compose``, its composition errors (a mapping given for a list, a key set inside a leaf) as one
+    line naming the override and why."""
+    from hydra import compose
+    from hydra.errors import ConfigCompositionException
+
+    try:
+        return compose(config_name, overrides=overrides)
+    except ConfigCompositionException as err:
+        lines = [str(e).strip().splitlines()[0].rstrip(".") for e in (err, err.__cause__)
+                 if e is not None and str(e).strip()]
+        raise ConfigError(": ".join(lines)) from None
+
+
 def _check_concrete_overrides(overrides, config_dir: Path, config_name: str, validate) -> DictConfig:
-    from hydra import compose, initialize_config_dir
+    from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     groups = _groups(config_dir)
@@ -101,7 +115,7 @@ def _check_concrete_overrides(overrides, config_dir: Path, config_name: str, val
             group_overrides.append(o.input_line.lstrip("+"))
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
-        base = compose(config_name, overrides=group_overrides)
+        base = _compose(config_name, group_overrides)
         for o in overrides:
             key = o.key_or_group
             if key in groups or key.startswith(("hydra.", "hydra/")):  # hydra/launcher=joblib: hydra checks its own
@@ -116,8 +130,8 @@ def _check_concrete_overrides(overrides, config_dir: Path, config_name: str, val
                 valid = ", ".join(sorted(node.keys())) if isinstance(node, DictConfig) else "(not a section)"
                 added = " (a '+' key is one the recipe never reads)" if o.is_add() or o.is_force_add() else ""
                 raise ConfigError(f"unknown config key {key!r}{added}; valid keys at {where}: {valid}")
-        cfg = compose(config_name, overrides=[o.input_line.lstrip("+") for o in overrides
-                                              if not o.key_or_group.startswith(("hydra.", "hydra/"))])
+        cfg = _compose(config_name, [o.input_line.lstrip("+") for o in overrides
+                                     if not o.key_or_group.startswith(("hydra.", "hydra/"))])
     GlobalHydra.instance().clear()
     validate(cfg)
     return cfg

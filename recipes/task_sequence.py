@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 import yaml
 from config_checks import CONFIG_DIR, ConfigError
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from mist_torchrl.curriculum import CARRY, carry_agent, choose_task, score_candidates, world_model_error
 from mist_torchrl.envs import SUITES, MissingDependencyError, SpecError, builtin_specs, canonical_task, suite_tasks
@@ -37,12 +37,14 @@ def parse_task(entry) -> tuple[str, str, str | None]:
     """``(suite, task, spec path or None)`` of one ``sequence.tasks`` entry: ``suite/task`` (``metaworld/door-open``),
     a factored spec path (``*.yaml``), or a built-in factored spec name (``pair_reach``)."""
     entry = str(entry)
+    if entry.endswith((".yaml", ".yml")):  # a path first: factored/a.yaml is a file in a folder, not suite/task
+        if not Path(entry).is_file():
+            raise ConfigError(f"sequence.tasks entry {entry!r}: no such spec file")
+        return "factored", Path(entry).stem, entry
     suite, _, task = entry.partition("/")
     if task and suite in SUITES:
         return suite, task, None
-    if entry.endswith((".yaml", ".yml")) or Path(entry).is_file():
-        if not Path(entry).is_file():
-            raise ConfigError(f"sequence.tasks entry {entry!r}: no such spec file")
+    if Path(entry).is_file():
         return "factored", Path(entry).stem, entry
     if entry in builtin_specs():
         return "factored", entry, None
@@ -55,16 +57,26 @@ def _spec_source(suite_task: tuple[str, str, str | None]) -> str:
     return path or task
 
 
+def _task_identity(suite_task: tuple[str, str, str | None]) -> tuple[str, str]:
+    """What a duplicate is: the same spec file (a built-in name and its file are one task) or the same suite task
+    under the suite's own name (robosuite's ``lift`` and ``Lift``)."""
+    suite, task, path = suite_task
+    if suite == "factored":
+        source = Path(path) if path else builtin_specs().get(task)
+        return suite, str(source.resolve()) if source is not None else task
+    return suite, str(canonical_task(suite, task))
+
+
 def check_sequence(cfg: DictConfig) -> None:
     """``sequence.*`` before any compute: every entry a task, the factored specs able to share one agent, the
     switches valid, and growth possible on this config's latent (one line naming the bad value)."""
     s = cfg.sequence
+    if s.tasks is not None and not isinstance(s.tasks, (ListConfig, list, tuple)):
+        raise ConfigError(f"sequence.tasks={s.tasks!r} is not a list: give sequence.tasks=[A,B,...] (in brackets)")
     tasks = list(s.tasks or [])
     if len(tasks) < 2:
         raise ConfigError(f"sequence.tasks={tasks} needs at least 2 tasks (one task: leave sequence.tasks empty)")
     parsed = [parse_task(t) for t in tasks]
-    if len({str(t) for t in tasks}) != len(tasks):
-        raise ConfigError(f"sequence.tasks={tasks} names a task twice; each task is entered once")
     for key, valid in (("curriculum", CURRICULA), ("carry", CARRY)):
         if s[key] not in valid:
             raise ConfigError(f"sequence.{key}={s[key]!r}; valid choices: {', '.join(valid)}")
@@ -114,6 +126,13 @@ def check_sequence(cfg: DictConfig) -> None:
             if canonical_task(suite, task) not in valid:
                 raise ConfigError(f"sequence.tasks entry {str(entry)!r}: unknown {suite} task {task!r}; valid "
                                   f"{suite} tasks: {', '.join(valid)}")
+    seen = {}
+    for entry, p in zip(tasks, parsed):
+        key, entry = _task_identity(p), str(entry)
+        if key in seen:
+            twice = f"{entry!r} twice" if seen[key] == entry else f"one task twice ({seen[key]!r} and {entry!r})"
+            raise ConfigError(f"sequence.tasks={[str(t) for t in tasks]} names {twice}; each task is entered once")
+        seen[key] = entry
     factored = [(i, p) for i, p in enumerate(parsed) if p[0] == "factored"]
     if factored:
         from mist_torchrl.envs import load_spec, sequence_specs

@@ -152,10 +152,26 @@ def test_the_curriculum_summary_compares_the_final_max_error_and_returns_by_curr
     (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.error_steps=-1"], r"sequence.error_steps=-1 is out of range"),
     (["sequence.tasks=[pair_reach,missing.yaml]"], r"'missing.yaml': no such spec file"),
     (["sequence.tasks=[metaworld/door-unlock,metaworld/door-shut]"], r"'metaworld/door-shut': unknown metaworld task"),
+    (["sequence.tasks=pair_reach"], r"sequence.tasks='pair_reach' is not a list: give sequence.tasks=\[A,B"),
+    (["sequence.tasks={a:pair_reach,b:pair_lamp}"], r"override sequence.tasks=\{a:pair_reach.*Cannot merge DictConfig"),
+    (["sequence.tasks=[factored/pair_reach,pair_reach]"], r"names one task twice \('factored/pair_reach' and "),
 ])
 def test_a_bad_sequence_is_refused_before_compute(tmp_path, overrides, message):
     proc = run_recipe(tmp_path, *overrides, forked=True)
     assert refused(proc, message), proc.stderr
+
+
+def test_a_spec_path_in_a_folder_named_like_a_suite_is_a_path_and_its_twin_a_duplicate(tmp_path):
+    """``factored/c.yaml`` is the file in the folder ``factored/`` (not the factored suite's task ``c.yaml``), and
+    a built-in spec named once by its name and once by its file is one task twice."""
+    from mist_torchrl.envs import builtin_specs
+
+    (tmp_path / "factored").mkdir()
+    (tmp_path / "factored" / "c.yaml").write_text(builtin_specs()["seq_object_1"].read_text())
+    proc = run_recipe(tmp_path, "sequence.tasks=[factored/c.yaml,factored/d.yaml]", forked=True)
+    assert refused(proc, r"entry 'factored/d.yaml': no such spec file"), proc.stderr  # c.yaml was read as a file
+    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{builtin_specs()['pair_reach']}]", forked=True)
+    assert refused(proc, r"names one task twice \('pair_reach' and '.*pair_reach.yaml'\)"), proc.stderr
 
 
 def test_a_spec_that_does_not_parse_or_cannot_share_the_agent_is_refused(tmp_path):
