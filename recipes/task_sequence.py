@@ -84,8 +84,8 @@ def check_sequence(cfg: DictConfig) -> None:
         raise ConfigError(f"sequence.prior={s.prior!r}; valid choices: true, false")
     grow, classes = s.grow, cfg.networks.num_classes
     if isinstance(grow, bool) or not isinstance(grow, int) or grow < 0 or grow % classes:
-        raise ConfigError(f"sequence.grow={grow!r} is out of range: a multiple of networks.num_classes={classes} "
-                          "(the latent grows by whole categoricals), >= 0")
+        raise ConfigError(f"sequence.grow={grow!r} is out of range: an integer multiple of "
+                          f"networks.num_classes={classes} (the latent grows by whole categoricals), >= 0")
     if s.prior and grow and cfg.networks.independent_blocks:
         raise ConfigError("sequence.grow > 0 with networks.independent_blocks=true: growth would reassign the "
                           "categoricals to blocks; use sequence.grow=0 or independent_blocks=false")
@@ -101,7 +101,7 @@ def check_sequence(cfg: DictConfig) -> None:
             raise ConfigError(f"sequence.{key}={value!r} is out of range: valid {'> 0' if key == 'eta' else '0..1'}")
     targets = s.get("targets", 0)
     if isinstance(targets, bool) or not isinstance(targets, int) or not 0 <= targets < len(tasks):
-        raise ConfigError(f"sequence.targets={targets!r} is out of range: the number of final entries of "
+        raise ConfigError(f"sequence.targets={targets!r} is out of range: an integer, the number of final entries of "
                           f"sequence.tasks held for last, 0..{len(tasks) - 1}")
     target_frames = s.get("target_frames")
     low = cfg.collector.num_envs * cfg.replay_buffer.seq_len
