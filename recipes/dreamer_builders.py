@@ -185,7 +185,7 @@ def dreamer_result(cfg: DictConfig, record: RunRecord, *, info, parts, report: d
         "instruction": info.instruction or None,
         "kept_factors": report.get("kept_factors"), "mask_f1": report.get("mask_f1"),
         "factor_r2_masked": report.get("factor_r2_masked"), "factor_r2_full": report.get("factor_r2_full"),
-        "factor_r2_parts": report.get("factor_r2_parts"),
+        "factor_r2_parts": report.get("factor_r2_parts"), "counterfactual": report.get("counterfactual"),
         "mask_active_dims": report.get("mask_active_dims"),
         "reward_statistic": (list(statistic_names(info.reward_statistic)) if info.reward_statistic is not None
                              else None),

@@ -252,6 +252,57 @@ def test_report_probes_each_part(env, monkeypatch):
     assert out["mask_active_dims"] <= s + h
 
 
+def test_survival_is_the_slope_of_the_held_change_on_the_full_change():
+    from mist_torchrl.evaluation.counterfactual import episode_starts, survival_slopes
+
+    episode = torch.tensor([0, 0, 0, 1, 1, 1])
+    starts = episode_starts(episode)
+    assert starts.tolist() == [0, 0, 0, 3, 3, 3]
+    full = torch.tensor([[0.0, 1.0, 5.0], [1.0, 2.0, 5.0], [2.0, 0.0, 5.0], [1.0, 1.0, 2.0], [3.0, 2.0, 2.0],
+                         [0.0, 4.0, 2.0]])
+    held = torch.stack([full[:, 0], full[starts, 1], full[:, 2]], -1)  # column 1 frozen at the episode start
+    held[:, 0] = full[starts, 0] + 0.5 * (full[:, 0] - full[starts, 0])  # column 0 moves half as far
+    assert survival_slopes(full, held, starts, ["half", "frozen", "still"]) == {
+        "half": pytest.approx(0.5), "frozen": 0.0, "still": None}  # "still" never changes within an episode
+
+
+def test_the_counterfactual_decode_holds_the_named_parts_at_their_first_step(env):
+    """On probe rollouts of an untrained denoised agent: the held parts equal their episode-start values and x is
+    untouched; holding nothing reads every moving factor at survival 1, holding every part at 0 (whatever the
+    observation probe learned, the readings of a decode that does not move within an episode do not move)."""
+    from mist_torchrl.envs import make_env
+    from mist_torchrl.envs.make import add_recurrent_primer
+    from mist_torchrl.evaluation.counterfactual import counterfactual_survival, episode_starts, held_latent
+    from mist_torchrl.evaluation.probes import collect_latents
+
+    parts = _agent(env, mist=False)
+    layout = parts.latent_layout
+    probe_env = add_recurrent_primer(make_env("factored", spec="default", num_envs=4, seed=3),
+                                     state_dim=parts.state_dim, belief_dim=parts.belief_dim)
+    latents, factors = collect_latents(probe_env, parts.policy, steps=12,
+                                       latent_keys=(keys.STATE, keys.BELIEF, parts.obs_key))
+    probe_env.close()
+    state, belief = latents.get(keys.STATE), latents.get(keys.BELIEF)
+    starts = episode_starts(latents.get("episode"))
+    held_state, held_belief = held_latent(layout, state, belief, starts, ("y", "z"))
+    split, held = layout.split(state, belief), layout.split(held_state, held_belief)
+    assert torch.equal(held["x"][0], split["x"][0]) and torch.equal(held["x"][1], split["x"][1])
+    for part in ("y", "z"):
+        assert torch.equal(held[part][0], split[part][0][starts]) and torch.equal(held[part][1], split[part][1][starts])
+    assert not torch.equal(held["y"][1], split["y"][1])  # the beliefs do move, so holding them is a change
+    names = ["agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"]
+    kwargs = {"names": names, "steps": 50}
+    nothing = counterfactual_survival(parts, latents, factors, hold=(), **kwargs)
+    everything = counterfactual_survival(parts, latents, factors, hold=PARTS, **kwargs)
+    default = counterfactual_survival(parts, latents, factors, **kwargs)
+    moving = [n for n, v in nothing["survival"].items() if v is not None]
+    assert moving and all(nothing["survival"][n] == pytest.approx(1.0) for n in moving)
+    assert all(everything["survival"][n] == pytest.approx(0.0, abs=1e-6) for n in moving)
+    assert default["held"] == ["y", "z"] and set(default["observation_probe_r2"]) == set(names)
+    with pytest.raises(ValueError, match=r"hold names \['w'\], not parts of the latent; its parts: x, y, z"):
+        held_latent(layout, state, belief, starts, ("w",))
+
+
 @pytest.mark.parametrize(("override", "expected"), [
     ("mist.latent=foo", "mist.latent='foo' is not a latent; valid values: stock, denoised, repo"),
     ("mist.latent=denoised env.task=pixels", "mist.latent=denoised supports vector observations only"),
@@ -290,5 +341,6 @@ def test_recipe_debug_run_writes_the_parts(tmp_path):
     names = {"agent_x", "agent_y", "goal_x", "goal_y", "lamp", "noise"}
     assert list(result["factor_r2_parts"]) == list(PARTS)
     assert all(set(r2) == names for r2 in result["factor_r2_parts"].values())
+    assert result["counterfactual"]["held"] == ["y", "z"] and set(result["counterfactual"]["survival"]) == names
     assert set(result["factor_r2_masked"]) == names and result["mist"]["latent"] == "denoised"
     assert result["latent_dims"] == 3 * (4 * 4 + 16)  # debug sizes, three parts

@@ -306,6 +306,7 @@ def test_recipe_debug_run_writes_the_parts_and_resumes_the_dual(tmp_path):
     assert list(result["factor_r2_parts"]) == list(REPO_PARTS)
     assert all(set(r2) == names for r2 in result["factor_r2_parts"].values())
     assert set(result["factor_r2_masked"]) == names and result["mist"]["latent"] == "repo"
+    assert result["counterfactual"]["held"] == ["z"] and set(result["counterfactual"]["survival"]) == names
     assert result["latent_dims"] == 2 * (4 * 4 + 16)  # debug sizes, two parts
     for key in ("kl_x", "kl_z", "repo_beta"):
         assert len(result["loss_curve"][key]) == len(result["loss_curve"]["frames"]) and key in result["final_losses"]

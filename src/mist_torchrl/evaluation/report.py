@@ -16,6 +16,7 @@ from tensordict.nn import ProbabilisticTensorDictModule
 
 from mist_torchrl import keys
 from mist_torchrl.envs.spec import statistic_names, statistic_values
+from mist_torchrl.evaluation.counterfactual import counterfactual_survival
 from mist_torchrl.evaluation.probes import collect_latents, f1_score, kept_factors, probe_r2
 
 __all__ = ["actor_inputs", "plot_active_fraction", "plot_curve", "plot_r2_matrix", "r2_table", "statistic_probes",
@@ -67,8 +68,10 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         R^2, from what the actor reads, on plain DreamerV3 too, and from the full latent; ``None`` where
         the suite's reward statistic is unknown, with ``statistic_note`` saying so) and ``r2_rows`` (latent
         group -> factor -> R^2: full, masked, open / closed coordinates, z, h, blocks). ``factor_r2_parts``
-        (``latent="denoised"``): part name -> factor -> R^2 from that part's ``[z probabilities, h]``; ``None`` on
-        the stock latent. There the open / closed rows are over the coordinates the structure covers (the parts
+        (``latent="denoised"`` / ``"repo"``): part name -> factor -> R^2 from that part's ``[z probabilities, h]``;
+        ``None`` on the stock latent. ``counterfactual`` (a parted latent, vector observations): Denoised MDP's
+        check, each factor's survival in the decode with every part but ``x`` held at its first-step values
+        (:func:`~mist_torchrl.evaluation.counterfactual.counterfactual_survival`); ``None`` otherwise. There the open / closed rows are over the coordinates the structure covers (the parts
         the actor reads).
     """
     probe_env = make_probe_env(per_round)
@@ -100,7 +103,7 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         return probe_r2(features, factors, names=names, seed=seed, groups=episode, steps=probe_steps)
 
     out = {"factor_r2_full": probe(full), "factor_r2_masked": None, "kept_factors": None, "mask_f1": None,
-           "mask_active_dims": None, "factor_r2_parts": None}
+           "mask_active_dims": None, "factor_r2_parts": None, "counterfactual": None}
     rows = {"full latent": out["factor_r2_full"]}
     layout = getattr(parts, "latent_layout", None)
     if layout is not None:  # latent="denoised": each part probed from its own [z probabilities, h]
@@ -108,6 +111,9 @@ def structure_report(parts, make_probe_env: Callable[[int], object], *, episodes
         out["factor_r2_parts"] = {part: probe(torch.cat([split_probs[part], split[part][1]], -1))
                                   for part in layout.parts}
         rows.update({f"part {part}": r2 for part, r2 in out["factor_r2_parts"].items()})
+        if latents.get(obs_key).ndim == 2:  # Denoised MDP's check: decode with every part but x held
+            out["counterfactual"] = counterfactual_survival(parts, latents, factors, names=names, seed=seed,
+                                                            steps=probe_steps, device=device)
     if parts.structure is not None:
         # The structure's coordinates: the whole latent, or the parts the actor reads of a denoised one.
         view_state, view_belief = (parts.actor_view(state, belief) if layout is not None else (state, belief))
