@@ -26,9 +26,9 @@ suites:
     frames: null
     world_model: []
     policy: []
-# Sequence settings: the factored sequence "move" at the default preset (3 seeds), and the paper's Meta-World
-# compositional and unseen-task settings with one target each at 10,000 env steps a task (1 seed); far below the
-# paper's steps.
+# Sequence settings: the factored sequence "move" at the default preset (3 seeds), the paper's Meta-World
+# compositional and unseen-task settings with one target each, and its Kitchen skill-generalization setting MT-1,
+# each at 10,000 env steps a task (1 seed); far below the paper's steps.
 sequences:
   move:
     sources: [seq_move_1, seq_move_2]
@@ -48,6 +48,14 @@ sequences:
   metaworld_unseen:
     sources: [metaworld/door-unlock, metaworld/drawer-open, metaworld/faucet-close, metaworld/handle-pull]
     targets: [metaworld/coffee-push]
+    curriculum: disagreement
+    frames: 10000
+    target_frames: 10000
+    seeds: [0]
+    world_model: [eval.every=5000]
+  kitchen_mt1:
+    sources: [kitchen/microwave, kitchen/kettle, kitchen/stove, kitchen/light]
+    targets: [kitchen/mt1]
     curriculum: disagreement
     frames: 10000
     target_frames: 10000
