@@ -15,6 +15,7 @@ before any world model is trained, the empty-buffer rule).
 from __future__ import annotations
 
 import contextlib
+import copy
 from pathlib import Path
 
 import torch
@@ -80,8 +81,9 @@ def check_sequence(cfg: DictConfig) -> None:
     for key, valid in (("curriculum", CURRICULA), ("carry", CARRY)):
         if s[key] not in valid:
             raise ConfigError(f"sequence.{key}={s[key]!r}; valid choices: {', '.join(valid)}")
-    if not isinstance(s.prior, bool):
-        raise ConfigError(f"sequence.prior={s.prior!r}; valid choices: true, false")
+    for key in ("prior", "branch"):
+        if not isinstance(s.get(key, False), bool):
+            raise ConfigError(f"sequence.{key}={s[key]!r}; valid choices: true, false")
     grow, classes = s.grow, cfg.networks.num_classes
     if isinstance(grow, bool) or not isinstance(grow, int) or grow < 0 or grow % classes:
         raise ConfigError(f"sequence.grow={grow!r} is out of range: an integer multiple of "
@@ -103,6 +105,9 @@ def check_sequence(cfg: DictConfig) -> None:
     if isinstance(targets, bool) or not isinstance(targets, int) or not 0 <= targets < len(tasks):
         raise ConfigError(f"sequence.targets={targets!r} is out of range: an integer, the number of final entries of "
                           f"sequence.tasks held for last, 0..{len(tasks) - 1}")
+    if s.get("branch", False) and targets < 2:
+        raise ConfigError(f"sequence.branch=true with sequence.targets={targets}: branching starts every target from "
+                          "the agent the sources left, so it needs sequence.targets >= 2")
     target_frames = s.get("target_frames")
     low = cfg.collector.num_envs * cfg.replay_buffer.seq_len
     if target_frames is not None and (isinstance(target_frames, bool) or not isinstance(target_frames, int)
@@ -345,27 +350,21 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
     training order) and ``curriculum`` (each pick's candidates, scores, probabilities). ``probe_task``
     (``(task_cfg, parts, folder) -> structure report``): with the prior and a mask, each earlier task's mask is
     probed on the final latent at the end (:func:`earlier_masks`)."""
-    from mist_torchrl.agent import make_agent
-
     configs = task_configs(cfg, run_dir)
     preflight(configs, build_env)
     s = cfg.sequence
     root = Path(cfg.checkpoint.dir) if cfg.checkpoint.dir else run_dir / "checkpoints"
     generator = torch.Generator().manual_seed(cfg.seed)
     results, order, picks, carried, in_task_root, pick = [], [], [], None, None, None
-    errors, batches, snapshots = [], None, []
+    errors, batches, snapshots, branch_point = [], None, [], None
     if cfg.resume is not None:
         state, in_task_root = _resume_point(cfg.resume)
         if state is not None:
             results, order, picks, pick = state["results"], state["order"], state["picks"], state["pick"]
-            errors, snapshots = state.get("errors", []), state.get("masks", [])
+            errors, snapshots, branch_point = state.get("errors", []), state.get("masks", []), state.get("branch")
             generator.set_state(state["generator"])
             set_rng_state(state["rng"])
-            parts = make_agent(state["agent"], device=device)
-            parts.loss.load_state_dict(state["loss"])
-            optimizer = build_optimizer(configs[order[-1]][1], parts)
-            optimizer.load_state_dict(state["optimizer"])
-            carried = (parts, optimizer)
+            carried = _rebuild(state, configs[order[-1]][1], build_optimizer=build_optimizer, device=device)
         print(f"resumed the sequence after {len(order)} of {len(configs)} tasks")
     if pick is None:
         pick = pick_next(cfg, list(range(len(configs))), configs, trained=None, generator=generator,
@@ -377,6 +376,10 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
             task_cfg = OmegaConf.merge(task_cfg, {"resume": str(in_task_root / f"task_{k}")})
         in_task_root = None
         start = None
+        if s.prior and s.get("branch", False) and pick["how"] == "target":  # each target from the sources' agent
+            if branch_point is None:  # the first target: the agent the last source left
+                branch_point = _agent_state(*carried)
+            carried = _rebuild(branch_point, task_cfg, build_optimizer=build_optimizer, device=device)
         if s.prior and carried is not None:
             start = carry_agent(*carried, grow=s.grow, carry=s.carry, seed=cfg.seed + len(order))
         picks.append({**pick, "chosen": entry, "stage": len(order)})
@@ -405,7 +408,7 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
         if cfg.checkpoint.every:
             save_boundary(root / f"boundary_{len(order):03d}", results=results, order=order, picks=picks, pick=pick,
                           generator=generator, parts=carried[0], optimizer=carried[1], errors=errors,
-                          masks=snapshots)
+                          masks=snapshots, branch=branch_point)
     return write_sequence_result(cfg, run_dir, results, picks, errors)
 
 
@@ -424,16 +427,35 @@ def preflight(configs, build_env) -> None:
                               f"{first[1]} and {first[2]}: the tasks of a sequence share one agent")
 
 
+def _agent_state(parts, optimizer) -> dict:
+    """A copy of an agent that later training does not touch: its spec, weights and optimizer state."""
+    return {"agent": parts.spec, "loss": {k: v.detach().clone() for k, v in parts.loss.state_dict().items()},
+            "optimizer": copy.deepcopy(optimizer.state_dict())}
+
+
+def _rebuild(state: dict, task_cfg: DictConfig, *, build_optimizer, device) -> tuple:
+    """``(parts, optimizer)`` from :func:`_agent_state`'s (or a boundary's) ``agent`` / ``loss`` / ``optimizer``."""
+    from mist_torchrl.agent import make_agent
+
+    parts = make_agent(state["agent"], device=device)
+    parts.loss.load_state_dict(state["loss"])
+    optimizer = build_optimizer(task_cfg, parts)
+    optimizer.load_state_dict(state["optimizer"])
+    return parts, optimizer
+
+
 def save_boundary(folder: Path, *, results, order, picks, pick, generator, parts, optimizer, errors=(),
-                  masks=()) -> None:
+                  masks=(), branch=None) -> None:
     """``<folder>/sequence.pt``, atomically: the results so far, the order, the picks and the next one, the
     curriculum's and the global random streams, the last trained agent (spec, weights, optimizer state), the
-    world-model errors and each task's mask so far."""
+    world-model errors, each task's mask so far and (``sequence.branch``, once a target was entered) the agent the
+    sources left."""
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / (SEQUENCE_STATE + ".tmp")
     torch.save({"results": results, "order": order, "picks": picks, "pick": pick, "generator": generator.get_state(),
                 "rng": rng_state(), "agent": parts.spec, "loss": parts.loss.state_dict(),
-                "optimizer": optimizer.state_dict(), "errors": list(errors), "masks": list(masks)}, tmp)
+                "optimizer": optimizer.state_dict(), "errors": list(errors), "masks": list(masks),
+                "branch": branch}, tmp)
     tmp.replace(folder / SEQUENCE_STATE)
 
 

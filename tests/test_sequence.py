@@ -144,7 +144,60 @@ def test_the_curriculum_summary_compares_the_final_max_error_and_returns_by_curr
         main([str(bare)])
 
 
+@pytest.mark.parametrize("branch", [False, True])
+def test_branched_targets_start_from_the_agent_the_sources_left(tmp_path, monkeypatch, branch):
+    """``sequence.branch=true``: both targets start from the weights the source left (the second target does not
+    see the first); false: the second starts from the first's. The per-task training is a stand-in that shifts
+    every weight by the task's number, so each start says which tasks trained before it."""
+    import contextlib
+
+    from conftest import ROOT
+
+    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
+    from config_checks import CONFIG_DIR, check_overrides
+    from dreamer_builders import build_agent, build_env, build_optimizer
+    from dreamer_config import validate_config
+    from task_sequence import train_sequence
+
+    (cfg,) = check_overrides([*TINY, "sequence.tasks=[pair_reach,pair_lamp,seq_move_1]", "sequence.targets=2",
+                              f"sequence.branch={str(branch).lower()}", "sequence.error_steps=0",
+                              "checkpoint.every=200", "sequence.grow=0"], config_dir=CONFIG_DIR,
+                             validate=validate_config)
+    starts = []
+
+    def train_task(task_cfg, envs, task_dir, *, start=None, handoff=None):
+        if start is None:
+            with contextlib.closing(build_env(task_cfg, num_envs=1, seed=0)) as env:
+                parts = build_agent(task_cfg, env, torch.device("cpu"))
+        else:
+            parts = start.parts
+        weight = next(parts.loss.parameters())
+        starts.append(weight.detach().clone())
+        with torch.no_grad():
+            for p in parts.loss.parameters():
+                p.add_(float(len(starts)))  # "training": task k shifts every weight by k
+        handoff.update(parts=parts, optimizer=build_optimizer(task_cfg, parts), replay_buffer=None)
+        return {"frames": 0, "eval_return": 0.0, "eval_curve": {"frames": [0], "eval_return": [0.0]}}
+
+    result = train_sequence(cfg, contextlib.ExitStack(), tmp_path, train_task=train_task,
+                            build_optimizer=build_optimizer, build_env=build_env, device=torch.device("cpu"))
+    assert [t["name"] for t in result["tasks"]] == ["pair_reach", "pair_lamp", "seq_move_1"]
+    torch.testing.assert_close(starts[1], starts[0] + 1)  # the first target: from the source (shifted by 1)
+    second = starts[0] + 1 if branch else starts[0] + 1 + 2  # branched: the source's; else after target 1 (+2)
+    torch.testing.assert_close(starts[2], second)
+    if branch:  # resumed after the first target, the second still starts from the source's agent (the boundary's)
+        from omegaconf import OmegaConf
+
+        resumed = OmegaConf.merge(cfg, {"resume": str(tmp_path / "checkpoints" / "boundary_002")})
+        train_sequence(resumed, contextlib.ExitStack(), tmp_path / "resumed", train_task=train_task,
+                       build_optimizer=build_optimizer, build_env=build_env, device=torch.device("cpu"))
+        assert len(starts) == 4
+        torch.testing.assert_close(starts[3], starts[0] + 1)
+
+
 @pytest.mark.parametrize("overrides, message", [
+    (["sequence.tasks=[pair_reach,pair_lamp,chain]", "sequence.targets=1", "sequence.branch=true"],
+     r"sequence.branch=true with sequence.targets=1: .* needs sequence.targets >= 2"),
     (["sequence.tasks=[pair_reach,no_such_task]"], r"'no_such_task' is not a task: give suite/task"),
     (["sequence.tasks=[pair_reach]"], r"needs at least 2 tasks"),
     (["sequence.tasks=[pair_reach,pair_lamp]", "sequence.grow=6"], r"sequence.grow=6 .* multiple of networks"),

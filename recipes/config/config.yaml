@@ -52,6 +52,8 @@ sequence:               # a task sequence (README "Task sequences"); tasks empty
   targets: 0            # the last N entries of tasks are targets (skill / compositional generalization): entered
                         # after every other task, in the given order; the curriculum orders the others (0: all)
   target_frames: null   # env steps of each target task (the paper's adaptation steps); null: collector.total_frames
+  branch: false         # true: every target starts from the agent the sources left (the targets do not see one
+                        # another: one run evaluates several targets); false: each from the last task's, as any task
   eta: 0.1              # disagreement: Boltzmann temperature (paper's curriculum table)
   p_dr: 0.3             # disagreement: probability of a uniform pick (domain randomisation)
   members: 5            # disagreement: ensemble members M
