@@ -396,7 +396,7 @@ def train_sequence(cfg: DictConfig, envs: contextlib.ExitStack, run_dir: Path, *
                 batches = error_batches(cfg, configs, parts=handoff["parts"], build_env=build_env, device=device)
             errors.append(error_entry(configs, batches, parts=handoff["parts"], stage=len(order) - 1,
                                       frames=sum(int(r.get("frames", 0)) for r in results)))
-        write_sequence_result(cfg, run_dir, results, picks, errors)
+        write_sequence_result(cfg, run_dir, results, picks, errors, final=False)
         left = [i for i in range(len(configs)) if i not in order]
         if not left:
             if s.prior and probe_task is not None and handoff["parts"].structure is not None:
@@ -459,9 +459,11 @@ def save_boundary(folder: Path, *, results, order, picks, pick, generator, parts
     tmp.replace(folder / SEQUENCE_STATE)
 
 
-def write_sequence_result(cfg: DictConfig, run_dir: Path, results: list, picks: list, errors: list = ()) -> dict:
-    """The sequence's result (``eval.out``, and ``<run_dir>/sequence.json``): the switches, ``tasks`` in training
-    order, ``curriculum``, ``world_model_error`` (after each task, every task's; empty with
+def write_sequence_result(cfg: DictConfig, run_dir: Path, results: list, picks: list, errors: list = (), *,
+                          final: bool = True) -> dict:
+    """The sequence's result (``<run_dir>/sequence.json`` after every task; ``eval.out`` once the last task is done,
+    ``final``, so that a file there means a finished sequence, as it does for one task): the switches, ``tasks`` in
+    training order, ``curriculum``, ``world_model_error`` (after each task, every task's; empty with
     ``sequence.error_steps=0``); and ``sequence.png`` (each task's eval curve, the world-model errors, and the
     curriculum's scores at each pick)."""
     from mist_torchrl.evaluation.transfer import plot_sequence
@@ -470,7 +472,7 @@ def write_sequence_result(cfg: DictConfig, run_dir: Path, results: list, picks: 
               "tasks": results, "curriculum": {"mode": cfg.sequence.curriculum, "picks": picks},
               "world_model_error": list(errors),
               "wall_time_s": round(sum(r.get("wall_time_s", 0.0) for r in results), 2)}
-    if cfg.eval.out:
+    if cfg.eval.out and final:
         write_json(cfg.eval.out, result)
     write_json(run_dir / "sequence.json", result)
     plot_sequence(run_dir / "sequence.png", result)

@@ -161,11 +161,13 @@ def test_branched_targets_start_from_the_agent_the_sources_left(tmp_path, monkey
 
     (cfg,) = check_overrides([*TINY, "sequence.tasks=[pair_reach,pair_lamp,seq_move_1]", "sequence.targets=2",
                               f"sequence.branch={str(branch).lower()}", "sequence.error_steps=0",
-                              "checkpoint.every=200", "sequence.grow=0"], config_dir=CONFIG_DIR,
-                             validate=validate_config)
+                              "checkpoint.every=200", "sequence.grow=0", f"eval.out={tmp_path / 'r.json'}"],
+                             config_dir=CONFIG_DIR, validate=validate_config)
     starts = []
 
     def train_task(task_cfg, envs, task_dir, *, start=None, handoff=None):
+        if len(starts) == 2:  # the last task: the run folder has the result so far, eval.out waits for the end
+            assert (tmp_path / "sequence.json").is_file() and not (tmp_path / "r.json").exists()
         if start is None:
             with contextlib.closing(build_env(task_cfg, num_envs=1, seed=0)) as env:
                 parts = build_agent(task_cfg, env, torch.device("cpu"))
@@ -182,13 +184,15 @@ def test_branched_targets_start_from_the_agent_the_sources_left(tmp_path, monkey
     result = train_sequence(cfg, contextlib.ExitStack(), tmp_path, train_task=train_task,
                             build_optimizer=build_optimizer, build_env=build_env, device=torch.device("cpu"))
     assert [t["name"] for t in result["tasks"]] == ["pair_reach", "pair_lamp", "seq_move_1"]
+    assert json.loads((tmp_path / "r.json").read_text())["tasks"] == result["tasks"]
     torch.testing.assert_close(starts[1], starts[0] + 1)  # the first target: from the source (shifted by 1)
     second = starts[0] + 1 if branch else starts[0] + 1 + 2  # branched: the source's; else after target 1 (+2)
     torch.testing.assert_close(starts[2], second)
     if branch:  # resumed after the first target, the second still starts from the source's agent (the boundary's)
         from omegaconf import OmegaConf
 
-        resumed = OmegaConf.merge(cfg, {"resume": str(tmp_path / "checkpoints" / "boundary_002")})
+        resumed = OmegaConf.merge(cfg, {"resume": str(tmp_path / "checkpoints" / "boundary_002"),
+                                        "eval": {"out": str(tmp_path / "resumed.json")}})
         train_sequence(resumed, contextlib.ExitStack(), tmp_path / "resumed", train_task=train_task,
                        build_optimizer=build_optimizer, build_env=build_env, device=torch.device("cpu"))
         assert len(starts) == 4
