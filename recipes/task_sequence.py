@@ -434,10 +434,12 @@ def _agent_state(parts, optimizer) -> dict:
 
 
 def _rebuild(state: dict, task_cfg: DictConfig, *, build_optimizer, device) -> tuple:
-    """``(parts, optimizer)`` from :func:`_agent_state`'s (or a boundary's) ``agent`` / ``loss`` / ``optimizer``."""
+    """``(parts, optimizer)`` from :func:`_agent_state`'s (or a boundary's) ``agent`` / ``loss`` / ``optimizer``; the
+    global random stream is left as it was (the weights drawn at build are overwritten)."""
     from mist_torchrl.agent import make_agent
 
-    parts = make_agent(state["agent"], device=device)
+    with torch.random.fork_rng(devices=[]):
+        parts = make_agent(state["agent"], device=device)
     parts.loss.load_state_dict(state["loss"])
     optimizer = build_optimizer(task_cfg, parts)
     optimizer.load_state_dict(state["optimizer"])
