@@ -242,10 +242,11 @@ def test_a_bad_sequence_setting_is_named_before_any_run(tmp_path, override, mess
 
 def test_ci_sequence_setting_runs_reports_the_target_and_is_reused(tmp_path):
     """budget=ci's sequence setting "move" at its debug sizes with two of its methods (the prior run and the scratch
-    baseline), 200 env steps a task: the target's figures reach runs.csv and tables.md, the curve is drawn; the same
-    command again reuses both runs."""
+    baseline), one source, 200 env steps a task: the target's figures reach runs.csv and tables.md, the curve is
+    drawn; the same command again reuses both runs."""
     out = tmp_path / "grid"
     args = [f"out={out}", "suites=[]", "budget.methods=[mist_wm_prior,dreamer_scratch]", "progress=false",
+            "budget.sequences.move.sources=[seq_move_1]",
             "budget.sequences.move.frames=200", "budget.sequences.move.target_frames=200",
             ("budget.sequences.move.world_model=['preset=debug','eval.every=200','eval.probe_episodes=0',"
              "'sequence.grow=4','collector.init_random_frames=100','collector.frames_per_batch=100']")]
