@@ -223,8 +223,8 @@ def resolve_device(cfg: DictConfig) -> torch.device:
     return torch.device(cfg.device)
 
 
-def resolve_checkpoint(path: str | Path) -> Path:
+def resolve_checkpoint(path: str | Path, *, readable: bool = False) -> Path:
     try:
-        return _resolve_checkpoint(path)
-    except FileNotFoundError as err:
+        return _resolve_checkpoint(path, readable=readable)
+    except (FileNotFoundError, ValueError) as err:
         raise ConfigError(f"resume={str(path)!r}: {err}") from None

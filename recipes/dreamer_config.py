@@ -5,7 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from config_checks import ConfigError, check_writable_file, library_check, need, number, positive_int
+from config_checks import (
+    ConfigError,
+    check_writable_file,
+    library_check,
+    need,
+    number,
+    positive_int,
+    resolve_checkpoint,
+)
 from dreamer_builders import distributed_collection
 from exploration_config import validate_exploration
 from omegaconf import DictConfig, OmegaConf
@@ -117,12 +125,14 @@ def validate_config(cfg: DictConfig) -> None:
 
         check_sequence(cfg)
     validate_env(cfg)
+    # A replayed sequence of one step has no transition to learn (TorchRL's lambda returns need two steps).
+    positive_int(cfg, "replay_buffer.seq_len", minimum=2)
     if cfg.env.name == "factored":
         spec = load_spec(str(cfg.env.spec) if cfg.env.spec is not None else cfg.env.task)
         seq_len = cfg.replay_buffer.seq_len
         if isinstance(seq_len, int) and seq_len > spec.episode_length:  # sequences stay within one episode
             raise ConfigError(f"replay_buffer.seq_len={seq_len} is longer than an episode of factored/"
-                              f"{spec.name} ({spec.episode_length} steps); valid: 1..{spec.episode_length}")
+                              f"{spec.name} ({spec.episode_length} steps); valid: 2..{spec.episode_length}")
     need(isinstance(cfg.mist.enabled, bool), "mist.enabled", cfg.mist.enabled, "valid choices: true, false")
     for key in ("mist.mask",):
         need(isinstance(OmegaConf.select(cfg, key), bool), key, OmegaConf.select(cfg, key), "valid choices: true, false")
@@ -148,7 +158,7 @@ def validate_config(cfg: DictConfig) -> None:
           f"it must be above mist.schedule_start={cfg.mist.schedule_start}")
     number(cfg, "mist.lr", 0.0, 1.0, open_low=True)
     for key in ("collector.total_frames", "collector.num_envs", "collector.frames_per_batch",
-                "replay_buffer.size", "replay_buffer.batch_size", "replay_buffer.seq_len", "eval.episodes",
+                "replay_buffer.size", "replay_buffer.batch_size", "eval.episodes",
                 "eval.probe_steps", "loss.imagination_horizon"):
         positive_int(cfg, key)
     for key in ("collector.init_random_frames", "optim.warmup_steps", "eval.every", "checkpoint.every", "checkpoint.keep",
@@ -208,6 +218,8 @@ def validate_config(cfg: DictConfig) -> None:
         check_writable_file(str(out))
     if cfg.resume is not None and not Path(str(cfg.resume)).exists():
         raise ConfigError(f"resume={str(cfg.resume)!r}: no such checkpoint folder")
+    if cfg.resume is not None and not OmegaConf.select(cfg, "sequence.tasks"):  # a sequence resumes its own way
+        resolve_checkpoint(str(cfg.resume), readable=True)
 
 
 COLLECTOR_BACKENDS = BACKENDS

@@ -121,6 +121,11 @@ def validate_grid_config(cfg: DictConfig) -> None:
         need(isinstance(value, bool), key, value, "valid choices: true, false")
     positive_int(cfg, "jobs")
     need(isinstance(cfg.out, str) and cfg.out != "", "out", cfg.out, "must be a folder path")
+    need(not Path(cfg.out).is_file(), "out", cfg.out, "is a file; give a folder path")
+    try:  # made now (every grid writes it): a folder that cannot be made is named before anything runs
+        Path(cfg.out).mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"out={cfg.out!r}: the folder cannot be made ({err.strerror})") from None
     _int_list(b.seeds, "budget.seeds")
     need(isinstance(b.methods, ListConfig) and len(b.methods) > 0, "budget.methods", b.methods,
          f"a non-empty list of: {', '.join(METHODS)}")

@@ -39,8 +39,8 @@ def validate_policy_config(cfg: DictConfig, *, positive: tuple = (), booleans: t
                               "policy.input=observation")
         try:
             if check_world_model:
-                resolve_checkpoint(str(p.world_model))
-        except FileNotFoundError as err:
+                resolve_checkpoint(str(p.world_model), readable=True)
+        except (FileNotFoundError, ValueError) as err:
             raise ConfigError(f"policy.world_model: {err}") from None
     pixels = cfg.env.get("from_pixels") or (cfg.env.name == "factored" and cfg.env.spec is None
                                              and cfg.env.task == "pixels")

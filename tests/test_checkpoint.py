@@ -1,11 +1,20 @@
-"""Checkpointing the collector's episodes in flight (``mist_torchrl.training.checkpoint.collector_state``)."""
+"""Checkpointing the collector's episodes in flight (``mist_torchrl.training.checkpoint.collector_state``), and
+finding a checkpoint that can be read."""
 
+import pytest
 import torch
 from torchrl.collectors import Collector
 from torchrl.envs import StepCounter, TransformedEnv
 
 from mist_torchrl.envs import DistractorTransform, FactoredPOMDPEnv
-from mist_torchrl.training.checkpoint import collector_state, load_collector_state, rng_state, set_rng_state
+from mist_torchrl.training.checkpoint import (
+    collector_state,
+    load_checkpoint,
+    load_collector_state,
+    resolve_checkpoint,
+    rng_state,
+    set_rng_state,
+)
 
 
 def _collector(seed):
@@ -63,3 +72,24 @@ def test_an_env_without_sim_state_is_not_restored():
     assert collector_state(collector, env) is None
     assert not load_collector_state(collector, env, None)
     collector.shutdown()
+
+
+def test_a_checkpoint_that_is_missing_or_damaged_is_named(tmp_path):
+    """``latest`` naming a removed checkpoint, and a ``state.pt`` torch cannot read: one message naming the file
+    (the recipes turn it into their one-line refusal before any env is built)."""
+    good = tmp_path / "ckpts" / "step_1"
+    good.mkdir(parents=True)
+    torch.save({"counters": {"frames": 1}}, good / "state.pt")
+    (tmp_path / "ckpts" / "latest").write_text("step_1")
+    assert resolve_checkpoint(tmp_path / "ckpts", readable=True) == good
+    assert load_checkpoint(tmp_path / "ckpts")["counters"] == {"frames": 1}
+    (tmp_path / "ckpts" / "latest").write_text("step_2")
+    with pytest.raises(FileNotFoundError, match=r"latest' names 'step_2', which holds no state.pt"):
+        resolve_checkpoint(tmp_path / "ckpts")
+    (good / "state.pt").write_bytes(b"not a checkpoint")
+    resolve_checkpoint(good)  # found: the file is there
+    with pytest.raises(ValueError, match=r"step_1/state.pt' is not a readable checkpoint"):
+        resolve_checkpoint(good, readable=True)
+    with pytest.raises(ValueError, match=r"is not a readable checkpoint"):
+        load_checkpoint(good)
+

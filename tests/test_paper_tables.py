@@ -131,6 +131,14 @@ def test_bad_input_is_named_before_any_run(tmp_path, override, message):
     assert not (tmp_path / "runs").exists()
 
 
+def test_an_out_folder_that_cannot_be_made_is_named_before_any_run(tmp_path):
+    (tmp_path / "a_file").write_text("")
+    proc = run(tmp_path, f"out={tmp_path / 'a_file'}", "dry_run=true", forked=True)
+    assert refused(proc, r"out='.*a_file' is out of range: is a file; give a folder path"), proc.stderr
+    proc = run(tmp_path, f"out={tmp_path / 'a_file' / 'grid'}", "dry_run=true", forked=True)
+    assert refused(proc, r"out='.*a_file/grid': the folder cannot be made"), proc.stderr
+
+
 @pytest.mark.dmc
 @pytest.mark.metaworld
 @pytest.mark.robosuite

@@ -214,7 +214,8 @@ def test_resume_loads_exact_weights(tmp_path, debug_run):
         ("mist.enabled=maybe", "mist.enabled"),
         ("resume=/no/such/checkpoint", "resume='/no/such/checkpoint': no such checkpoint folder"),
         ("replay_buffer.seq_len=250",
-         "replay_buffer.seq_len=250 is longer than an episode of factored/default (200 steps); valid: 1..200"),
+         "replay_buffer.seq_len=250 is longer than an episode of factored/default (200 steps); valid: 2..200"),
+        ("replay_buffer.seq_len=1", "replay_buffer.seq_len=1 is out of range: must be an integer >= 2"),
         ("collector.num_envs=4 replay_buffer.size=100 replay_buffer.batch_size=1 replay_buffer.seq_len=30",
          "each of the collector.num_envs=4 env rows must hold replay_buffer.seq_len=30"),
         ("+not_a_key=1", "unknown config key 'not_a_key' (a '+' key is one the recipe never reads)"),
@@ -234,6 +235,26 @@ def test_bad_input_one_line_before_compute(tmp_path, override, expected):
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("error: ") and expected in lines[0], lines[0]
     assert not (tmp_path / "run").exists()  # nothing ran
+
+
+def test_a_resume_checkpoint_that_cannot_be_read_is_refused_before_compute(tmp_path):
+    """``resume=`` a checkpoints folder whose ``latest`` names a removed checkpoint, or whose ``state.pt`` is
+    damaged: one line naming the file, nothing run."""
+    ckpts = tmp_path / "ckpts"
+    (ckpts / "step_400").mkdir(parents=True)
+    (ckpts / "latest").write_text("step_800")
+    proc = run_recipe(tmp_path, f"resume={ckpts}", timeout=60, forked=True)
+    assert refused_line(proc, "names 'step_800', which holds no state.pt"), proc.stderr
+    (ckpts / "latest").write_text("step_400")
+    (ckpts / "step_400" / "state.pt").write_bytes(b"garbage")
+    proc = run_recipe(tmp_path, f"resume={ckpts}", timeout=60, forked=True)
+    assert refused_line(proc, "state.pt' is not a readable checkpoint"), proc.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def refused_line(proc, expected: str) -> bool:
+    lines = proc.stderr.strip().splitlines()
+    return proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0]
 
 
 def test_multirun_sweep_gives_one_folder_per_run(tmp_path):

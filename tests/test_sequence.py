@@ -91,6 +91,61 @@ def test_transfer_summary_reads_steps_to_the_scratch_level_and_the_gap_at_equal_
         transfer_summary(prior, {"tasks": scratch["tasks"][:1]})
 
 
+def _error_line(capsys, main, argv) -> str:
+    """The one ``error:`` line an evaluation CLI exits 2 with (argparse's usage line before it dropped)."""
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    lines = [line for line in capsys.readouterr().err.strip().splitlines() if not line.startswith("usage:")]
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def test_the_transfer_and_curriculum_tools_name_a_bad_file_in_one_line(tmp_path, capsys):
+    from mist_torchrl.evaluation.curriculum import main as curriculum
+    from mist_torchrl.evaluation.transfer import main as transfer
+
+    def task(name):
+        return {"name": name, "eval_curve": {"frames": [10], "eval_return": [-1.0]}, "random_return": -2.0,
+                "oracle_return": 0.0}
+
+    files = {"prior": {"sequence": {"prior": True}, "tasks": [task("a"), task("b")]},
+             "scratch": {"sequence": {"prior": False}, "tasks": [task("a"), task("b")]},
+             "other": {"sequence": {"prior": False}, "tasks": [task("a"), task("c")]},
+             "one": {"sequence": {"prior": True}, "tasks": [task("a")]},
+             "nocurve": {"tasks": [{"name": "a"}]}, "list": [1, 2]}
+    for name, payload in files.items():
+        (tmp_path / f"{name}.json").write_text(json.dumps(payload))
+    (tmp_path / "text.json").write_text("not json")
+    f = {name: str(tmp_path / f"{name}.json") for name in [*files, "text", "missing"]}
+    for argv, message in [
+        ([f["missing"], f["scratch"]], r"missing.json' cannot be read: No such file"),
+        ([f["text"], f["scratch"]], r"text.json' is not JSON"),
+        ([f["list"], f["scratch"]], r"list.json' is not a sequence result"),
+        ([f["nocurve"], f["scratch"]], r"nocurve.json': tasks\[0\] is not a task result"),
+        ([f["prior"], f["prior"]], r"prior and scratch are the same file"),
+        ([f["scratch"], f["prior"]], r"scratch.json was run with sequence.prior=false: the first argument"),
+        ([f["one"], f["scratch"]], r"one.json holds 1 task\(s\)"),
+        ([f["prior"], f["other"]], r"prior.json against .*other.json: task 'b' is not in the from-scratch result"),
+    ]:
+        assert re.search(message, _error_line(capsys, transfer, argv)), (argv, message)
+    transfer([f["prior"], f["scratch"]])  # the good pair prints its rows
+    assert json.loads(capsys.readouterr().out)[0]["name"] == "b"
+    sequence = {**files["prior"], "curriculum": {"mode": "fixed"},
+                "world_model_error": [{"stage": 0, "frames": 10, "max": 1.0, "argmax": "a", "tasks": {}}]}
+    (tmp_path / "seq.json").write_text(json.dumps(sequence))
+    seq = str(tmp_path / "seq.json")
+    for argv, message in [
+        ([f["text"]], r"text.json' is not JSON"),
+        ([f["prior"]], r"prior.json has no world_model_error"),
+        ([seq, "--plot", str(tmp_path)], r"--plot .*: give an image file ending in .png, .pdf, .svg"),
+        ([seq, "--plot", str(tmp_path / "no" / "c.png")], r"its folder .* does not exist or is not writable"),
+    ]:
+        assert re.search(message, _error_line(capsys, curriculum, argv)), (argv, message)
+    (tmp_path / "nocurr.json").write_text(json.dumps({k: v for k, v in sequence.items() if k != "curriculum"}))
+    assert "has no curriculum.mode" in _error_line(capsys, curriculum, [str(tmp_path / "nocurr.json")])
+
+
 def test_the_sequence_plot_names_the_task_each_scored_pick_entered(tmp_path, monkeypatch):
     import matplotlib.axes
 

@@ -9,10 +9,15 @@ line: ``python -m mist_torchrl.evaluation.curriculum RUN.json [RUN.json ...] [--
 
 from __future__ import annotations
 
+import os
 import statistics
 from pathlib import Path
 
+from mist_torchrl.evaluation.results import read_sequence_result
+
 __all__ = ["TASK_TERMS", "curriculum_row", "curriculum_summary", "error_parts", "plot_curricula"]
+
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
 
 # The world-model loss terms that depend on the task's reward (the rest, reconstruction and the KL terms, model the
 # observations and the dynamics, which the tasks of a set share).
@@ -107,15 +112,25 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="task-sequence runs compared by curriculum (min-max world-model "
                                                  "error, final returns)")
     parser.add_argument("runs", nargs="+", help="result JSONs of sequence runs (sequence.error_steps > 0)")
-    parser.add_argument("--plot", help="write the max-error curves to this image")
+    parser.add_argument("--plot", help="write the max-error curves to this image (.png, .pdf, .svg)")
     args = parser.parse_args(argv)
+    if args.plot:  # before any output: a bad image path fails on its own
+        plot = Path(args.plot)
+        if plot.is_dir() or plot.suffix.lower() not in PLOT_SUFFIXES:
+            parser.error(f"--plot {args.plot}: give an image file ending in {', '.join(PLOT_SUFFIXES)}")
+        if not plot.parent.is_dir() or not os.access(plot.parent, os.W_OK):
+            parser.error(f"--plot {args.plot}: its folder {str(plot.parent)!r} does not exist or is not writable")
     results = []
     for path in args.runs:
-        with open(path) as f:
-            results.append(json.load(f))
+        try:
+            results.append(read_sequence_result(path))
+        except ValueError as err:
+            parser.error(str(err))
         if not results[-1].get("world_model_error"):
             parser.error(f"{path} has no world_model_error: a sequence run (sequence.tasks=[...]) with "
                          "sequence.error_steps > 0")
+        if not isinstance((results[-1].get("curriculum") or {}).get("mode"), str):
+            parser.error(f"{path} has no curriculum.mode: not the result of mist_dreamer.py sequence.tasks=[...]")
     print(json.dumps(curriculum_summary(results), indent=1))
     if args.plot:
         plot_curricula(Path(args.plot), results)

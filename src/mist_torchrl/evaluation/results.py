@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-__all__ = ["format_summary", "normalized_return", "write_json"]
+__all__ = ["format_summary", "normalized_return", "read_sequence_result", "write_json"]
 
 
 def write_json(path: str | Path, payload: dict) -> None:
@@ -13,6 +13,31 @@ def write_json(path: str | Path, payload: dict) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(payload, indent=2) + "\n")
+
+
+def read_sequence_result(path: str | Path) -> dict:
+    """A task sequence's result JSON (``mist_dreamer.py sequence.tasks=[...] eval.out=...``), checked for what the
+    sequence tools read: ``tasks``, a list of task results, each with its ``name`` and ``eval_curve`` (``frames`` and
+    ``eval_return``, at least one evaluation). Raises ``ValueError`` with one line naming the file and what is
+    wrong."""
+    path = Path(path)
+    try:
+        result = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{str(path)!r} cannot be read: {err.strerror if isinstance(err, OSError) else err}") from None
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{str(path)!r} is not JSON: {err}") from None
+    tasks = result.get("tasks") if isinstance(result, dict) else None
+    if not isinstance(tasks, list):  # a malformed file, reported like the others: ValueError, not TypeError
+        raise ValueError(f"{str(path)!r} is not a sequence result (no 'tasks' list): "  # noqa: TRY004
+                         "run mist_dreamer.py with sequence.tasks=[...] eval.out=...")
+    for i, task in enumerate(tasks):
+        curve = task.get("eval_curve") if isinstance(task, dict) else None
+        if not isinstance(task, dict) or "name" not in task or not isinstance(curve, dict) or not curve.get(
+                "frames") or len(curve.get("eval_return") or []) != len(curve["frames"]):
+            raise ValueError(f"{str(path)!r}: tasks[{i}] is not a task result with a 'name' and an 'eval_curve' "
+                             "(frames and eval_return, at least one evaluation)")
+    return result
 
 
 def normalized_return(eval_return: float, random_return: float, oracle_return: float | None) -> float | None:

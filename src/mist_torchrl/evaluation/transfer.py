@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from mist_torchrl.evaluation.results import normalized_return
+from mist_torchrl.evaluation.results import normalized_return, read_sequence_result
 
 __all__ = ["plot_sequence", "steps_to_reach", "transfer_summary"]
 
@@ -127,13 +127,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("prior", help="result JSON of a sequence run with sequence.prior=true")
     parser.add_argument("scratch", help="result JSON with sequence.prior=false (or any run holding the same tasks)")
     args = parser.parse_args(argv)
-    results = []
-    for path in (args.prior, args.scratch):
-        with open(path) as f:
-            results.append(json.load(f))
-        if "tasks" not in results[-1]:
-            parser.error(f"{path} is not a sequence result (no 'tasks'): run with sequence.tasks=[...] eval.out=...")
-    print(json.dumps(transfer_summary(*results), indent=1))
+    if Path(args.prior).resolve() == Path(args.scratch).resolve():
+        parser.error(f"prior and scratch are the same file ({args.prior}): give the sequence.prior=true run and "
+                     "the sequence.prior=false run")
+    try:
+        prior, scratch = read_sequence_result(args.prior), read_sequence_result(args.scratch)
+    except ValueError as err:
+        parser.error(str(err))
+    if (prior.get("sequence") or {}).get("prior") is False:
+        parser.error(f"{args.prior} was run with sequence.prior=false: the first argument is the prior run "
+                     "(sequence.prior=true), the second the from-scratch one")
+    if len(prior["tasks"]) < 2:
+        parser.error(f"{args.prior} holds {len(prior['tasks'])} task(s): transfer is measured on the tasks after the "
+                     "first, so the prior run needs at least 2")
+    try:
+        rows = transfer_summary(prior, scratch)
+    except ValueError as err:
+        parser.error(f"{args.prior} against {args.scratch}: {err}")
+    print(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

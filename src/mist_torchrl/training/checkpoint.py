@@ -9,8 +9,10 @@ complete one.
 from __future__ import annotations
 
 import os
+import pickle
 import random
 import shutil
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -63,25 +65,51 @@ def save_checkpoint(directory: str | Path, *, state: dict, replay_buffer: Replay
     return final
 
 
-def resolve_checkpoint(path: str | Path) -> Path:
-    """A checkpoint folder, or a checkpoints folder whose ``latest`` file names one.
+def resolve_checkpoint(path: str | Path, *, readable: bool = False) -> Path:
+    """A checkpoint folder, or a checkpoints folder whose ``latest`` file names one. ``readable``: also open its
+    ``state.pt`` (its weights, not the replay buffer) so that a damaged file is named now, not after the envs are
+    built.
 
     Raises:
-        FileNotFoundError: naming ``path`` when it is neither.
+        FileNotFoundError: naming ``path`` when it is neither, or when ``latest`` names a folder without a
+            ``state.pt`` (removed, or never finished).
+        ValueError: ``readable`` and ``state.pt`` is not a checkpoint torch can read.
     """
     path = Path(path)
     if (path / "state.pt").is_file():
-        return path
-    if (path / "latest").is_file():
-        return path / (path / "latest").read_text().strip()
-    raise FileNotFoundError(f"{str(path)!r} is neither a checkpoint (no state.pt) nor a folder with a 'latest' file")
+        found = path
+    elif (path / "latest").is_file():
+        name = (path / "latest").read_text().strip()
+        found = path / name
+        if not (found / "state.pt").is_file():
+            raise FileNotFoundError(f"{str(path / 'latest')!r} names {name!r}, which holds no state.pt (a checkpoint "
+                                    "removed or never finished)")
+    else:
+        raise FileNotFoundError(f"{str(path)!r} is neither a checkpoint (no state.pt) nor a folder with a 'latest' "
+                                "file")
+    if readable:
+        _read_state(found)
+    return found
+
+
+def _read_state(folder: Path) -> dict:
+    # torch.save writes a zip archive; for any other file torch.load's weights-only error suggests
+    # weights_only=False, the wrong advice for a damaged checkpoint, so that case is named here.
+    if not zipfile.is_zipfile(folder / "state.pt"):
+        raise ValueError(f"{str(folder / 'state.pt')!r} is not a readable checkpoint: not the zip archive "
+                         "torch.save writes (damaged, or not a checkpoint)")
+    try:
+        return torch.load(folder / "state.pt", weights_only=True, map_location="cpu")
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as err:
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise ValueError(f"{str(folder / 'state.pt')!r} is not a readable checkpoint: {reason}") from None
 
 
 def load_checkpoint(path: str | Path, replay_buffer: ReplayBuffer | None = None) -> dict:
     """The ``state`` dict of a checkpoint (``path``: see :func:`resolve_checkpoint`); fills
     ``replay_buffer`` from it when given."""
     path = resolve_checkpoint(path)
-    state = torch.load(path / "state.pt", weights_only=True, map_location="cpu")
+    state = _read_state(path)
     if replay_buffer is not None:
         replay_buffer.loads(path / "replay")
     return state
