@@ -106,7 +106,12 @@ def counterfactual_survival(parts, latents, factors: torch.Tensor, *, names, hol
     g = torch.Generator().manual_seed(seed)
     train, test, groups = _split(n, train_fraction, episode, g)
     val, fit_idx = _validation_split(train, groups, g)
-    x_mean, x_std = observation[fit_idx].mean(0), observation[fit_idx].std(0).clamp_min(1e-4)
+    # Observation coordinates constant on the fitting split (padding, say) are dropped, as probe_r2 drops them: a
+    # decode that is near but not at the constant would otherwise be read through a near-zero scale.
+    x_std = observation[fit_idx].std(0)
+    varying = x_std > 1e-4
+    observation, full, held, x_std = observation[:, varying], full[:, varying], held[:, varying], x_std[varying]
+    x_mean = observation[fit_idx].mean(0)
     y_mean, y_std = factors[fit_idx].mean(0), factors[fit_idx].std(0).clamp_min(1e-6)
     inputs = ((torch.cat([observation, full, held]) - x_mean) / x_std).clamp(-10.0, 10.0)
     targets = torch.cat([(factors.float() - y_mean) / y_std, torch.zeros(2 * n, factors.shape[1])])
