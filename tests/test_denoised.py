@@ -258,12 +258,12 @@ def test_survival_is_the_slope_of_the_held_change_on_the_full_change():
     episode = torch.tensor([0, 0, 0, 1, 1, 1])
     starts = episode_starts(episode)
     assert starts.tolist() == [0, 0, 0, 3, 3, 3]
-    full = torch.tensor([[0.0, 1.0, 5.0], [1.0, 2.0, 5.0], [2.0, 0.0, 5.0], [1.0, 1.0, 2.0], [3.0, 2.0, 2.0],
-                         [0.0, 4.0, 2.0]])
+    full = torch.tensor([[0.0, 1.0, 5.0], [1.0, 2.0, 5.001], [2.0, 0.0, 4.999], [1.0, 1.0, 2.0], [3.0, 2.0, 2.001],
+                         [0.0, 4.0, 2.0]])  # column 2: fixed per episode up to a reading's jitter
     held = torch.stack([full[:, 0], full[starts, 1], full[:, 2]], -1)  # column 1 frozen at the episode start
     held[:, 0] = full[starts, 0] + 0.5 * (full[:, 0] - full[starts, 0])  # column 0 moves half as far
     assert survival_slopes(full, held, starts, ["half", "frozen", "still"]) == {
-        "half": pytest.approx(0.5), "frozen": 0.0, "still": None}  # "still" never changes within an episode
+        "half": pytest.approx(0.5), "frozen": 0.0, "still": None}  # "still" barely changes within an episode
 
 
 def test_the_counterfactual_decode_holds_the_named_parts_at_their_first_step(env):

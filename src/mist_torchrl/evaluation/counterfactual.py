@@ -6,8 +6,8 @@ alone carries into the observation: a factor whose observed motion survives live
 in the held parts. Wang et al. (2022) show it as images; here each factor is read back from the decoded observations
 by an MLP probe fitted on the true observations (observation -> factor, split by episode as every probe here), and
 its *survival* is the slope of its change since the episode's start in the held decode on its change in the full
-decode (1: the factor moves as in the full decode, 0: frozen; ``None`` for a factor that does not change within an
-episode, a goal say, where there is no motion to survive).
+decode (1: the factor moves as in the full decode, 0: frozen; ``None`` for a factor that barely changes within an
+episode, a goal say, where there is no motion to survive: :func:`survival_slopes`).
 """
 
 from __future__ import annotations
@@ -52,15 +52,16 @@ def held_latent(layout, state: torch.Tensor, belief: torch.Tensor, starts: torch
 
 
 def survival_slopes(full: torch.Tensor, held: torch.Tensor, starts: torch.Tensor, names, *,
-                    tolerance: float = 1e-8) -> dict[str, float | None]:
+                    min_motion: float = 0.01) -> dict[str, float | None]:
     """Per column of ``[N, F]`` readings: the least-squares slope of ``held``'s change since the episode start on
-    ``full``'s (``sum(d_held * d_full) / sum(d_full ** 2)``); ``None`` where ``full`` does not change."""
+    ``full``'s (``sum(d_held * d_full) / sum(d_full ** 2)``); ``None`` where ``full`` barely changes within an
+    episode: its mean squared change since the start below ``min_motion`` of its variance over all rows (a factor
+    fixed for the episode, a goal, whose readings move by the decode's and the probe's noise alone)."""
     d_full, d_held = full - full[starts], held - held[starts]
     motion = d_full.square().sum(0)
-    slopes = (d_held * d_full).sum(0) / motion.clamp_min(tolerance)
-    scale = full.square().sum(0).clamp_min(1.0)
-    return {name: (float(s) if float(m) > tolerance * float(c) else None)
-            for name, s, m, c in zip(names, slopes, motion, scale)}
+    slopes = (d_held * d_full).sum(0) / motion.clamp_min(1e-12)
+    moving = d_full.square().mean(0) > min_motion * full.var(0, unbiased=False).clamp_min(1e-12)
+    return {name: (float(s) if bool(m) else None) for name, s, m in zip(names, slopes, moving)}
 
 
 @torch.no_grad()
