@@ -121,8 +121,14 @@ def test_ray_batches_are_env_rows_with_unique_trajectories():
     assert (rows["t"] == torch.arange(3)).all()
 
 
-def test_ray_workers_see_a_mask_update():
+def test_ray_workers_see_a_mask_update(monkeypatch):
     pytest.importorskip("ray", reason=SCALE)
+    from datetime import timedelta
+
+    # TorchRL 0.14's Ray weight sync waits a fixed 60 s for the workers to join its store (a private constant, not
+    # the TORCHRL_WEIGHT_SYNC_TIMEOUT its other schemes read); on 2 cores shared with other jobs two Ray workers
+    # took longer to start, and the test failed on the wait, not on the mask.
+    monkeypatch.setattr("torchrl.weight_update._ray._DIST_TIMEOUT", timedelta(seconds=300), raising=False)
     _mask_reaches_workers(workers=2, backend="ray")
 
 

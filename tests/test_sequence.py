@@ -199,59 +199,44 @@ def test_the_curriculum_summary_compares_the_final_max_error_and_returns_by_curr
         main([str(bare)])
 
 
-@pytest.mark.parametrize("branch", [False, True])
-def test_branched_targets_start_from_the_agent_the_sources_left(tmp_path, monkeypatch, branch):
-    """``sequence.branch=true``: both targets start from the weights the source left (the second target does not
-    see the first); false: the second starts from the first's. The per-task training is a stand-in that shifts
-    every weight by the task's number, so each start says which tasks trained before it."""
-    import contextlib
+def test_branched_targets_start_from_the_sources_agent_also_after_a_kill_and_resume(tmp_path):
+    """``sequence.branch=true``, one source and two targets, killed once the first target's boundary is written:
+    the killed run left no ``eval.out`` (only the run folder's ``sequence.json``), and the resumed run trains the
+    second target from the agent the source left, kept in the boundary: both targets have the latent grown once
+    (source + 4; from the first target's agent it would be grown twice, + 8)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
 
-    from conftest import ROOT
+    from test_recipe import RECIPE
 
-    monkeypatch.syspath_prepend(str(ROOT / "recipes"))
-    from config_checks import CONFIG_DIR, check_overrides
-    from dreamer_builders import build_agent, build_env, build_optimizer
-    from dreamer_config import validate_config
-    from task_sequence import train_sequence
-
-    (cfg,) = check_overrides([*TINY, "sequence.tasks=[pair_reach,pair_lamp,seq_move_1]", "sequence.targets=2",
-                              f"sequence.branch={str(branch).lower()}", "sequence.error_steps=0",
-                              "checkpoint.every=200", "sequence.grow=0", f"eval.out={tmp_path / 'r.json'}"],
-                             config_dir=CONFIG_DIR, validate=validate_config)
-    starts = []
-
-    def train_task(task_cfg, envs, task_dir, *, start=None, handoff=None):
-        if len(starts) == 2:  # the last task: the run folder has the result so far, eval.out waits for the end
-            assert (tmp_path / "sequence.json").is_file() and not (tmp_path / "r.json").exists()
-        if start is None:
-            with contextlib.closing(build_env(task_cfg, num_envs=1, seed=0)) as env:
-                parts = build_agent(task_cfg, env, torch.device("cpu"))
-        else:
-            parts = start.parts
-        weight = next(parts.loss.parameters())
-        starts.append(weight.detach().clone())
-        with torch.no_grad():
-            for p in parts.loss.parameters():
-                p.add_(float(len(starts)))  # "training": task k shifts every weight by k
-        handoff.update(parts=parts, optimizer=build_optimizer(task_cfg, parts), replay_buffer=None)
-        return {"frames": 0, "eval_return": 0.0, "eval_curve": {"frames": [0], "eval_return": [0.0]}}
-
-    result = train_sequence(cfg, contextlib.ExitStack(), tmp_path, train_task=train_task,
-                            build_optimizer=build_optimizer, build_env=build_env, device=torch.device("cpu"))
+    args = [*TINY, "sequence.tasks=[pair_reach,pair_lamp,seq_move_1]", "sequence.targets=2", "sequence.branch=true",
+            "sequence.error_steps=0", "checkpoint.every=400", f"checkpoint.dir={tmp_path / 'ckpt'}",
+            f"eval.out={tmp_path / 'r.json'}"]
+    boundary = tmp_path / "ckpt" / "boundary_002" / "sequence.pt"
+    env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
+    log = tmp_path / "killed.log"
+    with open(log, "w") as out:  # a file, not a pipe: a full pipe would stall the run before its boundary
+        proc = subprocess.Popen([sys.executable, str(RECIPE), f"hydra.run.dir={tmp_path / 'run'}", *args],
+                                cwd=tmp_path, env=env, stdout=out, stderr=subprocess.STDOUT)
+        deadline = time.time() + 600
+        while not boundary.is_file() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert boundary.is_file(), log.read_text()[-3000:]
+    assert not (tmp_path / "r.json").exists()  # a killed sequence leaves no result where a finished one is looked for
+    assert len(json.loads((tmp_path / "run" / "sequence.json").read_text())["tasks"]) == 2
+    proc = run_recipe(tmp_path, *args, f"resume={tmp_path / 'ckpt'}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "resumed the sequence after 2 of 3 tasks" in proc.stdout
+    result = json.loads((tmp_path / "r.json").read_text())
+    source, first, second = result["tasks"]
     assert [t["name"] for t in result["tasks"]] == ["pair_reach", "pair_lamp", "seq_move_1"]
-    assert json.loads((tmp_path / "r.json").read_text())["tasks"] == result["tasks"]
-    torch.testing.assert_close(starts[1], starts[0] + 1)  # the first target: from the source (shifted by 1)
-    second = starts[0] + 1 if branch else starts[0] + 1 + 2  # branched: the source's; else after target 1 (+2)
-    torch.testing.assert_close(starts[2], second)
-    if branch:  # resumed after the first target, the second still starts from the source's agent (the boundary's)
-        from omegaconf import OmegaConf
-
-        resumed = OmegaConf.merge(cfg, {"resume": str(tmp_path / "checkpoints" / "boundary_002"),
-                                        "eval": {"out": str(tmp_path / "resumed.json")}})
-        train_sequence(resumed, contextlib.ExitStack(), tmp_path / "resumed", train_task=train_task,
-                       build_optimizer=build_optimizer, build_env=build_env, device=torch.device("cpu"))
-        assert len(starts) == 4
-        torch.testing.assert_close(starts[3], starts[0] + 1)
+    assert [p["how"] for p in result["curriculum"]["picks"]] == ["last", "target", "target"]
+    assert first["latent_dims"] == second["latent_dims"] == source["latent_dims"] + 4
 
 
 @pytest.mark.parametrize("overrides, message", [
