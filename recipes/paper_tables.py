@@ -26,9 +26,12 @@ observations; ``policy_mist_adapted`` keeps training the world model on the poli
 are the world-model ablations.
 
 Sequence settings (``budget.sequences``: the paper's skill, compositional and unseen-task generalization, Appendix
-"Generalization tasks"): each maps a name to its ``sources`` and ``targets`` (``sequence.tasks`` entries). One run per
-target: ``mist_wm_prior`` is ``mist_dreamer.py sequence.tasks=[sources..., target] sequence.targets=1
-sequence.prior=true`` with the setting's curriculum (the sources in the curriculum's order, the target last);
+"Generalization tasks"): each maps a name to its ``sources`` and ``targets`` (``sequence.tasks`` entries). One table
+row per target: ``mist_wm_prior`` is ``mist_dreamer.py sequence.tasks=[sources..., target] sequence.targets=1
+sequence.prior=true`` with the setting's curriculum (the sources in the curriculum's order, the target last); with
+several targets one run holds them all (``sequence.tasks=[sources..., targets...] sequence.targets=<n>
+sequence.branch=true``: the sources trained once, each target from the agent the sources left, as one run per target
+would start it);
 ``dreamer_finetune`` the same sequence with MIST off, no growth, the given order (DreamerV3 fine-tuned);
 ``dreamer_scratch`` DreamerV3 on the target alone; ``wo_curriculum`` ``mist_wm_prior`` with
 ``sequence.curriculum=random`` (the paper's w/o-curriculum ablation). Their table reports the target task's figures
@@ -259,53 +262,68 @@ def build_grid(cfg: DictConfig) -> list[GridRun]:
 
 
 def sequence_runs(cfg: DictConfig) -> list[GridRun]:
-    """The sequence settings' runs (one per setting, target, sequence method and seed) in
-    ``<out>/runs/sequences/<setting>/<target>/<method>/seed<k>``, each checked by ``mist_dreamer.py``'s validation."""
+    """The sequence settings' runs (one row per setting, target, sequence method and seed), each checked by
+    ``mist_dreamer.py``'s validation. A setting with one target: one run per row, in
+    ``<out>/runs/sequences/<setting>/<target>/<method>/seed<k>``. With several targets the sequence methods run
+    once for all of them (``sequence.branch=true``: the sources trained once, every target from the agent they
+    left), in ``<out>/runs/sequences/<setting>/branched/<method>/seed<k>``: the rows of the later targets share the
+    first one's process (``GridRun.shares``); the from-scratch baseline runs per target."""
     b, out = cfg.budget, Path(cfg.out)
     methods = [m for m in b.methods if METHODS[m].kind == "sequence"]
     runs: list[GridRun] = []
     for name, s in (OmegaConf.select(b, "sequences") or {}).items():
         if cfg.get("sequences") is not None and name not in cfg.sequences:
             continue
-        seeds = list(s.seeds if s.get("seeds") is not None else b.seeds)
-        for target in map(str, s.targets):
-            task = parse_task(target)[1]
-            for method in methods:
-                base, scratch = sequence_overrides(s, target=target, method=method), method == "dreamer_scratch"
-                checked = _check_run(f"{name}/{task}/{method}", base, CONFIG_DIR, validate_config)
+        seeds, targets = list(s.seeds if s.get("seeds") is not None else b.seeds), list(map(str, s.targets))
+        for method in methods:
+            scratch = method == "dreamer_scratch"
+            groups = [[t] for t in targets] if scratch or len(targets) == 1 else [targets]
+            for group in groups:
+                base = sequence_overrides(s, targets=group, method=method)
+                tag = parse_task(group[0])[1] if len(group) == 1 else "branched"
+                checked = _check_run(f"{name}/{tag}/{method}", base, CONFIG_DIR, validate_config)
                 per_task = int(checked.collector.total_frames)
                 last = per_task if scratch or checked.sequence.target_frames is None else int(
                     checked.sequence.target_frames)
-                frames = last + (0 if scratch else per_task * len(s.sources))
+                frames = last * len(group) + (0 if scratch else per_task * len(s.sources))
                 for seed in seeds:
-                    folder = out / "runs" / "sequences" / name / task / method / f"seed{seed}"
+                    folder = out / "runs" / "sequences" / name / tag / method / f"seed{seed}"
                     argv = [*base, f"seed={seed}", "logger.progress=false", f"hydra.run.dir={folder}",
                             f"eval.out={folder / 'result.json'}",
                             f"checkpoint.every={math.ceil(min(per_task, last) / 4)}",
                             f"checkpoint.dir={folder / 'checkpoints'}", "checkpoint.keep=1"]
-                    run = GridRun(name, task, method, seed, "mist_dreamer", RECIPES / "mist_dreamer.py", "world_model",
-                                  argv, folder, frames, setting=name, target=None if scratch else target)
-                    try:
-                        mark_existing(run)
-                    except ValueError as err:
-                        raise ConfigError(str(err)) from None
-                    runs.append(run)
+                    owner = None
+                    for target in group:
+                        run = GridRun(name, parse_task(target)[1], method, seed, "mist_dreamer",
+                                      RECIPES / "mist_dreamer.py", "world_model", argv, folder, frames, setting=name,
+                                      target=None if scratch else target, shares=owner)
+                        try:
+                            mark_existing(run)
+                        except ValueError as err:
+                            raise ConfigError(str(err)) from None
+                        runs.append(run)
+                        owner = owner or run
     return runs
 
 
-def sequence_overrides(setting: DictConfig, *, target: str, method: str) -> list[str]:
-    """``mist_dreamer.py``'s overrides of one sequence method on ``target``: the sequence ``[sources..., target]``
-    with the target held last, or (``dreamer_scratch``) a single-task run on the target with its frames."""
-    suite, task, spec = parse_task(target)
+def sequence_overrides(setting: DictConfig, *, targets: list[str], method: str) -> list[str]:
+    """``mist_dreamer.py``'s overrides of one sequence method: the sequence ``[sources..., targets...]`` with the
+    targets held last (several: ``sequence.branch=true``, each from the sources' agent), or (``dreamer_scratch``,
+    one target) a single-task run on the target with its frames."""
     frames, target_frames = setting.get("frames"), setting.get("target_frames")
     if method == "dreamer_scratch":
+        (target,) = targets
+        suite, task, spec = parse_task(target)
         env = [f"env={suite}", f"env.task={task}"] + ([f"env.spec={spec}"] if spec else [])
         steps = target_frames if target_frames is not None else frames
         return [*env, *setting.world_model, *METHODS[method].overrides] + (
             [f"collector.total_frames={steps}"] if steps is not None else [])
-    tasks = ",".join([*map(str, setting.sources), target])
-    argv = [f"env={suite}", *setting.world_model, f"sequence.tasks=[{tasks}]", "sequence.targets=1",
-            f"sequence.curriculum={setting.curriculum}", *METHODS[method].overrides]
+    suite = parse_task(targets[0])[0]
+    tasks = ",".join([*map(str, setting.sources), *targets])
+    argv = [f"env={suite}", *setting.world_model, f"sequence.tasks=[{tasks}]", f"sequence.targets={len(targets)}"]
+    if len(targets) > 1:
+        argv.append("sequence.branch=true")
+    argv += [f"sequence.curriculum={setting.curriculum}", *METHODS[method].overrides]
     if frames is not None:
         argv.append(f"collector.total_frames={frames}")
     if target_frames is not None:
@@ -345,14 +363,18 @@ def main(argv: list[str]) -> int:
     except (ConfigError, SpecError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    n_sequence = sum(r.setting is not None for r in runs)
-    title = f"paper_tables budget={cfg.budget.name}: {len(runs) - n_sequence} runs in {cfg.out}" + (
+    n_sequence = sum(r.setting is not None and r.shares is None for r in runs)
+    n_single = sum(r.setting is None for r in runs)
+    title = f"paper_tables budget={cfg.budget.name}: {n_single} runs in {cfg.out}" + (
         f" and {n_sequence} runs of sequence settings" if n_sequence else "")
     print("\n".join(grid_summary(runs, title=title)))
     if cfg.dry_run:  # every run's command, for a user to read or run by hand (nothing else is written)
         Path(cfg.out).mkdir(parents=True, exist_ok=True)
-        commands = [{"suite": r.suite, "task": r.task, "method": r.method, "seed": r.seed, "recipe": r.recipe,
-                     "argv": list(r.argv)} for r in runs]
+        tasks = {}  # a branched run once, naming its targets
+        for r in runs:
+            tasks.setdefault(id(r.shares or r), []).append(r.task)
+        commands = [{"suite": r.suite, "task": ",".join(tasks[id(r)]), "method": r.method, "seed": r.seed,
+                     "recipe": r.recipe, "argv": list(r.argv)} for r in runs if r.shares is None]
         (Path(cfg.out) / "commands.json").write_text(json.dumps(commands, indent=1))
         print(f"wrote {Path(cfg.out) / 'commands.json'} (every run's recipe and overrides)")
         return 0

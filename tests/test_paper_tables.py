@@ -203,17 +203,57 @@ def test_sequence_table_reports_the_target_beside_the_papers_figure(tmp_path):
     assert (tmp_path / "out" / "curves" / "sequence_unseen_coffee-push.png").stat().st_size > 0
 
 
+FAKE_SEQUENCE = """import json, pathlib, sys
+out = pathlib.Path(sys.argv[1])
+with open(out.parent / "launches", "a") as f:
+    f.write("1")
+if sys.argv[2] == "fail":
+    sys.exit("the run broke")
+out.write_text(json.dumps({"tasks": [{"name": "src", "eval_return": 0.0}, {"name": "A", "eval_return": 1.0},
+                                     {"name": "B", "eval_return": 2.0}]}))
+"""
+
+
+@pytest.mark.parametrize("outcome", ["ok", "fail"])
+def test_a_branched_run_is_launched_once_for_the_rows_of_its_targets(tmp_path, outcome):
+    """Two rows (targets A and B) of one branched sequence run: one process, each row its own target's figures; a
+    failed process fails both rows with its error; a sharing row must share the folder of a launched run."""
+    from mist_torchrl.evaluation.grid import GridRun, grid_summary, run_grid
+
+    script, folder = tmp_path / "fake.py", tmp_path / "run"
+    script.write_text(FAKE_SEQUENCE)
+    argv = [str(folder / "result.json"), outcome]
+    first = GridRun("s", "a", "m", 0, "fake", script, "world_model", argv, folder, 30, setting="s", target="A")
+    second = GridRun("s", "b", "m", 0, "fake", script, "world_model", argv, folder, 30, setting="s", target="B",
+                     shares=first)
+    assert "(1 runs for 2 rows" in grid_summary([first, second], title="t")[-1]
+    run_grid([first, second])
+    assert (folder / "launches").read_text() == "1"
+    if outcome == "ok":
+        assert first.status == second.status == "ran"
+        assert (first.figures()["eval_return"], second.figures()["eval_return"]) == (1.0, 2.0)
+    else:
+        assert first.status == second.status == "failed" and "the run broke" in second.error
+    with pytest.raises(ValueError, match="must be a launched run with the same folder"):
+        GridRun("s", "b", "m", 0, "fake", script, "world_model", argv, tmp_path / "other", 30, shares=first)
+
+
 @pytest.mark.metaworld
 @pytest.mark.robosuite
 @pytest.mark.kitchen
 def test_paper_budget_dry_run_lists_the_sequence_settings(tmp_path):
     proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", "suites=[]", timeout=300, forked=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    # 5 settings, 6 targets, 4 methods, 5 seeds
-    assert f"paper_tables budget=paper: 0 runs in {tmp_path} and {6 * 4 * 5} runs of sequence settings" in proc.stdout
+    # 5 settings, 6 targets, 4 methods, 5 seeds: 120 rows; the compositional setting's two targets share one
+    # branched run of each sequence method but dreamer_scratch (3 methods x 5 seeds fewer processes)
+    assert f"paper_tables budget=paper: 0 runs in {tmp_path} and {6 * 4 * 5 - 3 * 5} runs of sequence settings" in \
+        proc.stdout
+    assert f"({6 * 4 * 5 - 3 * 5} runs for {6 * 4 * 5} rows: a branched run holds several targets" in proc.stdout
     lines = proc.stdout.splitlines()[2:-3]  # less the header, the totals and the commands.json line
     rows = {tuple(line.split()[:3]): line.split()[-2] for line in lines}
-    assert rows[("metaworld_compositional", "door-open", "mist_wm_prior")] == f"{4 * 5_000_000 + 230_000:,}"
+    branched = f"{4 * 5_000_000 + 2 * 230_000:,}"  # the sources once, then each target
+    assert rows[("metaworld_compositional", "door-open", "mist_wm_prior")] == branched
+    assert rows[("metaworld_compositional", "drawer-close", "mist_wm_prior")] == branched
     assert rows[("metaworld_compositional", "drawer-close", "dreamer_scratch")] == "230,000"
     assert rows[("robosuite_stack", "stack", "wo_curriculum")] == f"{2 * 5_000_000 + 1_000_000:,}"
     assert {k[0] for k in rows} == {"robosuite_stack", "kitchen_mt1", "kitchen_mt2", "metaworld_compositional",
@@ -229,6 +269,13 @@ def test_paper_budget_dry_run_lists_the_sequence_settings(tmp_path):
     assert "sequence.curriculum=random" in argv["wo_curriculum"]
     assert argv["wo_curriculum"].index("sequence.curriculum=random") > argv["wo_curriculum"].index(
         "sequence.curriculum=disagreement")  # the method's curriculum wins
+    compositional = [c for c in commands if c["seed"] == 0 and c["suite"] == "metaworld_compositional"]
+    prior = [c for c in compositional if c["method"] == "mist_wm_prior"]
+    assert len(prior) == 1 and prior[0]["task"] == "door-open,drawer-close"  # one process for both targets
+    assert {f"sequence.tasks=[{sources},metaworld/door-open,metaworld/drawer-close]", "sequence.targets=2",
+            "sequence.branch=true"} <= set(prior[0]["argv"])
+    assert sorted(c["task"] for c in compositional if c["method"] == "dreamer_scratch") == ["door-open",
+                                                                                           "drawer-close"]
     scratch = argv["dreamer_scratch"]
     assert {"env=metaworld", "env.task=coffee-push", "mist.enabled=false", "collector.total_frames=230000"} <= \
         set(scratch) and not any(a.startswith("sequence.tasks") for a in scratch)

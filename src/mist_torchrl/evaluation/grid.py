@@ -49,6 +49,8 @@ class GridRun:
             single-task run (then ``suite`` is the setting's name and ``task`` its target's short name).
         target: the ``sequence.tasks`` entry whose figures the run reports (:func:`target_figures`); None: the
             whole result (a single-task run, e.g. a sequence setting's from-scratch baseline).
+        shares: the run whose process writes this one's result (a branched sequence run holds several targets:
+            one row per target, one process), or None. A sharing run is not launched; its status follows that run's.
     """
 
     suite: str
@@ -64,6 +66,7 @@ class GridRun:
     reads: GridRun | None = None
     setting: str | None = None
     target: str | None = None
+    shares: GridRun | None = None
     status: str = "pending"
     error: str | None = None
     extra: list[str] = field(default_factory=list)  # added at launch (resume=...)
@@ -75,6 +78,9 @@ class GridRun:
             raise ValueError(f"status must be one of {', '.join(STATUSES)}, got {self.status!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if self.shares is not None and (self.shares.shares is not None or self.shares.folder != self.folder):
+            raise ValueError(f"run {self.name} shares {self.shares.name}: it must be a launched run with the same "
+                             f"folder ({self.shares.folder} against {self.folder})")
 
     @property
     def name(self) -> str:
@@ -152,12 +158,13 @@ def launch(run: GridRun) -> GridRun:
 def run_grid(runs: list[GridRun], *, jobs: int = 1, stop_on_error: bool = False,
              progress: bool = False) -> list[GridRun]:
     """Run every run not done yet, ``jobs`` at a time, each after the world model it reads (a run whose world
-    model failed is skipped; ``stop_on_error``: skip every run left after the first failure)."""
+    model failed is skipped; ``stop_on_error``: skip every run left after the first failure). A run that shares
+    another's process (``GridRun.shares``) is not launched: it takes that run's status at the end."""
     from tqdm import tqdm
 
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
-    todo = [r for r in runs if r.status in ("pending", "resume")]
+    todo = [r for r in runs if r.status in ("pending", "resume") and r.shares is None]
     bar = tqdm(total=len(todo), desc="paper_tables", unit="run", disable=not progress)
     running: dict = {}
     with ThreadPoolExecutor(max_workers=jobs) as pool:
@@ -190,6 +197,9 @@ def run_grid(runs: list[GridRun], *, jobs: int = 1, stop_on_error: bool = False,
                         other.status, other.error = "skipped", "stop_on_error after a failed run"
                     todo.clear()
     bar.close()
+    for run in runs:
+        if run.shares is not None and run.status in ("pending", "resume"):
+            run.status, run.error = run.shares.status, run.shares.error
     return runs
 
 
@@ -214,11 +224,13 @@ def grid_summary(runs: Sequence[GridRun], *, title: str) -> list[str]:
     left = sum(r.frames for r in single if r.status != "done")
     lines.append(f"total env steps: {world + policy:,} (world models {world:,}, policies {policy:,}); "
                  f"{left:,} left to run")
-    sequence = [r for r in runs if r.setting is not None]
+    sequence = [r for r in runs if r.setting is not None and r.shares is None]
     if sequence:
         left = sum(r.frames for r in sequence if r.status != "done")
-        lines.append(f"sequence settings' env steps: {sum(r.frames for r in sequence):,} ({len(sequence)} runs, every "
-                     f"task of a sequence counted); {left:,} left to run")
+        rows = sum(r.setting is not None for r in runs)
+        lines.append(f"sequence settings' env steps: {sum(r.frames for r in sequence):,} ({len(sequence)} runs" +
+                     (f" for {rows} rows: a branched run holds several targets" if rows != len(sequence) else "") +
+                     f", every task of a sequence counted); {left:,} left to run")
     return lines
 
 

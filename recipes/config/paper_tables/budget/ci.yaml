@@ -18,13 +18,13 @@ suites:
     world_model: [preset=debug]   # overrides of every mist_dreamer.py run of the suite (on the command line,
                                   # quote each: "budget.suites.factored.world_model=['preset=debug','optim.lr=1e-3']")
     policy: [preset=debug]        # overrides of every PPO / SAC run of the suite
-# Sequence settings (README "The paper's grid by one command"; paper_tables.py's docstring): one run per target of each
+# Sequence settings (README "The paper's grid by one command"; paper_tables.py's docstring): one row per target of each
 # sequence method (mist_wm_prior, dreamer_finetune, dreamer_scratch, wo_curriculum in budget.methods). Here the
 # built-in factored sequence "move" at debug sizes, 600 env steps a task, one seed: it checks the pipeline only.
 sequences:
   move:
     sources: [seq_move_1, seq_move_2]     # sequence.tasks entries (suite/task, a built-in spec, a spec path)
-    targets: [seq_move_3]                 # one run per target: [sources..., target], the target entered last
+    targets: [seq_move_3]                 # one row each: [sources..., target], the target last (several: one branched run)
     curriculum: disagreement              # mist_wm_prior's sequence.curriculum (wo_curriculum: random)
     frames: 600                           # env steps of each source task (collector.total_frames)
     target_frames: 600                    # of the target (sequence.target_frames; dreamer_scratch's total_frames)

@@ -36,8 +36,9 @@ suites:
 # "Generalization tasks"). Source env steps: the single-task ones above; target env steps: the Appendix's adaptation
 # steps (1e6 RoboSuite, 1.25e5 Franka Kitchen, 2.3e5 Meta-World). The curriculum: the paper uses it across tasks
 # (its "w/o curriculum" ablation is run on the generalization settings: "Removing the curriculum causes larger drops
-# in generalization"), so disagreement everywhere; wo_curriculum is the random order. One run per target: each target
-# starts from the agent of the sources alone (door-open and drawer-close do not see each other).
+# in generalization"), so disagreement everywhere; wo_curriculum is the random order. Each target starts from the
+# agent of the sources alone (door-open and drawer-close do not see each other): a setting with several targets runs
+# its sequence methods once, branched (sequence.branch=true), the sources trained once for all its targets.
 sequences:
   # "For RoboSuite, we evaluate stacking tasks that can be composed from skills learned on Lift and Pick & Place."
   # lift, pickplace and stack hold other objects, so their state observations differ in size; the sequence runs on
