@@ -74,6 +74,21 @@ def test_an_env_without_sim_state_is_not_restored():
     collector.shutdown()
 
 
+def test_a_serial_env_closed_by_its_collector_is_not_restored():
+    """A collector with ``total_frames`` closes its SerialEnv after the last batch, and the recipe checkpoints that
+    batch: the checkpoint holds no collector state (a SerialEnv hands over none) instead of recursing in TorchRL's
+    ``__getattr__`` (Kitchen runs at ``budget=small`` died there on the checkpoint at their last frame)."""
+    from torchrl.envs import SerialEnv
+
+    env = SerialEnv(2, lambda: FactoredPOMDPEnv("default", num_envs=1, seed=0))
+    collector = Collector(env, None, frames_per_batch=20, total_frames=40)
+    for _ in collector:
+        assert collector_state(collector, env) is None
+    assert env.is_closed
+    assert collector_state(collector, env) is None and rng_state(env)["env"] is None
+    assert not load_collector_state(collector, env, {"sim": []})
+
+
 def test_a_checkpoint_that_is_missing_or_damaged_is_named(tmp_path):
     """``latest`` naming a removed checkpoint, and a ``state.pt`` torch cannot read: one message naming the file
     (the recipes turn it into their one-line refusal before any env is built)."""

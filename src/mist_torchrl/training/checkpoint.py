@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import ReplayBuffer
+from torchrl.envs import TransformedEnv
 
 __all__ = ["collector_state", "load_checkpoint", "load_collector_state", "resolve_checkpoint", "rng_state",
            "save_checkpoint", "set_rng_state"]
@@ -124,8 +125,9 @@ def _numpy_state() -> dict:
 
 def _env_generator(env):
     """The env's own ``torch.Generator`` (the factored POMDP's), read from the instance itself: a batched
-    simulator env (``SerialEnv``) forwards unknown attributes to its workers, which never hold one."""
-    base = getattr(env, "base_env", env)
+    simulator env (``SerialEnv``) forwards unknown attributes to its workers, which never hold one (and, closed,
+    recurses on them)."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
     generator = vars(base).get("generator")
     return generator if isinstance(generator, torch.Generator) else None
 
@@ -171,10 +173,13 @@ def set_rng_state(state: dict, env=None, *, reseed: int = 0) -> None:
 def _sim_state_holders(env) -> list | None:
     """The base env and the transforms that keep hidden per-episode state, in order; ``None`` when the base
     env cannot hand over its state (a simulator suite: MuJoCo's state is not all in its physics arrays)."""
-    base = getattr(env, "base_env", env)
-    if not callable(getattr(base, "sim_state", None)):
+    # No getattr on the env itself: a batched env's __getattr__ forwards to its sub-envs, and once the collector
+    # has closed a SerialEnv (after its last batch) that lookup recurses without end (TorchRL 0.14).
+    transformed = isinstance(env, TransformedEnv)
+    base = env.base_env if transformed else env
+    if not callable(getattr(type(base), "sim_state", None)):
         return None
-    transforms = list(env.transform) if getattr(env, "transform", None) is not None else []
+    transforms = list(env.transform) if transformed else []
     return [base] + [t for t in transforms if callable(getattr(t, "sim_state", None))]
 
 
