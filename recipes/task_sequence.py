@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import zipfile
 from pathlib import Path
 
 import torch
@@ -108,6 +109,8 @@ def check_sequence(cfg: DictConfig) -> None:
     if s.get("branch", False) and targets < 2:
         raise ConfigError(f"sequence.branch=true with sequence.targets={targets}: branching starts every target from "
                           "the agent the sources left, so it needs sequence.targets >= 2")
+    if cfg.get("resume") is not None and Path(str(cfg.resume)).exists():  # a missing one: validate_config names it
+        _resume_point(cfg.resume)  # a damaged boundary state named now, not after the envs are built
     target_frames = s.get("target_frames")
     low = cfg.collector.num_envs * cfg.replay_buffer.seq_len
     if target_frames is not None and (isinstance(target_frames, bool) or not isinstance(target_frames, int)
@@ -300,12 +303,24 @@ def _resume_point(path) -> tuple[dict | None, Path | None]:
     the next task's own checkpoints when it has some)."""
     path = Path(path)
     if (path / SEQUENCE_STATE).is_file():
-        return torch.load(path / SEQUENCE_STATE, weights_only=False), None
+        return _read_state(path / SEQUENCE_STATE), None
     boundaries = sorted(path.glob("boundary_*/" + SEQUENCE_STATE))
     if not boundaries and not list(path.glob("task_*/latest")):
         raise ConfigError(f"resume={str(path)!r}: neither a sequence boundary (a folder with {SEQUENCE_STATE}) nor "
                           "a sequence's checkpoints folder (boundary_*/ or task_*/latest)")
-    return (torch.load(boundaries[-1], weights_only=False) if boundaries else None), path
+    return (_read_state(boundaries[-1]) if boundaries else None), path
+
+
+def _read_state(file: Path) -> dict:
+    """A boundary's ``sequence.pt``; one line naming it when it is not a state torch can read (damaged)."""
+    if not zipfile.is_zipfile(file):
+        raise ConfigError(f"resume: {str(file)!r} is not a readable sequence state: not the zip archive torch.save "
+                          "writes (damaged, or not a checkpoint)")
+    try:
+        return torch.load(file, weights_only=False)
+    except Exception as err:  # noqa: BLE001 - torch.load of a damaged archive raises many kinds
+        reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise ConfigError(f"resume: {str(file)!r} is not a readable sequence state: {reason}") from None
 
 
 def mask_snapshot(parts) -> dict | None:

@@ -254,7 +254,7 @@ def test_branched_targets_start_from_the_sources_agent_also_after_a_kill_and_res
     (["sequence.tasks=[factored/pair_reach,pair_reach]"], r"names one task twice \('factored/pair_reach' and "),
 ])
 def test_a_bad_sequence_is_refused_before_compute(tmp_path, overrides, message):
-    proc = run_recipe(tmp_path, *overrides, forked=True)
+    proc = run_recipe(tmp_path, *overrides)
     assert refused(proc, message), proc.stderr
 
 
@@ -265,23 +265,36 @@ def test_a_spec_path_in_a_folder_named_like_a_suite_is_a_path_and_its_twin_a_dup
 
     (tmp_path / "factored").mkdir()
     (tmp_path / "factored" / "c.yaml").write_text(builtin_specs()["seq_object_1"].read_text())
-    proc = run_recipe(tmp_path, "sequence.tasks=[factored/c.yaml,factored/d.yaml]", forked=True)
+    proc = run_recipe(tmp_path, "sequence.tasks=[factored/c.yaml,factored/d.yaml]")
     assert refused(proc, r"entry 'factored/d.yaml': no such spec file"), proc.stderr  # c.yaml was read as a file
-    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{builtin_specs()['pair_reach']}]", forked=True)
+    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{builtin_specs()['pair_reach']}]")
     assert refused(proc, r"names one task twice \('pair_reach' and '.*pair_reach.yaml'\)"), proc.stderr
 
 
 def test_a_spec_that_does_not_parse_or_cannot_share_the_agent_is_refused(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("action_dim: 2\nobs: {kind: vector, dim: 32}\nepisode_length: 200\nfactors: {}\n")
-    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{bad}]", forked=True)
+    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{bad}]")
     assert refused(proc, r"sequence.tasks entry '.*bad.yaml': invalid factored spec field"), proc.stderr
     narrow = tmp_path / "narrow.yaml"
     narrow.write_text("action_dim: 2\nobs: {kind: vector, dim: 16}\nepisode_length: 200\n"
                       "factors:\n  a: {parents: [a, 'action:0']}\nreward_parents: [a]\n"
                       "reward: {kind: target, targets: {a: 0.5}}\n")
-    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{narrow}]", forked=True)
+    proc = run_recipe(tmp_path, f"sequence.tasks=[pair_reach,{narrow}]")
     assert refused(proc, r"sequence.tasks: .*obs.dim 16 .* 32"), proc.stderr
+
+
+@pytest.mark.parametrize("content", [b"not a checkpoint", b"PK\x03\x04" + b"\x00" * 40])
+def test_a_damaged_boundary_state_is_named_before_compute(tmp_path, content):
+    """``resume=`` a boundary whose ``sequence.pt`` is damaged (not a zip; a zip cut short): one line naming the
+    file, before any env is built (the recipe once ended in torch's traceback after the preflight)."""
+    for folder in (tmp_path / "b", tmp_path / "ck" / "boundary_001"):  # a boundary, a sequence's checkpoints
+        folder.mkdir(parents=True)
+        (folder / "sequence.pt").write_bytes(content)
+    for resume in (tmp_path / "b", tmp_path / "ck"):
+        proc = run_recipe(tmp_path, *TINY, "sequence.tasks=[pair_reach,pair_lamp]", f"resume={resume}")
+        assert refused(proc, r"resume: '.*sequence.pt' is not a readable sequence state"), proc.stderr
+        assert not (tmp_path / "run" / "tasks").exists()
 
 
 @pytest.mark.metaworld
