@@ -99,6 +99,9 @@ def _compose(config_name: str, overrides: list[str]) -> DictConfig:
         raise ConfigError(": ".join(lines)) from None
 
 
+_BASES: dict[tuple, DictConfig] = {}  # (config dir, config name, group overrides) -> the config they compose
+
+
 def _check_concrete_overrides(overrides, config_dir: Path, config_name: str, validate) -> DictConfig:
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -115,7 +118,10 @@ def _check_concrete_overrides(overrides, config_dir: Path, config_name: str, val
             group_overrides.append(o.input_line.lstrip("+"))
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
-        base = _compose(config_name, group_overrides)
+        key = (str(config_dir), config_name, tuple(group_overrides))
+        if key not in _BASES:  # read only: the keys the overrides may set (a grid checks hundreds of runs)
+            _BASES[key] = _compose(config_name, group_overrides)
+        base = _BASES[key]
         for o in overrides:
             key = o.key_or_group
             if key in groups or key.startswith(("hydra.", "hydra/")):  # hydra/launcher=joblib: hydra checks its own

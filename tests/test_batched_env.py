@@ -134,7 +134,7 @@ def test_refusals():
     ],
 )
 def test_bad_switch_named_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, "env=dmc", *override.split(), timeout=120, forked=True)
+    proc = run_recipe(tmp_path, "env=dmc", *override.split(), timeout=120)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr

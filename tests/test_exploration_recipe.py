@@ -119,7 +119,7 @@ def test_none_leaves_the_run_unchanged(tmp_path, plain):
     ],
 )
 def test_bad_exploration_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, "preset=debug", *override.split(), timeout=60, forked=True)
+    proc = run_recipe(tmp_path, "preset=debug", *override.split(), timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -218,7 +218,7 @@ def test_mist_lengths_explicit_values_and_other_methods_off_factored(tmp_path):
     # The recipe's checks on env=dmc exploration.method=metra: they pass (hydra's --cfg=job: the config printed, and
     # nothing run). Without dm_control, the one error is the missing simulator's, never an exploration key.
     proc = run_recipe(tmp_path, "--cfg=job", "env=dmc", "exploration.method=metra", "exploration.fraction=0.5",
-                      timeout=120, forked=True)
+                      timeout=120)
     if importlib.util.find_spec("dm_control") is None:
         assert proc.returncode == 2 and "mist-torchrl[dmc]" in proc.stderr and "exploration" not in proc.stderr
     else:

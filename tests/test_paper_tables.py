@@ -20,9 +20,10 @@ RECIPE = ROOT / "recipes" / "paper_tables.py"
 SMALL = ["budget.seeds=[0]", "budget.methods=[mist_wm,policy_mist,policy_observation]", "progress=false"]
 
 
-def run(tmp_path, *overrides, timeout=1800, forked=False):
-    """``python recipes/paper_tables.py`` with ``overrides`` in ``tmp_path``; ``forked=True`` (for a command that
-    stops before compute) forks it from a process that imported the recipe already (tests/recipe_runner.py)."""
+def run(tmp_path, *overrides, timeout=1800, forked=True):
+    """``python recipes/paper_tables.py`` with ``overrides`` in ``tmp_path``, forked from a process that imported
+    the recipe already (tests/recipe_runner.py; the grid's own runs are fresh processes); ``forked=False``: a fresh
+    interpreter."""
     env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
     if forked:
         return run_forked(RECIPE, *overrides, cwd=tmp_path, env=env, timeout=timeout)
@@ -89,7 +90,7 @@ def test_grid_runs_writes_tables_and_reuses_finished_runs(tmp_path):
 
     # The same folder with other overrides is refused, naming the run and the difference.
     changed = "budget.suites.factored.world_model=['preset=debug','optim.lr=0.002']"
-    proc = run(tmp_path, f"out={out}", *SMALL, changed, forked=True)
+    proc = run(tmp_path, f"out={out}", *SMALL, changed)
     assert refused(proc, r"mist_wm/seed0 .*other overrides.*optim.lr=0.002"), proc.stderr
 
 
@@ -110,7 +111,7 @@ def test_an_unfinished_world_model_resumes_from_its_checkpoint(tmp_path):
     assert ("skipped: factored/default/policy_mist/seed0 (its world model factored/default/mist_wm/seed0 failed)"
             in proc.stderr)  # the policy waited for it
     # The folder the grid launched it in is its own: the same command again is not refused.
-    proc = run(tmp_path, f"out={out}", *SMALL, "dry_run=true", forked=True)
+    proc = run(tmp_path, f"out={out}", *SMALL, "dry_run=true")
     assert proc.returncode == 0, proc.stderr[-3000:]
 
 
@@ -126,16 +127,16 @@ def test_an_unfinished_world_model_resumes_from_its_checkpoint(tmp_path):
     ("suites=[dmc]", r"suites='dmc'.*the budget's suites: factored"),
 ])
 def test_bad_input_is_named_before_any_run(tmp_path, override, message):
-    proc = run(tmp_path, f"out={tmp_path}", override, timeout=120, forked=True)
+    proc = run(tmp_path, f"out={tmp_path}", override, timeout=120)
     assert refused(proc, message), proc.stderr
     assert not (tmp_path / "runs").exists()
 
 
 def test_an_out_folder_that_cannot_be_made_is_named_before_any_run(tmp_path):
     (tmp_path / "a_file").write_text("")
-    proc = run(tmp_path, f"out={tmp_path / 'a_file'}", "dry_run=true", forked=True)
+    proc = run(tmp_path, f"out={tmp_path / 'a_file'}", "dry_run=true")
     assert refused(proc, r"out='.*a_file' is out of range: is a file; give a folder path"), proc.stderr
-    proc = run(tmp_path, f"out={tmp_path / 'a_file' / 'grid'}", "dry_run=true", forked=True)
+    proc = run(tmp_path, f"out={tmp_path / 'a_file' / 'grid'}", "dry_run=true")
     assert refused(proc, r"out='.*a_file/grid': the folder cannot be made"), proc.stderr
 
 
@@ -145,7 +146,7 @@ def test_an_out_folder_that_cannot_be_made_is_named_before_any_run(tmp_path):
 @pytest.mark.kitchen
 def test_paper_budget_dry_run_is_the_papers_grid(tmp_path):
     # the single-task grid (the sequence settings' dry run is test_paper_budget_dry_run_lists_the_sequence_settings)
-    proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", "sequences=[]", timeout=300, forked=True)
+    proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", "sequences=[]", timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     printed = proc.stdout
     # Appendix "Single Task Learning": 3 DMC tasks at 1e6 steps, 8 Meta-World and 2 RoboSuite tasks at 5e6,
@@ -242,7 +243,7 @@ def test_a_branched_run_is_launched_once_for_the_rows_of_its_targets(tmp_path, o
 @pytest.mark.robosuite
 @pytest.mark.kitchen
 def test_paper_budget_dry_run_lists_the_sequence_settings(tmp_path):
-    proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", "suites=[]", timeout=300, forked=True)
+    proc = run(tmp_path, f"out={tmp_path}", "budget=paper", "dry_run=true", "suites=[]", timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     # 5 settings, 6 targets, 4 methods, 5 seeds: 120 rows; the compositional setting's two targets share one
     # branched run of each sequence method but dreamer_scratch (3 methods x 5 seeds fewer processes)
@@ -290,7 +291,7 @@ def test_paper_budget_dry_run_lists_the_sequence_settings(tmp_path):
     ("sequences=[nope]", r"sequences='nope'.*the budget's sequence settings: move"),
 ])
 def test_a_bad_sequence_setting_is_named_before_any_run(tmp_path, override, message):
-    proc = run(tmp_path, f"out={tmp_path}", override, timeout=120, forked=True)
+    proc = run(tmp_path, f"out={tmp_path}", override, timeout=120)
     assert refused(proc, message), proc.stderr
     assert not (tmp_path / "runs").exists()
 

@@ -13,11 +13,11 @@ from recipe_runner import run_forked
 RECIPES = ROOT / "recipes"
 
 
-def run(recipe, tmp_path, *overrides, timeout=300, forked=False):
+def run(recipe, tmp_path, *overrides, timeout=300, forked=True):
     tmp_path.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
     args = [f"hydra.run.dir={tmp_path / 'run'}", *overrides]
-    if forked:  # stops before compute: forked from a process that imported the recipe (tests/recipe_runner.py)
+    if forked:  # from a process that imported the recipe (tests/recipe_runner.py); False: a fresh interpreter
         return run_forked(RECIPES / recipe, *args, cwd=tmp_path, env=env, timeout=timeout)
     return subprocess.run([sys.executable, str(RECIPES / recipe), *args],
                           capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env)
@@ -62,7 +62,7 @@ def test_policy_recipe_debug_on_every_input(tmp_path, world_model, recipe):
     ("policy.input=observation adapt.model_lr=0", "adapt.model_lr=0 is out of range"),
 ])
 def test_policy_recipe_bad_input_one_line_before_compute(tmp_path, recipe, override, expected):
-    proc = run(recipe, tmp_path, *override.split(), timeout=120, forked=True)
+    proc = run(recipe, tmp_path, *override.split(), timeout=120)
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], proc.stderr

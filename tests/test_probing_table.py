@@ -21,11 +21,11 @@ RECIPE = ROOT / "recipes" / "probing_table.py"
 METHODS = ["random", "diayn", "metra", "mist"]
 
 
-def run(tmp_path, *overrides, timeout=300, forked=False):
+def run(tmp_path, *overrides, timeout=300, forked=True):
     tmp_path.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     args = [f"hydra.run.dir={tmp_path / 'run'}", *overrides]
-    if forked:  # stops before compute: forked from a process that imported the recipe (tests/recipe_runner.py)
+    if forked:  # from a process that imported the recipe (tests/recipe_runner.py); False: a fresh interpreter
         return run_forked(RECIPE, *args, cwd=tmp_path, env=env, timeout=timeout)
     return subprocess.run([sys.executable, str(RECIPE), *args],
                           capture_output=True, text=True, timeout=timeout, cwd=tmp_path, env=env)
@@ -101,7 +101,7 @@ def test_skill_training_learns_in_the_debug_run(debug_table):
     ("skills.latent_updates_per_frame=0", "skills.latent_updates_per_frame=0 is out of range"),
 ])
 def test_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
-    proc = run(tmp_path, "preset=debug", *override.split(), forked=True)
+    proc = run(tmp_path, "preset=debug", *override.split())
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], proc.stderr
@@ -277,7 +277,7 @@ def test_robosuite_probe_scene_table_has_the_papers_columns(tmp_path):
     ("probe.envs=3", "probe.envs=3 is out of range: must divide probe.episodes=8"),
 ])
 def test_robosuite_bad_override_fails_in_one_line_before_compute(tmp_path, override, expected):
-    proc = run(tmp_path, *ROBOSUITE_TINY, *override.split(), forked=True)
+    proc = run(tmp_path, *ROBOSUITE_TINY, *override.split())
     assert proc.returncode == 2, proc.stderr[-2000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and expected in lines[0], proc.stderr

@@ -16,9 +16,9 @@ RECIPE = ROOT / "recipes" / "mist_dreamer.py"
 MIST_KEYS = ("kept_factors", "mask_f1", "factor_r2_masked", "mask_active_dims")
 
 
-def run_recipe(tmp_path, *overrides, timeout=300, forked=False):
-    """``python recipes/mist_dreamer.py`` with ``overrides`` in ``tmp_path``; ``forked=True`` (for a run that
-    stops before compute) forks it from a process that imported the recipe already (tests/recipe_runner.py)."""
+def run_recipe(tmp_path, *overrides, timeout=300, forked=True):
+    """``python recipes/mist_dreamer.py`` with ``overrides`` in ``tmp_path``, forked from a process that imported
+    the recipe already (tests/recipe_runner.py); ``forked=False``: a fresh interpreter."""
     env = dict(os.environ, WANDB_SILENT="true", WANDB_MODE="offline")
     flags = [o for o in overrides if o.startswith("-") and not o.startswith("++")]  # hydra's argparse: flags first
     overrides = [o for o in overrides if o not in flags]
@@ -229,7 +229,7 @@ def test_resume_loads_exact_weights(tmp_path, debug_run):
     ],
 )
 def test_bad_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, *override.split(), timeout=60, forked=True)
+    proc = run_recipe(tmp_path, *override.split(), timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -243,11 +243,11 @@ def test_a_resume_checkpoint_that_cannot_be_read_is_refused_before_compute(tmp_p
     ckpts = tmp_path / "ckpts"
     (ckpts / "step_400").mkdir(parents=True)
     (ckpts / "latest").write_text("step_800")
-    proc = run_recipe(tmp_path, f"resume={ckpts}", timeout=60, forked=True)
+    proc = run_recipe(tmp_path, f"resume={ckpts}", timeout=60)
     assert refused_line(proc, "names 'step_800', which holds no state.pt"), proc.stderr
     (ckpts / "latest").write_text("step_400")
     (ckpts / "step_400" / "state.pt").write_bytes(b"garbage")
-    proc = run_recipe(tmp_path, f"resume={ckpts}", timeout=60, forked=True)
+    proc = run_recipe(tmp_path, f"resume={ckpts}", timeout=60)
     assert refused_line(proc, "state.pt' is not a readable checkpoint"), proc.stderr
     assert not (tmp_path / "run").exists()
 

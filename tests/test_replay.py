@@ -140,7 +140,7 @@ def test_recipe_pixel_run_is_unchanged_and_writes_memmap_files_in_its_folder(tmp
 def test_bad_switch_named_before_compute(tmp_path, key):
     from test_recipe import run_recipe
 
-    proc = run_recipe(tmp_path, f"{key}=maybe", timeout=60, forked=True)
+    proc = run_recipe(tmp_path, f"{key}=maybe", timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr

@@ -280,7 +280,7 @@ def test_grow_latent_refuses_a_repo_latent(env):
 def test_recipe_refuses_before_compute(tmp_path, override, expected):
     from test_recipe import run_recipe
 
-    proc = run_recipe(tmp_path, *override.split(), timeout=120, forked=True)
+    proc = run_recipe(tmp_path, *override.split(), timeout=120)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], proc.stderr

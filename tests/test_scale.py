@@ -87,7 +87,7 @@ def test_debug_run_with_two_workers_trains_and_writes_its_result(tmp_path):
     ],
 )
 def test_bad_collector_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, "preset=debug", *override.split(), timeout=60, forked=True)
+    proc = run_recipe(tmp_path, "preset=debug", *override.split(), timeout=60)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr
@@ -102,7 +102,8 @@ def test_ray_missing_is_one_line_naming_the_extra(tmp_path, monkeypatch):
     hide.mkdir()
     (hide / "sitecustomize.py").write_text("import sys\nsys.modules['ray'] = None\n")
     monkeypatch.setenv("PYTHONPATH", str(hide))
-    proc = run_recipe(tmp_path, "preset=debug", "collector.backend=ray", timeout=60)
+    # a fresh interpreter: sitecustomize runs at start-up, which a fork of the test helper has passed
+    proc = run_recipe(tmp_path, "preset=debug", "collector.backend=ray", timeout=120, forked=False)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert lines == ["error: collector.backend=ray needs the package ray: pip install -e '.[scale]'"], proc.stderr
@@ -164,7 +165,7 @@ def test_submitit_slurm_launcher_dry_run(tmp_path):
 
     argv = ["hydra/launcher=slurm", "hydra.launcher.partition=gpu", "hydra.launcher.timeout_min=600", "seed=3"]
     # The recipe's command line with hydra's --cfg=job: its checks pass, it prints the job's config and runs nothing.
-    proc = run_recipe(tmp_path, "--cfg=job", *argv, timeout=120, forked=True)
+    proc = run_recipe(tmp_path, "--cfg=job", *argv, timeout=120)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "seed: 3" in proc.stdout.splitlines(), proc.stdout[-3000:]
     assert not (tmp_path / "run").exists()

@@ -192,7 +192,7 @@ def test_debug_run_per_suite_pixels(tmp_path, suite, task):
     pytest.param(("env.distractors.mode=blend",), "valid choices: append, mix"),
 ])
 def test_suite_bad_input_one_line_before_compute(tmp_path, override, expected):
-    proc = run_recipe(tmp_path, *override, timeout=120, forked=True)
+    proc = run_recipe(tmp_path, *override, timeout=120)
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1, proc.stderr

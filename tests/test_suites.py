@@ -269,9 +269,9 @@ def test_robosuite_accepts_its_own_task_names(tmp_path):
     with pytest.raises(UnknownTaskError, match="valid tasks: lift, pickplace, stack, probe"):
         make_env("robosuite", task="PickPlaceBread", num_envs=1, seed=0)
     # The recipe's checks: Lift passes (hydra's --cfg=job: the config printed, nothing run), Lifts is named.
-    ok = run_recipe(tmp_path, "--cfg=job", "env=robosuite", "env.task=Lift", timeout=120, forked=True)
+    ok = run_recipe(tmp_path, "--cfg=job", "env=robosuite", "env.task=Lift", timeout=120)
     assert ok.returncode == 0, ok.stderr[-3000:]
-    bad = run_recipe(tmp_path, "env=robosuite", "env.task=Lifts", timeout=120, forked=True)
+    bad = run_recipe(tmp_path, "env=robosuite", "env.task=Lifts", timeout=120)
     assert bad.returncode == 2
     lines = bad.stderr.strip().splitlines()
     assert len(lines) == 1 and "env.task='Lifts' is out of range: valid robosuite tasks: lift" in lines[0], bad.stderr
