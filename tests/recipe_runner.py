@@ -10,9 +10,10 @@ would print it. The result is a ``subprocess.CompletedProcess``, as ``subprocess
 text=True)`` gives.
 
 A forked debug run trains exactly as a fresh interpreter's (the same eval return, updates and probe figures, to
-the last digit). What a fork cannot give a child is the state read at start-up: libgomp reads ``OMP_NUM_THREADS``
-when the helper starts (tests/conftest.py sets it first), so a child's other value is not seen; a test of that
-kind, or of the interpreter itself (a kill, a worker outliving its run), starts a fresh process.
+the last digit). What a fork cannot give a child is what a fresh interpreter does at start-up: ``sitecustomize``,
+and what libraries read from the environment as they load (the thread settings torch and libgomp take from
+``OMP_NUM_THREADS``, set by tests/conftest.py before the helper starts) come from the helper. A test of that kind,
+or of the interpreter itself (a kill, a worker outliving its run), starts a fresh process (``forked=False``).
 """
 
 from __future__ import annotations
