@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import zipfile
 from pathlib import Path
 
 import torch
@@ -27,7 +26,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from mist_torchrl.curriculum import CARRY, carry_agent, choose_task, score_candidates, world_model_error
 from mist_torchrl.envs import SUITES, MissingDependencyError, SpecError, builtin_specs, canonical_task, suite_tasks
 from mist_torchrl.evaluation import write_json
-from mist_torchrl.training import replay_keys, rng_state, set_rng_state
+from mist_torchrl.training import read_state_file, replay_keys, rng_state, set_rng_state
 from mist_torchrl.world_model import earlier_mask_state
 
 CURRICULA = ("fixed", "random", "disagreement")
@@ -313,14 +312,10 @@ def _resume_point(path) -> tuple[dict | None, Path | None]:
 
 def _read_state(file: Path) -> dict:
     """A boundary's ``sequence.pt``; one line naming it when it is not a state torch can read (damaged)."""
-    if not zipfile.is_zipfile(file):
-        raise ConfigError(f"resume: {str(file)!r} is not a readable sequence state: not the zip archive torch.save "
-                          "writes (damaged, or not a checkpoint)")
     try:
-        return torch.load(file, weights_only=False)
-    except Exception as err:  # noqa: BLE001 - torch.load of a damaged archive raises many kinds
-        reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise ConfigError(f"resume: {str(file)!r} is not a readable sequence state: {reason}") from None
+        return read_state_file(file, what="sequence state", weights_only=False, map_location=None)
+    except ValueError as err:
+        raise ConfigError(f"resume: {err}") from None
 
 
 def mask_snapshot(parts) -> dict | None:

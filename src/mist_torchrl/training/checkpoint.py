@@ -9,7 +9,6 @@ complete one.
 from __future__ import annotations
 
 import os
-import pickle
 import random
 import shutil
 import zipfile
@@ -21,8 +20,8 @@ from tensordict import TensorDict
 from torchrl.data import ReplayBuffer
 from torchrl.envs import TransformedEnv
 
-__all__ = ["collector_state", "load_checkpoint", "load_collector_state", "resolve_checkpoint", "rng_state",
-           "save_checkpoint", "set_rng_state"]
+__all__ = ["collector_state", "load_checkpoint", "load_collector_state", "read_state_file", "resolve_checkpoint",
+           "rng_state", "save_checkpoint", "set_rng_state"]
 
 
 def save_checkpoint(directory: str | Path, *, state: dict, replay_buffer: ReplayBuffer | None = None,
@@ -94,16 +93,24 @@ def resolve_checkpoint(path: str | Path, *, readable: bool = False) -> Path:
 
 
 def _read_state(folder: Path) -> dict:
+    return read_state_file(folder / "state.pt")
+
+
+def read_state_file(file: str | Path, *, what: str = "checkpoint", weights_only: bool = True,
+                    map_location="cpu") -> dict:
+    """``torch.load(file)``, or a ``ValueError`` in one line naming ``file`` as not a readable ``what`` (damaged,
+    cut short, or not a checkpoint)."""
     # torch.save writes a zip archive; for any other file torch.load's weights-only error suggests
     # weights_only=False, the wrong advice for a damaged checkpoint, so that case is named here.
-    if not zipfile.is_zipfile(folder / "state.pt"):
-        raise ValueError(f"{str(folder / 'state.pt')!r} is not a readable checkpoint: not the zip archive "
-                         "torch.save writes (damaged, or not a checkpoint)")
+    file = Path(file)
+    if not zipfile.is_zipfile(file):
+        raise ValueError(f"{str(file)!r} is not a readable {what}: not the zip archive torch.save writes (damaged, "
+                         "or not a checkpoint)")
     try:
-        return torch.load(folder / "state.pt", weights_only=True, map_location="cpu")
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as err:
+        return torch.load(file, weights_only=weights_only, map_location=map_location)
+    except Exception as err:  # noqa: BLE001 - torch.load of a damaged archive raises many kinds
         reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise ValueError(f"{str(folder / 'state.pt')!r} is not a readable checkpoint: {reason}") from None
+        raise ValueError(f"{str(file)!r} is not a readable {what}: {reason}") from None
 
 
 def load_checkpoint(path: str | Path, replay_buffer: ReplayBuffer | None = None) -> dict:
