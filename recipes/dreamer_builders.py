@@ -82,6 +82,9 @@ def agent_spec(cfg: DictConfig, env) -> dict:
     loss = {"use_task": task_descriptor_in_use(cfg), "lambda_sufficiency": m.sufficiency, "mi_weight_end": m.mi_weight,
                 "sparsity_end": m.sparsity, "schedule_start": m.schedule_start, "schedule_end": m.schedule_end,
                 "sufficiency_horizon": m.sufficiency_horizon}
+    if m.get("adversary", 0.0):  # the stock spec stays as it was without it
+        structure["reward_adversary"] = True
+        loss["adversary_weight"] = float(m.adversary)
     return make_agent_spec(env, dreamer=dreamer, structure=structure, structure_loss=loss)
 
 

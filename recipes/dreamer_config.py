@@ -141,8 +141,16 @@ def validate_config(cfg: DictConfig) -> None:
     if cfg.mist.gate == "block" and cfg.networks.independent_blocks is not True:
         raise ConfigError("mist.gate=block gates whole latent blocks; it needs networks.independent_blocks=true")
     validate_latent(cfg)
-    for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity"):
+    for key in ("mist.sufficiency", "mist.mi_weight", "mist.sparsity", "mist.adversary"):
         number(cfg, key, 0.0)
+    if cfg.mist.adversary and not (cfg.mist.enabled and cfg.mist.mask):
+        raise ConfigError(f"mist.adversary={cfg.mist.adversary} reads the coordinates the mask closes; it needs "
+                          f"mist.enabled=true and mist.mask=true (got {cfg.mist.enabled} / {cfg.mist.mask}); valid "
+                          "otherwise: mist.adversary=0")
+    if cfg.mist.adversary and OmegaConf.select(cfg, "optim.compile") is True:
+        raise ConfigError(f"mist.adversary={cfg.mist.adversary} reads the model loss's output through a hook, which "
+                          "the whole compiled step (optim.compile=true) does not run; valid: optim.compile=false, "
+                          "networks, world_model or losses")
     positive_int(cfg, "mist.sufficiency_horizon")
     need(cfg.mist.descriptor in ("auto", "reward", "task"), "mist.descriptor", cfg.mist.descriptor,
           "valid choices: auto, reward, task")

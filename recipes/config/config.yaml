@@ -25,6 +25,9 @@ mist:
   schedule_end: 1.0     # fraction of training at which they reach their final values (paper: 1.0)
   lr: 1.0e-3            # mask, masked reward head, MINE
   mine_hidden: 128
+  adversary: 0.0        # weight of a reward adversary on the coordinates the gate closes (after TIA): a head fits the
+                        # reward from them and the world model is trained to make it fail (departs from the paper's
+                        # gradient flow: it reaches the encoder and RSSM); 0: off, the paper's path
   latent: stock         # stock: the paper's path (one RSSM, one KL); denoised: three latent parts x / y / z with their
                         # own RSSMs, KL priced by part, reward r_x(x) + r_y(y), actor / value (and the mask) on x
                         # (after Denoised MDP; departs from the paper's gradient flow; vector observations only);

@@ -94,6 +94,12 @@ class MistStructureLoss(LossModule):
             ``total_steps`` and without a :meth:`set_progress` call before the first training-mode call,
             the MI and sparsity weights stay at their start values (0 by default): a warning says so at
             that first call.
+        adversary_weight: weight of the reward adversary on the rest of the latent (after TIA, Fu et al. 2021;
+            0, the default: off, the paper's path). A head on the coordinates the gate closes (the structure's
+            ``adversary_head``: build it with ``reward_adversary=True``) fits the reward, and the world model is
+            trained to make it fail: :meth:`adversary_terms` scales the gradient reaching the *live* posterior by
+            ``-adversary_weight``. This departs from the paper's gradient-flow table (a structure term reaches the
+            encoder and the RSSM); :class:`MistDreamerV3Loss` wires it.
 
     ``forward(td)`` reads ``state``, ``belief`` (``[B, T, .]``), ``action`` and ``reward`` and returns
     ``loss_mist_sufficiency``, ``loss_mist_mi`` (statistics network + mask), ``loss_mist_sparsity``
@@ -131,7 +137,7 @@ class MistStructureLoss(LossModule):
         self, structure: MistStructure, *, lambda_sufficiency: float = 1.0, mi_weight_start: float = 0.0,
         mi_weight_end: float = 0.1, sparsity_start: float = 0.0, sparsity_end: float = 1.0,
         schedule_start: float = 0.1, schedule_end: float = 1.0, use_task: bool = False, sufficiency_horizon: int = 1,
-        total_steps: int | None = None,
+        total_steps: int | None = None, adversary_weight: float = 0.0,
     ):
         super().__init__()
         if total_steps is not None and (isinstance(total_steps, bool) or not isinstance(total_steps, int)
@@ -139,7 +145,7 @@ class MistStructureLoss(LossModule):
             raise ValueError(f"total_steps must be a positive integer or None, got {total_steps!r}")
         for name, value in (("lambda_sufficiency", lambda_sufficiency), ("mi_weight_start", mi_weight_start),
                             ("mi_weight_end", mi_weight_end), ("sparsity_start", sparsity_start),
-                            ("sparsity_end", sparsity_end)):
+                            ("sparsity_end", sparsity_end), ("adversary_weight", adversary_weight)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if isinstance(sufficiency_horizon, bool) or not isinstance(sufficiency_horizon, int) or sufficiency_horizon < 1:
@@ -150,6 +156,11 @@ class MistStructureLoss(LossModule):
             raise ValueError(f"schedule_start must be in [0, 1), got {schedule_start!r}")
         if not schedule_start < schedule_end <= 1.0:
             raise ValueError(f"schedule_end must be in (schedule_start={schedule_start}, 1], got {schedule_end!r}")
+        if adversary_weight > 0 and structure.adversary_head is None:
+            raise ValueError(f"adversary_weight={adversary_weight} needs MistStructure(reward_adversary=True)")
+        if adversary_weight > 0 and not structure.use_mask:
+            raise ValueError(f"adversary_weight={adversary_weight} reads the coordinates the gate closes; with "
+                             "use_mask=False the gate is open everywhere and nothing is left for the adversary")
         if use_task and structure.task_dim < 1:
             raise ValueError("use_task=True needs a MistStructure built with task_dim >= 1 (the descriptor's size)")
         if not use_task and structure.task_dim:
@@ -162,6 +173,7 @@ class MistStructureLoss(LossModule):
         self.schedule_start, self.schedule_end = schedule_start, schedule_end
         self.use_task = use_task
         self.sufficiency_horizon = sufficiency_horizon
+        self.adversary_weight = float(adversary_weight)
         self.register_buffer("progress", torch.zeros(()))
         self.total_steps = total_steps
         self._checked_descriptor = False
@@ -342,6 +354,28 @@ class MistStructureLoss(LossModule):
         return TensorDict(out, [])
 
 
+    def adversary_terms(self, state: torch.Tensor, belief: torch.Tensor, reward: torch.Tensor) -> TensorDict:
+        """The reward adversary on the rest of the latent: ``loss_mist_adversary``, the two-hot reward NLL of the
+        structure's ``adversary_head`` reading ``[state, belief]`` with the coordinates the gate opens zeroed (the
+        gate read detached), and ``mist_adversary_nll`` (the same, detached).
+
+        ``state`` / ``belief`` are the *live* posterior (with its graph to the encoder and the RSSM). One backward
+        trains the head to fit the reward and, through a gradient scaled by ``-adversary_weight``, the world model
+        to make the head fail (a gradient reversal, as in domain-adversarial training; TIA alternates the two).
+        ``reward`` is the true reward ``[.., 1]``.
+        """
+        s = self.structure
+        if self.adversary_weight <= 0:
+            raise RuntimeError("adversary_terms needs adversary_weight > 0")
+        s.check_sizes(state, belief)
+        with torch.no_grad():
+            _, gate = s.masked(state.detach(), belief.detach(), frozen=True)
+        rest = torch.cat([state, belief], -1) * (1.0 - gate)
+        logits = s.adversary_logits(_scale_grad(rest, -self.adversary_weight))
+        nll = s.two_hot.loss(logits, reward.detach()).mean()
+        return TensorDict({"loss_mist_adversary": nll, "mist_adversary_nll": nll.detach()}, [])
+
+
 def _from_model_loss(cls, model_loss, structure: MistStructure, **kwargs) -> MistStructureLoss:
     """A structure loss that reads the output of ``model_loss`` (TorchRL's ``DreamerV3ModelLoss``): the
     true reward under the key the model loss moves it to (its ``true_reward`` key), the posterior
@@ -393,8 +427,29 @@ class MistDreamerV3Loss(DreamerV3Loss):
         return list(dict.fromkeys([*super().in_keys, *extra]))
 
     def forward(self, sample: TensorDictBase) -> TensorDictBase:
-        result = super().forward(sample)
+        if not self.structure_loss.adversary_weight:
+            result = super().forward(sample)
+            result.update(self.structure_loss(self.structure_inputs(sample, result.get(self.tensor_keys.replay_context))))
+            return result
+        # The reward adversary reads the live posterior, which DreamerV3Loss returns only detached: the model loss's
+        # own output (built with detach_output=False, see make_losses) is kept for this one call.
+        kept = []
+        handle = self.model_loss.register_forward_hook(lambda _module, _args, out: kept.append(out[1]))
+        try:
+            result = super().forward(sample)
+        finally:
+            handle.remove()
         result.update(self.structure_loss(self.structure_inputs(sample, result.get(self.tensor_keys.replay_context))))
+        posterior = kept[-1].get("next")
+        state, belief = posterior.get(self.tensor_keys.state), posterior.get(self.tensor_keys.belief)
+        if not (state.requires_grad or belief.requires_grad) and torch.is_grad_enabled():
+            raise RuntimeError("the reward adversary needs the model loss's live posterior; build the model loss with "
+                               "detach_output=False (make_losses does when the structure loss has adversary_weight > 0)")
+        if self.latent_view is not None:
+            state, belief = self.latent_view(state, belief)
+        k = self.structure_loss.tensor_keys
+        reward = self.structure_loss._read(sample, k.reward, fallback=k.raw_reward)
+        result.update(self.structure_loss.adversary_terms(state, belief, reward))
         return result
 
     def structure_inputs(self, sample: TensorDictBase, context: TensorDictBase) -> TensorDict:

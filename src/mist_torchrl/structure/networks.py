@@ -39,13 +39,15 @@ class MistStructure(nn.Module):
         groups: block of each ``[state, belief]`` coordinate, for ``gate="block"``.
         masked_dynamics: add a residual one-step model in the masked space (``dynamics``), needed by
             :class:`MistStructureLoss` with ``sufficiency_horizon > 1``.
+        reward_adversary: add a reward head on the coordinates the gate closes (``adversary_head``, sized as the
+            masked reward head), needed by :class:`MistStructureLoss` with ``adversary_weight > 0``.
     """
 
     def __init__(
         self, *, state_dim: int, belief_dim: int, action_dim: int, task_dim: int = 0, cover: str = "both",
         use_mask: bool = True, hidden_dim: int = 64, mlp_layers: int = 1, num_reward_bins: int = 255,
         mine_hidden: int = 128, mine_shuffles: int = 1, temperature: float = 0.1, gate: str = "paper",
-        masked_dynamics: bool = False, groups: torch.Tensor | None = None,
+        masked_dynamics: bool = False, groups: torch.Tensor | None = None, reward_adversary: bool = False,
     ):
         super().__init__()
         dim = state_dim + belief_dim
@@ -64,6 +66,10 @@ class MistStructure(nn.Module):
         # rewards several steps ahead can only use what the mask lets through.
         self.dynamics = (DreamerV3MLP(dim + action_dim, dim, depth=mlp_layers, num_cells=hidden_dim, outscale=0.0)
                          if masked_dynamics else None)
+        # The reward adversary (after TIA): it reads the closed coordinates alone, no action, so what it predicts
+        # is what the latent outside the MIST states says about the reward.
+        self.adversary_head = (DreamerV3MLP(dim, num_reward_bins, depth=mlp_layers, num_cells=hidden_dim, outscale=0.0)
+                               if reward_adversary else None)
 
     def check_sizes(self, state: torch.Tensor, belief: torch.Tensor, action: torch.Tensor | None = None) -> None:
         """Raise a ``ValueError`` naming the sizes when the inputs do not match the ones the structure was built for."""
@@ -116,6 +122,13 @@ class MistStructure(nn.Module):
             return self.reward_head(inputs)
         with hold_out_net(self.reward_head):
             return self.reward_head(inputs)
+
+
+    def adversary_logits(self, rest: torch.Tensor) -> torch.Tensor:
+        """The reward adversary's two-hot logits from ``rest`` (the latent with its open coordinates zeroed)."""
+        if self.adversary_head is None:
+            raise RuntimeError("this MistStructure has no reward adversary; build it with reward_adversary=True")
+        return self.adversary_head(rest)
 
 
 class MaskedFeatures(nn.Module):

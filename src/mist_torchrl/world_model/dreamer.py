@@ -436,7 +436,8 @@ def make_losses(
     common = {"num_reward_bins": num_reward_bins, "kl_mode": "separate", "lambda_dynamic": dynamic_loss_weight,
                   "lambda_representation": representation_loss_weight, "unimix": unimix, "lambda_continue": 1.0,
                   "continue_target_scale": 1.0 - 1.0 / continuation_horizon, "reco_symlog": not pixels,
-                  "detach_output": replay_value_loss_weight == 0}
+                  # The replay value loss and the reward adversary read the model loss's live posterior.
+                  "detach_output": replay_value_loss_weight == 0 and not getattr(structure_loss, "adversary_weight", 0)}
     if parted is None:
         model_loss = DreamerV3ModelLoss(world_model, free_bits=free_bits, **common)
     else:
