@@ -353,7 +353,6 @@ class MistStructureLoss(LossModule):
         )
         return TensorDict(out, [])
 
-
     def adversary_terms(self, state: torch.Tensor, belief: torch.Tensor, reward: torch.Tensor) -> TensorDict:
         """The reward adversary on the rest of the latent: ``loss_mist_adversary``, the two-hot reward NLL of the
         structure's ``adversary_head`` reading ``[state, belief]`` with the coordinates the gate opens zeroed (the
@@ -405,7 +404,9 @@ class MistDreamerV3Loss(DreamerV3Loss):
 
     The structure loss reads the detached posterior that ``DreamerV3Loss`` already returns
     under ``replay_context``, with the sample's actions and rewards, so the world model runs
-    once and ``DreamerV3OptimizationStepper`` still does one backward over every ``loss_*``.
+    once and ``DreamerV3OptimizationStepper`` still does one backward over every ``loss_*``. With the structure
+    loss's ``adversary_weight > 0`` the reward adversary (:meth:`MistStructureLoss.adversary_terms`) reads the model
+    loss's live posterior, through the same view, and adds ``loss_mist_adversary``.
     """
 
     def __init__(self, model_loss, actor_loss, value_loss, structure_loss: MistStructureLoss, *,
@@ -427,20 +428,22 @@ class MistDreamerV3Loss(DreamerV3Loss):
         return list(dict.fromkeys([*super().in_keys, *extra]))
 
     def forward(self, sample: TensorDictBase) -> TensorDictBase:
-        if not self.structure_loss.adversary_weight:
-            result = super().forward(sample)
-            result.update(self.structure_loss(self.structure_inputs(sample, result.get(self.tensor_keys.replay_context))))
-            return result
         # The reward adversary reads the live posterior, which DreamerV3Loss returns only detached: the model loss's
         # own output (built with detach_output=False, see make_losses) is kept for this one call.
         kept = []
-        handle = self.model_loss.register_forward_hook(lambda _module, _args, out: kept.append(out[1]))
+        handle = (self.model_loss.register_forward_hook(lambda _module, _args, out: kept.append(out[1]))
+                  if self.structure_loss.adversary_weight else None)
         try:
             result = super().forward(sample)
         finally:
-            handle.remove()
+            if handle is not None:
+                handle.remove()
         result.update(self.structure_loss(self.structure_inputs(sample, result.get(self.tensor_keys.replay_context))))
-        posterior = kept[-1].get("next")
+        if kept:
+            result.update(self._adversary(sample, kept[-1].get("next")))
+        return result
+
+    def _adversary(self, sample: TensorDictBase, posterior: TensorDictBase) -> TensorDict:
         state, belief = posterior.get(self.tensor_keys.state), posterior.get(self.tensor_keys.belief)
         if not (state.requires_grad or belief.requires_grad) and torch.is_grad_enabled():
             raise RuntimeError("the reward adversary needs the model loss's live posterior; build the model loss with "
@@ -449,8 +452,7 @@ class MistDreamerV3Loss(DreamerV3Loss):
             state, belief = self.latent_view(state, belief)
         k = self.structure_loss.tensor_keys
         reward = self.structure_loss._read(sample, k.reward, fallback=k.raw_reward)
-        result.update(self.structure_loss.adversary_terms(state, belief, reward))
-        return result
+        return self.structure_loss.adversary_terms(state, belief, reward)
 
     def structure_inputs(self, sample: TensorDictBase, context: TensorDictBase) -> TensorDict:
         """What the structure loss reads: the detached posterior ``context`` (``state``, ``belief``) with the
