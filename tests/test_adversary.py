@@ -1,6 +1,7 @@
 """The reward adversary on the rest of the latent (``mist.adversary``, after TIA): the reversed gradient of
 ``MistStructureLoss.adversary_terms``, its wiring in ``MistDreamerV3Loss`` (the live posterior reaches the encoder),
-the direction of the world model's step, growth, and the refusals."""
+the direction of the world model's step, growth, and the library's refusals (the recipe's are in
+tests/test_recipe.py::test_bad_input_one_line_before_compute)."""
 
 from __future__ import annotations
 
@@ -140,19 +141,3 @@ def test_growth_keeps_the_adversary(env):
                       rest[:, parts.state_dim:]], -1)
     torch.testing.assert_close(grown.structure.adversary_logits(wide), parts.structure.adversary_logits(rest))
     assert grown.loss.structure_loss.adversary_weight == 1.0
-
-
-@pytest.mark.parametrize(("override", "expected"), [
-    ("mist.adversary=-1", "mist.adversary=-1 is out of range: must be a number in [0.0, inf]"),
-    ("mist.adversary=1 mist.mask=false", "mist.adversary=1 reads the coordinates the mask closes"),
-    ("mist.adversary=1 mist.enabled=false", "needs mist.enabled=true and mist.mask=true"),
-    ("mist.adversary=1 optim.compile=true", "valid: optim.compile=false, networks, world_model or losses"),
-])
-def test_recipe_refuses_before_compute(tmp_path, override, expected):
-    from test_recipe import run_recipe
-
-    proc = run_recipe(tmp_path, *override.split(), timeout=120)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and expected in lines[0], proc.stderr
-    assert not (tmp_path / "run").exists()

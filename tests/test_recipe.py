@@ -226,6 +226,10 @@ def test_resume_loads_exact_weights(tmp_path, debug_run):
         ("-m seed=0,x", "seed='x' is out of range"),
         ("-m mist.gate=paper,nope", "mist.gate='nope' is out of range"),
         ("-m env=factored,atari", "valid choices for env"),
+        ("mist.adversary=-1", "mist.adversary=-1 is out of range: must be a number in [0.0, inf]"),
+        ("mist.adversary=1 mist.mask=false", "mist.adversary=1 reads the coordinates the mask closes"),
+        ("mist.adversary=1 mist.enabled=false", "needs mist.enabled=true and mist.mask=true"),
+        ("mist.adversary=1 optim.compile=true", "valid: optim.compile=false, networks, world_model or losses"),
     ],
 )
 def test_bad_input_one_line_before_compute(tmp_path, override, expected):
