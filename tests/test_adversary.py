@@ -86,13 +86,16 @@ def _encoder_grads(parts, sample, key: str) -> dict[str, torch.Tensor]:
     return {n: torch.zeros_like(p) if g is None else g for (n, p), g in zip(params.items(), grads)}
 
 
-def test_the_wired_adversary_reaches_the_encoder_in_proportion_to_its_weight(env):
-    """In the full loss the adversary's term reaches the encoder (through the live posterior), scaled by the weight;
-    its head's gradient does not depend on the weight. Fails if the posterior it reads is detached."""
+@pytest.mark.parametrize("latent", ["stock", "repo", "denoised"])
+def test_the_wired_adversary_reaches_the_encoder_in_proportion_to_its_weight(env, latent):
+    """In the full loss the adversary's term reaches the encoder (through the live posterior; on a parted latent
+    through the part the structure reads), scaled by the weight; its head's gradient does not depend on the weight.
+    Fails if the posterior it reads is detached."""
     grads, heads = {}, {}
+    options = {} if latent == "stock" else {"latent": latent, latent: {}}
     for weight in (1.0, 3.0):
         torch.manual_seed(0)
-        parts = _agent(env, weight)
+        parts = _agent(env, weight, **options)
         torch.manual_seed(1)
         sample = _sample(parts, env)
         out = parts.loss(sample)
