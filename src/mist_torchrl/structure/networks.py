@@ -123,7 +123,6 @@ class MistStructure(nn.Module):
         with hold_out_net(self.reward_head):
             return self.reward_head(inputs)
 
-
     def adversary_logits(self, rest: torch.Tensor) -> torch.Tensor:
         """The reward adversary's two-hot logits from ``rest`` (the latent with its open coordinates zeroed)."""
         if self.adversary_head is None:
